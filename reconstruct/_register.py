@@ -41,6 +41,9 @@ class RegistrationOptions:
         Voxel of the coarse clouds; default: 4 x the median sample spacing.
     fine_method : {"point-to-point", "point-to-plane"}
         ICP of the final pairwise fits.
+    fine_schedule : tuple of float
+        Correspondence distances of the final pairwise fits, in sample spacings, coarse to
+        fine (one entry: single-scale ICP).
     edge_cells : float
         Samples closer than this to a grid edge are left out of the fine fit.
     min_cos : float
@@ -59,6 +62,7 @@ class RegistrationOptions:
 
     coarse_voxel_m: float | None = None
     fine_method: str = "point-to-point"
+    fine_schedule: tuple = (2.0, 1.0)
     edge_cells: float = 3.0
     min_cos: float = 0.3
     min_fitness: float = 0.35
@@ -218,6 +222,16 @@ def register_scans(
     list of ScanPose
         In input order; failed scans have ``world_from_scan = None``.
     """
+    if options.fine_method not in ("point-to-point", "point-to-plane"):
+        raise ValueError(
+            f"RegistrationOptions.fine_method: expected 'point-to-point' or 'point-to-plane', "
+            f"found {options.fine_method!r}"
+        )
+    if not options.fine_schedule or min(options.fine_schedule) <= 0:
+        raise ValueError(
+            f"RegistrationOptions.fine_schedule: expected positive distances (sample "
+            f"spacings), found {options.fine_schedule!r}"
+        )
     n = len(scans)
     prepared = [prepare_scan(s, options) for s in scans]
     spacing = float(np.median([p.spacing_m for p in prepared]))
@@ -299,7 +313,7 @@ def _pose_graph(prepared, placed, poses, anchor, spacing, options) -> dict[int, 
     graph = _reg.PoseGraph()
     for i in placed:
         graph.nodes.append(_reg.PoseGraphNode(poses[i]))
-    fine_d = [2 * spacing, spacing]
+    fine_d = [k * spacing for k in options.fine_schedule]
     for a_pos, i in enumerate(placed):
         for j in placed[a_pos + 1 :]:
             init = np.linalg.inv(poses[j]) @ poses[i]  # j_from_i
