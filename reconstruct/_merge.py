@@ -22,7 +22,7 @@ from rigs import transform_points
 from ._errors import ReconstructError
 from ._scans import RangeGrid, grid_normals, sample_weights, sight_directions
 
-__all__ = ["MergeResult", "merge_scans", "range_surface"]
+__all__ = ["MergeResult", "cube_mask", "merge_scans", "range_surface"]
 
 _NEIGHBOURS = np.array(
     [[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]
@@ -45,6 +45,31 @@ class MergeResult:
     faces: np.ndarray
     voxel_m: float
     num_voxels_observed: int
+
+
+def cube_mask(observed: np.ndarray) -> np.ndarray:
+    """The ``mask`` for skimage's marching cubes that keeps cubes with 8 observed corners.
+
+    skimage tests the mask at a cube's FAR corner (the cube spanning voxels i-1..i is
+    processed when ``mask[i]``; measured, see ``tests/reconstruct/test_merge.py``), so the
+    all-corners test is stored there.
+
+    Parameters
+    ----------
+    observed : (X, Y, Z) bool
+
+    Returns
+    -------
+    (X, Y, Z) bool
+    """
+    out = observed.copy()
+    nx, ny, nz = observed.shape
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                out[dx:, dy:, dz:] &= observed[: nx - dx, : ny - dy, : nz - dz]
+    out[0, :, :] = out[:, 0, :] = out[:, :, 0] = False
+    return out
 
 
 def range_surface(scan: RangeGrid, *, max_edge_m: float, min_cos: float = 0.05):
@@ -196,11 +221,14 @@ def merge_scans(
     observed = sum_w > 1e-6
     if not np.any(observed):
         raise ReconstructError("merge: no voxel was observed by any scan")
-    # Unobserved voxels are left out of marching cubes: holes stay holes here; the
-    # clean-up closes the small ones.
+    # Only cubes whose eight corners were all observed are polygonised: holes stay holes
+    # here (the clean-up closes the small ones), and no surface appears between an
+    # observed voxel behind the surface and an unobserved one (filled with +trunc).
     sdf = np.where(observed, sum_wd / np.maximum(sum_w, 1e-12), trunc)
     try:
-        verts, faces, _, _ = marching_cubes(sdf.astype(np.float32), level=0.0, mask=observed)
+        verts, faces, _, _ = marching_cubes(
+            sdf.astype(np.float32), level=0.0, mask=cube_mask(observed)
+        )
     except (ValueError, RuntimeError) as exc:
         raise ReconstructError(f"merge: marching cubes found no surface ({exc})") from None
     if len(faces) == 0:
