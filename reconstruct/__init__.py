@@ -2,12 +2,18 @@
 
 from ._errors import ReconstructError
 from ._merge import MergeResult, merge_scans, range_surface
-from ._mesh import clean_mesh
+from ._mesh import SubdivisionMesh, build_base_mesh, clean_mesh, read_subdivision_npz
 from ._register import PreparedScan, RegistrationOptions, ScanPose, prepare_scan, register_scans
 from ._scans import RangeGrid, grid_normals, load_scans, sample_weights, sight_directions
-from ._stages import MERGED, REGISTRATION, run_merge, run_register
+from ._stages import BASE, MERGED, REGISTRATION, SUBDIV, run_basemesh, run_merge, run_register
 
 __all__ = [
+    "BASE",
+    "SUBDIV",
+    "SubdivisionMesh",
+    "build_base_mesh",
+    "read_subdivision_npz",
+    "run_basemesh",
     "MERGED",
     "REGISTRATION",
     "MergeResult",

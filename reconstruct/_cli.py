@@ -1,4 +1,4 @@
-"""``slf-reconstruct SESSION [register|merge]``: the geometry stages.
+"""``slf-reconstruct SESSION [register|merge|basemesh]``: the geometry stages.
 
 With no subcommand every stage runs in order; stages whose inputs and settings did not
 change since their last run are skipped (and say so).
@@ -15,11 +15,11 @@ from capture._progress import ProgressPrinter
 from rigs import RigError
 
 from ._errors import ReconstructError
-from ._stages import run_merge, run_register
+from ._stages import run_basemesh, run_merge, run_register
 
 __all__ = ["main"]
 
-STAGES = ("register", "merge")
+STAGES = ("register", "merge", "basemesh")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -28,6 +28,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("stage", nargs="?", choices=STAGES, help="one stage (default: all, in order)")
     p.add_argument("--anchor", help="register: the scan that keeps its prior pose (file name)")
     p.add_argument("--voxel-mm", type=float, help="merge: voxel size (default: sample spacing)")
+    p.add_argument(
+        "--base-faces", type=int, default=1000, help="basemesh: faces of K0 (default 1000)"
+    )
+    p.add_argument(
+        "--levels", type=int, default=4, help="basemesh: subdivision levels r (default 4)"
+    )
     p.add_argument("--force", action="store_true", help="rerun even if up to date")
     return p
 
@@ -38,6 +44,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.voxel_mm is not None and args.voxel_mm <= 0:
         print(f"slf-reconstruct: --voxel-mm: expected > 0, found {args.voxel_mm}", file=sys.stderr)
         return 2
+    if args.base_faces < 4:
+        print(
+            f"slf-reconstruct: --base-faces: expected >= 4, found {args.base_faces}",
+            file=sys.stderr,
+        )
+        return 2
+    if not 0 <= args.levels <= 8:
+        print(f"slf-reconstruct: --levels: expected 0 to 8, found {args.levels}", file=sys.stderr)
+        return 2
     stages = [args.stage] if args.stage else list(STAGES)
     try:
         session = Session.open(args.session)
@@ -47,9 +62,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                 result = run_register(
                     session, anchor=args.anchor, force=args.force, progress=progress
                 )
-            else:
+            elif stage == "merge":
                 voxel = None if args.voxel_mm is None else args.voxel_mm / 1000
                 result = run_merge(session, voxel_m=voxel, force=args.force, progress=progress)
+            else:
+                result = run_basemesh(
+                    session,
+                    base_faces=args.base_faces,
+                    levels=args.levels,
+                    force=args.force,
+                    progress=progress,
+                )
             if result.status == "skipped":
                 print(f"{stage}: skipped, {result.reason}")
             else:

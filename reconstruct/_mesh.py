@@ -22,6 +22,9 @@ from ._errors import ReconstructError
 
 __all__ = [
     "SubdivisionMesh",
+    "base_mesh_quality",
+    "encode_subdivision_npz",
+    "read_subdivision_npz",
     "build_base_mesh",
     "clean_mesh",
     "decimate",
@@ -288,23 +291,169 @@ def _unflip(v_new: np.ndarray, v_flat: np.ndarray, faces: np.ndarray, first_new:
         v_new[culprits] = v_flat[culprits]
 
 
+def _flipped_children(mesh: SubdivisionMesh) -> list[int]:
+    """Per level 1..r: child faces whose normal opposes their parent face's normal."""
+    out = []
+    for level in range(1, len(mesh.faces)):
+        parent = np.tile(np.arange(len(mesh.faces[level - 1])), 4)
+        n_child = _face_normals(mesh.vertices[level], mesh.faces[level])
+        n_parent = _face_normals(mesh.vertices[level - 1], mesh.faces[level - 1])[parent]
+        out.append(int(np.sum(np.einsum("ij,ij->i", n_child, n_parent) <= 0)))
+    return out
+
+
 def build_base_mesh(
     vertices: np.ndarray, faces: np.ndarray, *, base_faces: int = 1000, levels: int = 4
 ) -> SubdivisionMesh:
     """Decimate the merged mesh to K0 and subdivide it r times onto the merged surface.
 
+    Parameters
+    ----------
+    vertices : (n, 3) float64, faces : (m, 3) int64
+        The merged (cleaned) mesh.
+    base_faces : int
+        Target face count of K0.
+    levels : int
+        r, levels of 4-to-1 subdivision.
+
     Raises
     ------
     ReconstructError
-        When decimation or subdivision leaves flipped or degenerate faces.
+        When decimation or subdivision leaves degenerate faces, or a child face flipped
+        against its parent.
     """
+    if base_faces < 4:
+        raise ReconstructError(f"basemesh: base_faces: expected at least 4, found {base_faces}")
+    if not 0 <= levels <= 8:
+        raise ReconstructError(f"basemesh: levels: expected 0 to 8, found {levels}")
     base_v, base_f = decimate(vertices, faces, base_faces)
     result = subdivide_snapped(base_v, base_f, vertices, faces, levels)
-    finest_v, finest_f = result.vertices[-1], result.faces[-1]
-    area = np.linalg.norm(_face_normals(finest_v, finest_f), axis=1)
-    degenerate = area <= 1e-9 * np.median(area)
-    if np.any(degenerate):
+    for level, (v, f) in enumerate(zip(result.vertices, result.faces, strict=True)):
+        area = np.linalg.norm(_face_normals(v, f), axis=1)
+        degenerate = int(np.sum(area <= 1e-9 * np.median(area)))
+        if degenerate:
+            raise ReconstructError(f"basemesh: {degenerate} degenerate faces at level {level}")
+    flipped = _flipped_children(result)
+    if any(flipped):
         raise ReconstructError(
-            f"basemesh: {int(np.sum(degenerate))} degenerate faces at level {levels}"
+            f"basemesh: faces flipped against their parents per level 1..{levels}: {flipped}"
         )
     return result
+
+
+def base_mesh_quality(
+    mesh: SubdivisionMesh,
+    surface_vertices: np.ndarray,
+    surface_faces: np.ndarray,
+    *,
+    max_angle_deg: float = 60.0,
+    samples: int = 200_000,
+    seed: int = 0,
+) -> dict:
+    """How well the finest level follows the surface it was snapped onto.
+
+    Returns
+    -------
+    dict
+        ``mean_two_sided_mm`` (mean of the finest faces' centroid-to-surface and a sample
+        of the surface's vertices-to-finest distances), ``max_two_sided_mm``,
+        ``normals_within_pct`` (finest faces whose normal is within ``max_angle_deg`` of
+        the surface's normal at the closest point), ``flipped_pct`` (beyond 90 degrees).
+    """
+    v, f = mesh.vertices[-1], mesh.faces[-1]
+
+    def scene_of(vertices, faces):
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(
+            o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+        )
+        return scene
+
+    surface = scene_of(surface_vertices, surface_faces)
+    normals = _face_normals(v, f)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    centroids = v[f].mean(axis=1)
+    closest = surface.compute_closest_points(o3d.core.Tensor(centroids.astype(np.float32)))
+    cos = np.einsum("ij,ij->i", normals, closest["primitive_normals"].numpy())
+    d_mesh = np.linalg.norm(closest["points"].numpy() - centroids, axis=1)
+    rng = np.random.default_rng(seed)
+    pick = rng.choice(len(surface_vertices), min(samples, len(surface_vertices)), replace=False)
+    d_surface = np.abs(
+        scene_of(v, f)
+        .compute_distance(o3d.core.Tensor(surface_vertices[pick].astype(np.float32)))
+        .numpy()
+    )
+    return {
+        "mean_two_sided_mm": round(500 * (float(d_mesh.mean()) + float(d_surface.mean())), 4),
+        "max_two_sided_mm": round(1000 * max(float(d_mesh.max()), float(d_surface.max())), 3),
+        "normals_within_pct": round(
+            100 * float(np.mean(cos >= np.cos(np.radians(max_angle_deg)))), 3
+        ),
+        "flipped_pct": round(100 * float(np.mean(cos < 0)), 3),
+    }
+
+
+def encode_subdivision_npz(mesh: SubdivisionMesh) -> bytes:
+    """``reconstruct/subdiv.npz`` (schema 1; the README documents its arrays)."""
+    import io
+
+    arrays = {
+        "schema": np.array(1),
+        "levels": np.array(len(mesh.faces) - 1),
+        "base_face": mesh.base_face.astype(np.int32),
+        "base_bary": mesh.base_bary.astype(np.float64),
+    }
+    for level, (v, f) in enumerate(zip(mesh.vertices, mesh.faces, strict=True)):
+        arrays[f"vertices_{level}"] = v.astype(np.float64)
+        arrays[f"faces_{level}"] = f.astype(np.int32)
+        if level > 0:
+            arrays[f"parents_{level}"] = mesh.parents[level - 1].astype(np.int32)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def read_subdivision_npz(path) -> SubdivisionMesh:
+    """Read ``reconstruct/subdiv.npz`` written by :func:`encode_subdivision_npz`.
+
+    Raises
+    ------
+    ReconstructError
+        Naming the file and what is missing or inconsistent.
+    """
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        data = np.load(path)
+    except (OSError, ValueError) as exc:
+        raise ReconstructError(f"{path}: cannot read as .npz: {exc}") from None
+    with data:
+        if "schema" not in data or int(data["schema"]) != 1:
+            found = int(data["schema"]) if "schema" in data else "none"
+            raise ReconstructError(f"{path}: schema: expected 1, found {found}")
+        if "levels" not in data:
+            raise ReconstructError(f"{path}: missing array 'levels'")
+        levels = int(data["levels"])
+        required = ["base_face", "base_bary"]
+        required += [f"{kind}_{k}" for k in range(levels + 1) for kind in ("vertices", "faces")]
+        required += [f"parents_{k}" for k in range(1, levels + 1)]
+        missing = [name for name in required if name not in data.files]
+        if missing:
+            raise ReconstructError(f"{path}: missing array {', '.join(map(repr, missing))}")
+        vertices = [np.asarray(data[f"vertices_{k}"]) for k in range(levels + 1)]
+        faces = [np.asarray(data[f"faces_{k}"], np.int64) for k in range(levels + 1)]
+        parents = [np.asarray(data[f"parents_{k}"], np.int64) for k in range(1, levels + 1)]
+        base_face = np.asarray(data["base_face"], np.int64)
+        base_bary = np.asarray(data["base_bary"])
+    for k in range(1, levels + 1):
+        if len(faces[k]) != 4 * len(faces[k - 1]) or len(vertices[k]) != len(vertices[k - 1]) + len(
+            parents[k - 1]
+        ):
+            raise ReconstructError(f"{path}: level {k} is not a 4-to-1 subdivision of {k - 1}")
+    if len(base_face) != len(vertices[-1]) or base_bary.shape != (len(vertices[-1]), 3):
+        raise ReconstructError(
+            f"{path}: base_face/base_bary: expected {len(vertices[-1])} rows, found "
+            f"{len(base_face)}/{len(base_bary)}"
+        )
+    return SubdivisionMesh(vertices, faces, parents, base_face, base_bary, -1, -1)

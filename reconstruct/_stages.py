@@ -1,4 +1,4 @@
-"""The geometry stages: ``register`` and ``merge`` (``basemesh`` and ``cameras`` follow)."""
+"""The geometry stages: ``register``, ``merge`` and ``basemesh`` (``cameras`` follows)."""
 
 from __future__ import annotations
 
@@ -22,14 +22,16 @@ from rigs._ply import encode_ply
 
 from ._errors import ReconstructError
 from ._merge import merge_scans
-from ._mesh import clean_mesh
+from ._mesh import base_mesh_quality, build_base_mesh, clean_mesh, encode_subdivision_npz
 from ._register import RegistrationOptions, register_scans
 from ._scans import load_scans
 
-__all__ = ["REGISTRATION", "MERGED", "run_merge", "run_register"]
+__all__ = ["BASE", "MERGED", "REGISTRATION", "SUBDIV", "run_basemesh", "run_merge", "run_register"]
 
 REGISTRATION = "reconstruct/registration.json"
 MERGED = "reconstruct/merged.ply"
+BASE = "reconstruct/base.ply"
+SUBDIV = "reconstruct/subdiv.npz"
 SCANS = "capture/scans.jsonl"
 
 Progress = Callable[[int, int, str], None]
@@ -164,3 +166,67 @@ def run_merge(
         return StageOutput(outputs=[MERGED], summary=summary)
 
     return run_stage(session, "merge", config, inputs, body, force=force, code_version=_code())
+
+
+def run_basemesh(
+    session: Session,
+    *,
+    base_faces: int = 1000,
+    levels: int = 4,
+    force: bool = False,
+    progress: Progress | None = None,
+) -> StageResult:
+    """Base mesh K0 and its snapped subdivision levels; writes ``reconstruct/base.ply``
+    and ``reconstruct/subdiv.npz``.
+
+    Parameters
+    ----------
+    base_faces : int
+        Target face count of K0 (quadric decimation, topology preserved).
+    levels : int
+        r, levels of 4-to-1 subdivision snapped onto the merged surface.
+    """
+    from rigs._ply import PlyError, read_ply
+
+    if not session.path(MERGED).exists():
+        raise ReconstructError(
+            f"{session.path(MERGED)}: no merged mesh yet (run slf-reconstruct SESSION merge)"
+        )
+    config = {"base_faces": int(base_faces), "levels": int(levels)}
+
+    def body() -> StageOutput:
+        started = time.perf_counter()
+        try:
+            merged = read_ply(session.path(MERGED))
+        except PlyError as exc:
+            raise ReconstructError(str(exc)) from None
+        if merged.faces is None or len(merged.faces) == 0:
+            raise ReconstructError(f"{session.path(MERGED)}: expected a mesh, found no faces")
+        faces = np.asarray(merged.faces, np.int64)
+        if progress is not None:
+            progress(0, 3, "decimating")
+        mesh = build_base_mesh(merged.vertices, faces, base_faces=base_faces, levels=levels)
+        if progress is not None:
+            progress(2, 3, "measuring")
+        quality = base_mesh_quality(mesh, merged.vertices, faces)
+        atomic_write_bytes(
+            session.path(BASE),
+            encode_ply(
+                mesh.vertices[0], faces=mesh.faces[0], comment="base mesh K0, world frame, metres"
+            ),
+        )
+        atomic_write_bytes(session.path(SUBDIV), encode_subdivision_npz(mesh))
+        if progress is not None:
+            progress(3, 3, "written")
+        summary = {
+            "base_faces": int(len(mesh.faces[0])),
+            "levels": int(levels),
+            "finest_faces": int(len(mesh.faces[-1])),
+            "snapped_by_ray": mesh.snapped_by_ray,
+            "snapped_by_closest": mesh.snapped_by_closest,
+            **quality,
+            "seconds": round(time.perf_counter() - started, 1),
+        }
+        return StageOutput(outputs=[BASE, SUBDIV], summary=summary)
+
+    return run_stage(session, "basemesh", config, [MERGED], body, force=force, code_version=_code())

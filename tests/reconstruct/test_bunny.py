@@ -16,7 +16,16 @@ from capture import (
     perturb_poses,
     write_stanford_conf,
 )
-from reconstruct import MERGED, REGISTRATION, run_merge, run_register
+from reconstruct import (
+    BASE,
+    MERGED,
+    REGISTRATION,
+    SUBDIV,
+    read_subdivision_npz,
+    run_basemesh,
+    run_merge,
+    run_register,
+)
 from rigs import rotation_angle_deg
 from rigs._ply import read_ply
 
@@ -105,6 +114,31 @@ def test_merged_bunny_lies_on_the_zippered_mesh(perturbed_session, shared_data):
     d = scene.compute_distance(o3d.core.Tensor(zipper.vertices.astype(np.float32))).numpy()
     assert np.median(d) <= 0.0002
     assert np.percentile(d, 90) <= 0.0006
+
+
+def test_base_mesh_follows_the_merged_bunny(perturbed_session):
+    session, _ = perturbed_session
+    if not session.path(MERGED).exists():
+        run_merge(session)
+    result = run_basemesh(session)  # defaults: about 1000 base faces, r = 4
+    summary = result.summary
+    # The bounds: mean two-sided distance to the merged mesh, and finest faces
+    # whose normal is within 60 degrees of the merged surface's.
+    assert summary["mean_two_sided_mm"] <= 0.25, summary
+    assert summary["normals_within_pct"] >= 99.0, summary
+    assert 900 <= summary["base_faces"] <= 1100, summary
+    base = read_ply(session.path(BASE))
+    assert len(base.faces) == summary["base_faces"]
+    mesh = read_subdivision_npz(session.path(SUBDIV))
+    assert len(mesh.faces) == 5 and len(mesh.faces[4]) == 256 * len(base.faces)
+    np.testing.assert_allclose(mesh.vertices[0], base.vertices, atol=1e-6)
+    # Every finest vertex is where its base face and barycentrics say, up to the snap:
+    # the barycentric point of K0 lies within a base edge length of the vertex.
+    corners = mesh.vertices[0][mesh.faces[0][mesh.base_face]]
+    flat = np.einsum("nk,nkd->nd", mesh.base_bary, corners)
+    edge = np.median(np.linalg.norm(corners[:, 0] - corners[:, 1], axis=1))
+    assert np.max(np.linalg.norm(flat - mesh.vertices[4], axis=1)) < edge
+    assert run_basemesh(session).status == "skipped"
 
 
 def test_registration_without_priors_places_most_scans_and_misplaces_none(tmp_path, shared_data):
