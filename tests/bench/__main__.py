@@ -13,7 +13,7 @@ import platform
 import sys
 from pathlib import Path
 
-BENCHMARKS = ["tests.bench.bench_render"]
+BENCHMARKS = ["tests.bench.bench_render", "tests.bench.bench_register"]
 
 
 def machine() -> dict:

@@ -1,0 +1,296 @@
+"""Registration and merge on the REAL Stanford bunny: run time against error.
+
+Registration: the ICP of the final pairwise fits (``RegistrationOptions.fine_method``
+and ``fine_schedule``) from priors perturbed by 10 degrees and 10 mm (all but bun000,
+as in ``tests/reconstruct/test_bunny.py``); errors against the published alignment
+(``bun.conf``) over the 9 non-anchor scans.
+
+Merge: voxel sizes of the Curless-Levoy merge plus the mesh clean-up, at the PUBLISHED
+alignment (so the merge's error is not mixed with registration's); error is the distance
+from the vertices of Stanford's zippered mesh (``bun_zipper.ply``) to the merged surface.
+
+Writes ``register.csv``, ``register.png``, ``merge.csv``, ``merge.png``. Times are wall
+seconds of one run each (they vary by some 10-30 % between runs on a shared machine).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+BUNNY = ROOT.parent / "shared" / "data" / "stanford-bunny-scans"
+
+# (label, fine_method, fine_schedule in sample spacings)
+VARIANTS = [
+    ("point-to-point single", "point-to-point", (1.0,)),
+    ("point-to-point multi (default)", "point-to-point", (2.0, 1.0)),
+    ("point-to-point 3-level", "point-to-point", (4.0, 2.0, 1.0)),
+    ("point-to-plane single", "point-to-plane", (1.0,)),
+    ("point-to-plane multi", "point-to-plane", (2.0, 1.0)),
+    ("point-to-plane 3-level", "point-to-plane", (4.0, 2.0, 1.0)),
+]
+VOXELS_MM = [0.5, 0.7, 1.0, 1.5, 2.0, None]  # None: the merge's default (sample spacing)
+
+
+def _code_version() -> dict:
+    """The commit measured, and whether reconstruct/ had uncommitted edits at the time."""
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(
+                ["git", *args], cwd=ROOT, capture_output=True, text=True, check=True
+            ).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return ""
+
+    return {
+        "commit": git("rev-parse", "HEAD"),
+        "reconstruct_dirty": bool(git("status", "--porcelain", "--", "reconstruct")),
+    }
+
+
+def _session(tmp: Path):
+    """A session of the ten bunny scans, priors perturbed as in test_bunny.py."""
+    from capture import (
+        Session,
+        import_scans_stanford,
+        parse_stanford_conf,
+        perturb_poses,
+        write_stanford_conf,
+    )
+
+    conf = parse_stanford_conf((BUNNY / "data/bun.conf").read_text(), source="bun.conf")
+    priors = perturb_poses(
+        [s.world_from_scan for s in conf.scans],
+        rotation_deg=10.0,
+        translation_m=0.01,
+        seed=7,
+        keep=(0,),
+    )
+    path = tmp / "bun-priors.conf"
+    path.write_text(
+        write_stanford_conf(
+            [(s.file, p) for s, p in zip(conf.scans, priors, strict=True)], conf.camera_line
+        )
+    )
+    import_scans_stanford(tmp / "session", path, scans_dir=BUNNY / "data")
+    return Session.open(tmp / "session"), conf
+
+
+def _register_row(scans, published, label, method, schedule) -> dict:
+    from reconstruct._register import RegistrationOptions, register_scans
+    from rigs import rotation_angle_deg
+
+    options = RegistrationOptions(fine_method=method, fine_schedule=schedule)
+    start = time.perf_counter()
+    results = register_scans(scans, anchor=0, options=options)
+    seconds = time.perf_counter() - start
+    rotation, translation = [], []
+    for k, r in enumerate(results):
+        if k == 0 or r.world_from_scan is None:
+            continue
+        rotation.append(rotation_angle_deg(r.world_from_scan, published[k]))
+        translation.append(
+            1000 * float(np.linalg.norm(r.world_from_scan[:3, 3] - published[k][:3, 3]))
+        )
+    placed = sum(1 for k, r in enumerate(results) if k != 0 and r.status == "ok")
+    nan = float("nan")
+    return {
+        "variant": label,
+        "fine_method": method,
+        "fine_schedule": list(schedule),
+        "seconds": round(seconds, 1),
+        "registered": placed,
+        "of": len(results) - 1,
+        "max_rotation_deg": round(max(rotation), 4) if rotation else nan,
+        "median_rotation_deg": round(float(np.median(rotation)), 4) if rotation else nan,
+        "max_translation_mm": round(max(translation), 4) if translation else nan,
+        "median_translation_mm": round(float(np.median(translation)), 4) if translation else nan,
+        "per_scan_rotation_deg": [round(x, 4) for x in rotation],
+        "per_scan_translation_mm": [round(x, 4) for x in translation],
+    }
+
+
+def _merge_row(scans, published, zipper_vertices, voxel_mm) -> dict:
+    import open3d as o3d
+
+    from reconstruct._merge import merge_scans
+    from reconstruct._mesh import clean_mesh
+
+    start = time.perf_counter()
+    merged = merge_scans(scans, published, voxel_m=None if voxel_mm is None else voxel_mm / 1000)
+    vertices, faces, _ = clean_mesh(merged.vertices, merged.faces)
+    seconds = time.perf_counter() - start
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+    )
+    d = scene.compute_distance(o3d.core.Tensor(zipper_vertices.astype(np.float32))).numpy()
+    return {
+        "voxel_mm": round(1000 * merged.voxel_m, 4),
+        "default": voxel_mm is None,
+        "seconds": round(seconds, 1),
+        "faces": int(len(faces)),
+        "median_mm": round(1000 * float(np.median(d)), 4),
+        "p90_mm": round(1000 * float(np.percentile(d, 90)), 4),
+    }
+
+
+def _machine_note() -> str:
+    from tests.bench.__main__ import machine
+
+    m = machine()
+    return f"{m['cpu']}, {m['cores']} cores, Python {m['python']}"
+
+
+def _plot_register(rows, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 6))
+    panels = [
+        ("max_rotation_deg", "median_rotation_deg", "rotation error (degrees)"),
+        ("max_translation_mm", "median_translation_mm", "translation error (mm)"),
+    ]
+    for ax, (worst, median, name) in zip(axes, panels, strict=True):
+        for r in rows:
+            colour = "tab:blue" if r["fine_method"] == "point-to-point" else "tab:orange"
+            marker = {1: "o", 2: "s", 3: "^"}[len(r["fine_schedule"])]
+            ax.scatter(
+                r["seconds"], r[worst], color=colour, marker=marker, s=50,
+                label=f"{r['variant']}, schedule {r['fine_schedule']}",
+            )  # fmt: skip
+            ax.scatter(r["seconds"], r[median], facecolors="none", edgecolors=colour, marker=marker)
+        ax.set_xlabel("registration wall time (s)")
+        ax.set_ylabel(name)
+        ax.set_title(f"{name.split(' (')[0]}: max (filled), median (hollow) of 9 scans")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    fig.suptitle("Bunny registration from 10 deg / 10 mm perturbed priors vs bun.conf")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, bbox_to_anchor=(0.5, 0.03))
+    fig.text(0.01, 0.01, f"measured on {_machine_note()}", fontsize=8)
+    fig.tight_layout(rect=(0, 0.15, 1, 1))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _plot_merge(rows, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted(rows, key=lambda r: r["voxel_mm"])
+    v = [r["voxel_mm"] for r in rows]
+    default = next(r for r in rows if r["default"])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
+    axes[0].plot(v, [r["seconds"] for r in rows], "o-", color="tab:blue")
+    axes[0].set_ylabel("merge + clean-up wall time (s)")
+    axes[0].set_title("time")
+    axes[1].plot(v, [r["median_mm"] for r in rows], "o-", label="median")
+    axes[1].plot(v, [r["p90_mm"] for r in rows], "s-", label="90th percentile")
+    axes[1].set_ylabel("bun_zipper vertex to merged surface (mm)")
+    axes[1].set_title("error against Stanford's zippered mesh")
+    axes[1].legend()
+    for ax in axes:
+        ax.axvline(default["voxel_mm"], color="grey", ls=":", lw=1)
+        ax.annotate(
+            f"default {default['voxel_mm']:.2f} mm", (default["voxel_mm"], 0),
+            xycoords=("data", "axes fraction"), xytext=(3, 5), textcoords="offset points",
+            fontsize=8, color="grey",
+        )  # fmt: skip
+        ax.set_xlabel("voxel (mm)")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    fig.suptitle("Bunny merge (Curless-Levoy + clean-up) at the published alignment")
+    fig.text(0.01, 0.01, f"measured on {_machine_note()}", fontsize=8)
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _csv(path: Path, rows, keys) -> None:
+    lines = [",".join(keys)]
+    for r in rows:
+        cells = []
+        for k in keys:
+            value = r[k]
+            if isinstance(value, list):
+                value = " ".join(str(x) for x in value)
+            cells.append(f'"{value}"' if isinstance(value, str) and "," in value else str(value))
+        lines.append(",".join(cells))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def run(out: Path) -> dict:
+    if not (BUNNY / "data/bun.conf").is_file():
+        print(f"\nbench_register: skipped, {BUNNY} not present")
+        return {"benchmark": "register", "skipped": f"{BUNNY} not present"}
+    from reconstruct._scans import load_scans
+    from rigs._ply import read_ply
+
+    code = _code_version()
+    with tempfile.TemporaryDirectory(prefix="bench-register-") as tmp:
+        session, conf = _session(Path(tmp))
+        scans = load_scans(session)
+    published = [np.array(s.world_from_scan) for s in conf.scans]
+    zipper = read_ply(BUNNY / "reconstruction/bun_zipper.ply").vertices
+
+    print("\nbunny registration, priors perturbed 10 deg / 10 mm, errors vs bun.conf (9 scans)")
+    print(f"{'variant':<32} {'s':>6} {'ok':>4} {'max deg':>8} {'med deg':>8} {'max mm':>7} "
+          f"{'med mm':>7}")  # fmt: skip
+    register = []
+    for label, method, schedule in VARIANTS:
+        r = _register_row(scans, published, label, method, schedule)
+        register.append(r)
+        print(
+            f"{r['variant']:<32} {r['seconds']:>6.1f} {r['registered']:>2}/{r['of']} "
+            f"{r['max_rotation_deg']:>8.3f} {r['median_rotation_deg']:>8.3f} "
+            f"{r['max_translation_mm']:>7.3f} {r['median_translation_mm']:>7.3f}",
+            flush=True,
+        )
+
+    print("\nbunny merge at the published alignment, bun_zipper vertices to merged surface")
+    print(f"{'voxel mm':>9} {'s':>6} {'faces':>8} {'median mm':>10} {'p90 mm':>7}")
+    merge = []
+    for voxel_mm in VOXELS_MM:
+        r = _merge_row(scans, published, zipper, voxel_mm)
+        merge.append(r)
+        print(
+            f"{r['voxel_mm']:>9.3f}{'*' if r['default'] else ' '}{r['seconds']:>5.1f} "
+            f"{r['faces']:>8} {r['median_mm']:>10.4f} {r['p90_mm']:>7.4f}",
+            flush=True,
+        )
+    print("(* the default voxel: the median sample spacing)")
+    merge.sort(key=lambda r: r["voxel_mm"])
+
+    _csv(
+        out / "register.csv",
+        register,
+        ["variant", "fine_method", "fine_schedule", "seconds", "registered", "of",
+         "max_rotation_deg", "median_rotation_deg", "max_translation_mm",
+         "median_translation_mm"],
+    )  # fmt: skip
+    _csv(
+        out / "merge.csv",
+        merge,
+        ["voxel_mm", "default", "seconds", "faces", "median_mm", "p90_mm"],
+    )
+    _plot_register(register, out / "register.png")
+    _plot_merge(merge, out / "merge.png")
+    return {
+        "benchmark": "register",
+        "data": str(BUNNY),
+        "priors": {"rotation_deg": 10.0, "translation_m": 0.01, "seed": 7, "keep": [0]},
+        "code": code,
+        "register": register,
+        "merge": merge,
+    }
