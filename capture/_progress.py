@@ -38,14 +38,14 @@ class ProgressPrinter:
                 self.stream.write("\n")
             self._task, self._start = task, time.monotonic()
         elapsed = time.monotonic() - self._start
-        eta = elapsed / done * (total - done) if done else float("nan")
+        eta = f"{elapsed / done * (total - done):.0f}s" if done else "?"
         if self.tty:
             width = 30
             filled = int(width * done / max(total, 1))
             bar = "#" * filled + "-" * (width - filled)
             self.stream.write(
                 f"\r{self.label} [{bar}] {done}/{total} {message:<12} "
-                f"{elapsed:5.0f}s elapsed, ETA {eta:4.0f}s"
+                f"{elapsed:5.0f}s elapsed, ETA {eta:>5}"
             )
             if done == total:
                 self.stream.write("\n")
@@ -53,6 +53,6 @@ class ProgressPrinter:
         elif done == total or elapsed - self._last_log >= self.log_every_s:
             self._last_log = elapsed
             self.stream.write(
-                f"{self.label}: {done}/{total} {message} ({elapsed:.0f}s, ETA {eta:.0f}s)\n"
+                f"{self.label}: {done}/{total} {message} ({elapsed:.0f}s, ETA {eta})\n"
             )
             self.stream.flush()

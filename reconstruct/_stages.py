@@ -204,10 +204,10 @@ def run_basemesh(
             raise ReconstructError(f"{session.path(MERGED)}: expected a mesh, found no faces")
         faces = np.asarray(merged.faces, np.int64)
         if progress is not None:
-            progress(0, 3, "decimating")
+            progress(0, 3, "step: decimate and subdivide")
         mesh = build_base_mesh(merged.vertices, faces, base_faces=base_faces, levels=levels)
         if progress is not None:
-            progress(2, 3, "measuring")
+            progress(2, 3, "step: measure against the merged mesh")
         quality = base_mesh_quality(mesh, merged.vertices, faces)
         atomic_write_bytes(
             session.path(BASE),
@@ -217,7 +217,7 @@ def run_basemesh(
         )
         atomic_write_bytes(session.path(SUBDIV), encode_subdivision_npz(mesh))
         if progress is not None:
-            progress(3, 3, "written")
+            progress(3, 3, "step: written")
         summary = {
             "base_faces": int(len(mesh.faces[0])),
             "levels": int(levels),
