@@ -49,6 +49,9 @@ def _waves(seed: int, count: int, frequency: float) -> tuple[np.ndarray, np.ndar
 # evaluate exactly anywhere (no lattice, no interpolation).
 _PAINT_WAVES = _waves(31, 9, 2 * np.pi * 2.2)
 _MARBLE_WAVES = _waves(47, 6, 2 * np.pi * 3.0)
+# Brush marks and flecks a few millimetres across: the fine detail that photo matching
+# (SIFT) needs, as the paper's hand-painted fish had.
+_FLECK_WAVES = _waves(53, 16, 2 * np.pi * 11.0)
 
 
 def _noise(q: np.ndarray, waves: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -92,8 +95,9 @@ class Material:
             spec_map, rough_map, tint = ones, ones, white
         elif self.albedo == "gold-paint":
             gold = _smoothstep(0.15, 0.45, _noise(q, _PAINT_WAVES))[:, None]
-            paint = np.array([0.10, 0.18, 0.45]) + 0.05 * np.sin(9.0 * q[:, :1])
-            albedo = (1 - gold) * paint + gold * np.array([0.50, 0.36, 0.10])
+            fleck = 1.0 + 0.45 * np.tanh(1.2 * _noise(q, _FLECK_WAVES))[:, None]
+            paint = (np.array([0.10, 0.18, 0.45]) + 0.05 * np.sin(9.0 * q[:, :1])) * fleck
+            albedo = (1 - gold) * paint + gold * np.array([0.50, 0.36, 0.10]) * (0.5 + 0.5 * fleck)
             spec_map = 0.15 + 0.85 * gold[:, 0]
             rough_map = 1.6 - 0.9 * gold[:, 0]
             tint = (1 - gold) * white + gold * np.array([1.0, 0.78, 0.36])
