@@ -1,4 +1,4 @@
-"""``slf-reconstruct SESSION [register|merge|basemesh]``: the geometry stages.
+"""``slf-reconstruct SESSION [register|merge|basemesh|cameras]``: the geometry stages.
 
 With no subcommand every stage runs in order; stages whose inputs and settings did not
 change since their last run are skipped (and say so).
@@ -15,11 +15,11 @@ from capture._progress import ProgressPrinter
 from rigs import RigError
 
 from ._errors import ReconstructError
-from ._stages import run_basemesh, run_merge, run_register
+from ._stages import run_basemesh, run_cameras, run_merge, run_register
 
 __all__ = ["main"]
 
-STAGES = ("register", "merge", "basemesh")
+STAGES = ("register", "merge", "basemesh", "cameras")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -34,6 +34,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--levels", type=int, default=4, help="basemesh: subdivision levels r (default 4)"
     )
+    p.add_argument(
+        "--mode", choices=("rig", "free"), help="cameras: pose model (default rig for rigs)"
+    )
+    p.add_argument("--mesh", help="cameras: mesh to register to (default reconstruct/merged.ply)")
+    p.add_argument("--no-mesh", action="store_true", help="cameras: photos-only bundle adjustment")
+    p.add_argument("--features", type=int, default=4000, help="cameras: SIFT keypoints per photo")
     p.add_argument("--force", action="store_true", help="rerun even if up to date")
     return p
 
@@ -53,9 +59,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not 0 <= args.levels <= 8:
         print(f"slf-reconstruct: --levels: expected 0 to 8, found {args.levels}", file=sys.stderr)
         return 2
-    stages = [args.stage] if args.stage else list(STAGES)
     try:
         session = Session.open(args.session)
+        if args.stage:
+            stages = [args.stage]
+        else:  # every stage whose inputs the session has
+            stages = []
+            if session.path("capture/scans.jsonl").exists():
+                stages += ["register", "merge", "basemesh"]
+            if session.path("capture/shots.jsonl").exists():
+                stages += ["cameras"]
+            if not stages:
+                print(f"slf-reconstruct: {session.root}: no scans or photos", file=sys.stderr)
+                return 1
         for stage in stages:
             progress = ProgressPrinter(stage)
             if stage == "register":
@@ -65,6 +81,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             elif stage == "merge":
                 voxel = None if args.voxel_mm is None else args.voxel_mm / 1000
                 result = run_merge(session, voxel_m=voxel, force=args.force, progress=progress)
+            elif stage == "cameras":
+                result = run_cameras(
+                    session,
+                    mode=args.mode,
+                    mesh=args.mesh,
+                    no_mesh=args.no_mesh,
+                    max_features=args.features,
+                    force=args.force,
+                    progress=progress,
+                )
             else:
                 result = run_basemesh(
                     session,

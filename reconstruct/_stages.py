@@ -230,3 +230,231 @@ def run_basemesh(
         return StageOutput(outputs=[BASE, SUBDIV], summary=summary)
 
     return run_stage(session, "basemesh", config, [MERGED], body, force=force, code_version=_code())
+
+
+CAMERAS = "reconstruct/cameras.json"
+SHOTS = "capture/shots.jsonl"
+INTRINSICS = "capture/calib/intrinsics.json"
+
+
+def _photo_inputs(session: Session) -> tuple[list[dict], list[str]]:
+    if not session.path(SHOTS).exists():
+        raise ReconstructError(
+            f"{session.path(SHOTS)}: no photos (run slf-capture, or import them with "
+            "slf-capture SESSION import-photos)"
+        )
+    records, _ = read_jsonl(session.path(SHOTS))
+    if not records:
+        raise ReconstructError(f"{session.path(SHOTS)}: no photo records")
+    return records, [SHOTS, INTRINSICS] + [r["image"] for r in records]
+
+
+def run_cameras(
+    session: Session,
+    *,
+    mode: str | None = None,
+    mesh: str | None = None,
+    no_mesh: bool = False,
+    max_features: int = 4000,
+    neighbours: int = 8,
+    force: bool = False,
+    progress: Progress | None = None,
+) -> StageResult:
+    """Refine the photos' poses against the mesh; writes ``reconstruct/cameras.json``.
+
+    Parameters
+    ----------
+    mode : {"rig", "free"}, optional
+        Default ``rig`` when every photo has axis readings and the session has a rig file
+        with kinematics, else ``free``.
+    mesh : str, optional
+        Mesh file (session-relative or absolute); default ``reconstruct/merged.ply``.
+    no_mesh : bool
+        Photos-only mode: bundle adjustment against the pose priors, no mesh.
+    """
+    import cv2
+
+    from rigs import CameraIntrinsics, load_rig
+    from rigs._kinematics import RigKinematics
+    from rigs._ply import PlyError, read_ply
+
+    from ._cameras import (
+        MeshSurface,
+        PoseModel,
+        _inv,
+        coarse_placement,
+        neighbour_pairs,
+        refine_poses,
+        triangulate,
+    )
+    from ._features import build_tracks, extract_features, match_photos
+
+    records, inputs = _photo_inputs(session)
+    if not session.path(INTRINSICS).exists():
+        raise ReconstructError(
+            f"{session.path(INTRINSICS)}: no intrinsics (slf-capture writes them; or run "
+            "slf-capture SESSION calibrate-intrinsics)"
+        )
+    intrinsics_doc = json.loads(session.path(INTRINSICS).read_text())
+    if intrinsics_doc.get("intrinsics") is None:
+        raise ReconstructError(
+            f"{session.path(INTRINSICS)}: intrinsics: expected one set shared by every photo, "
+            "found per-view intrinsics (not supported yet)"
+        )
+    intrinsics = CameraIntrinsics.from_json(intrinsics_doc["intrinsics"])
+    has_axes = all(r.get("axes_deg") for r in records)
+    rig = load_rig(session.path("rig.toml")) if session.path("rig.toml").exists() else None
+    if mode is None:
+        mode = "rig" if has_axes and rig is not None and not no_mesh else "free"
+    if mode not in ("rig", "free"):
+        raise ReconstructError(f"cameras: mode: expected 'rig' or 'free', found {mode!r}")
+    if mode == "rig" and (not has_axes or rig is None):
+        raise ReconstructError(
+            f"{session.path(SHOTS)}: rig mode needs every photo's axes_deg and the session's "
+            "rig.toml (imported photos have neither: use --mode free)"
+        )
+    if mode == "rig" and no_mesh:
+        raise ReconstructError("cameras: --no-mesh is photos-only bundle adjustment: use free mode")
+    mesh_path = None
+    if not no_mesh:
+        mesh_path = session.path(mesh) if mesh and not mesh.startswith("/") else None
+        if mesh and mesh.startswith("/"):
+            from pathlib import Path
+
+            mesh_path = Path(mesh)
+        mesh_path = mesh_path or session.path(MERGED)
+        if not mesh_path.exists():
+            raise ReconstructError(
+                f"{mesh_path}: no mesh (run slf-reconstruct SESSION merge, or use --no-mesh "
+                "for photos-only bundle adjustment)"
+            )
+        inputs = inputs + [str(mesh_path)]
+    config = {
+        "mode": mode,
+        "mesh": None if mesh_path is None else str(mesh),
+        "no_mesh": no_mesh,
+        "max_features": max_features,
+        "neighbours": neighbours,
+    }
+
+    def body() -> StageOutput:
+        started = time.perf_counter()
+        timings = {}
+        n = len(records)
+        features = []
+        for k, record in enumerate(records):
+            image = cv2.imread(str(session.path(record["image"])), cv2.IMREAD_GRAYSCALE)
+            if image is None:
+                raise ReconstructError(f"{session.path(record['image'])}: cannot read as an image")
+            if image.shape != (intrinsics.height, intrinsics.width):
+                raise ReconstructError(
+                    f"{session.path(record['image'])}: expected {intrinsics.width}x"
+                    f"{intrinsics.height} (the intrinsics), found {image.shape[1]}x{image.shape[0]}"
+                )
+            features.append(extract_features(image, max_features=max_features))
+            if progress is not None:
+                progress(k + 1, n, f"features {k}")
+        timings["features_s"] = round(time.perf_counter() - started, 1)
+        priors = np.array([r["rig_from_cam_prior"] for r in records], dtype=float)
+        pairs = neighbour_pairs(priors, neighbours=neighbours)
+        t0 = time.perf_counter()
+        matches = match_photos(features, pairs, intrinsics, progress=progress)
+        tracks = build_tracks(features, matches)
+        timings["matching_s"] = round(time.perf_counter() - t0, 1)
+        if tracks.num_tracks == 0:
+            raise ReconstructError(f"{session.path(SHOTS)}: no feature matched between photos")
+        surface = None
+        world_from_rig = np.eye(4)
+        placement_fitness = None
+        t0 = time.perf_counter()
+        if mesh_path is not None:
+            try:
+                data = read_ply(mesh_path)
+            except PlyError as exc:
+                raise ReconstructError(str(exc)) from None
+            if data.faces is None or len(data.faces) == 0:
+                raise ReconstructError(f"{mesh_path}: expected a mesh, found no faces")
+            surface = MeshSurface(data.vertices, np.asarray(data.faces, np.int64))
+            points, angle = triangulate(tracks, _inv(priors), intrinsics)
+            ok = np.isfinite(points).all(axis=1) & (angle >= 2.0)
+            if has_axes:
+                # Rig frame: the platform's top is z = 0; its points are not the object's.
+                ok &= points[:, 2] > 0.003
+            if ok.sum() < 20:
+                raise ReconstructError(
+                    f"cameras: only {int(ok.sum())} triangulated points on the object; "
+                    "cannot place it on the mesh"
+                )
+            world_from_rig, placement_fitness = coarse_placement(points[ok], surface)
+        timings["placement_s"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        if mode == "rig":
+            names = list(rig.axis_names())
+            axes = np.array([[r["axes_deg"][a] for a in names] for r in records], dtype=float)
+            kinematics = RigKinematics.from_config(rig.rig.kind, rig.kinematics)
+            model = PoseModel("rig", kinematics, axes)
+            params0 = model.initial(world_from_rig, None)
+            result = refine_poses(
+                tracks,
+                intrinsics,
+                model,
+                params0,
+                num_photos=n,
+                surface=surface,
+                progress=progress,
+            )
+        else:
+            model = PoseModel("free")
+            start = world_from_rig @ priors
+            result = refine_poses(
+                tracks,
+                intrinsics,
+                model,
+                model.initial(None, start),
+                num_photos=n,
+                surface=surface,
+                priors=None if surface is not None else priors,
+                progress=progress,
+            )
+        timings["refine_s"] = round(time.perf_counter() - t0, 1)
+        document = {
+            "schema": 1,
+            "mode": mode if surface is not None else "photos-only",
+            "intrinsics": intrinsics.to_json(),
+            "world_from_rig": np.asarray(result.params_world_from_rig(model)).tolist()
+            if mode == "rig"
+            else None,
+            "shots": [
+                {
+                    "index": int(r["index"]),
+                    "image": r["image"],
+                    "world_from_cam": result.world_from_cams[k].tolist()
+                    if result.status[k] == "ok"
+                    else None,
+                    "reprojection_rms_px": None
+                    if not np.isfinite(result.rms_px[k])
+                    else round(float(result.rms_px[k]), 4),
+                    "inliers": int(result.inliers[k]),
+                    "status": result.status[k],
+                }
+                for k, r in enumerate(records)
+            ],
+            "rounds": result.history,
+        }
+        atomic_write_json(session.path(CAMERAS), document)
+        ok = [k for k in range(n) if result.status[k] == "ok"]
+        summary = {
+            "photos": n,
+            "registered": len(ok),
+            "failed": [records[k]["image"] for k in range(n) if result.status[k] != "ok"],
+            "mode": document["mode"],
+            "tracks": int(tracks.num_tracks),
+            "tracks_on_mesh": int(result.on_mesh.sum()),
+            "placement_fitness": None if placement_fitness is None else round(placement_fitness, 3),
+            "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
+            **timings,
+            "seconds": round(time.perf_counter() - started, 1),
+        }
+        return StageOutput(outputs=[CAMERAS], summary=summary)
+
+    return run_stage(session, "cameras", config, inputs, body, force=force, code_version=_code())

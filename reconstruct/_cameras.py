@@ -1,0 +1,715 @@
+"""Photo-to-mesh pose refinement (Wood et al. Sec. 3, automated).
+
+Photos carry ``rig_from_cam_prior`` from the rig's nominal kinematics; the object's
+placement ``world_from_rig`` is unknown and the kinematics are slightly off.
+
+1. Features: SIFT keypoints matched between neighbouring photos (by their prior viewing
+   directions), verified by RANSAC, joined into tracks (``_features.py``).
+2. Coarse placement: the tracks are triangulated with the prior poses (rig frame), the
+   points above the platform are aligned to the mesh by ICP from a ring of yaw angles
+   about the rig's vertical axis (the object may stand at any yaw), the best-fitting
+   start wins.
+3. Refinement, a bundle adjustment: reprojection residuals (Huber) of every
+   observation, and for tracks on the object a point-to-plane residual that keeps their
+   3D point on the mesh (the plane is the mesh's tangent plane at the closest point,
+   renewed each outer round). Points off the mesh (the platform) stay free and still
+   constrain the poses. Parameters: in ``rig`` mode the placement and the kinematic
+   errors that the data can tell apart (elevation offset, hand-eye 6-DoF: the arm length
+   trades off against the hand-eye's z, the azimuth offset against the placement's yaw,
+   the centre height against its z, so those stay nominal); in ``free`` mode every pose.
+   With no mesh (``photos-only``), weak priors on every pose fix the gauge instead.
+4. Photos whose inliers are too few or whose reprojection RMS is too large are reported
+   as failed and left out downstream.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from rigs import CameraIntrinsics
+from rigs._kinematics import RigKinematics
+
+from ._errors import ReconstructError
+from ._features import Tracks
+
+__all__ = [
+    "MeshSurface",
+    "PoseModel",
+    "RefineOptions",
+    "RefineResult",
+    "coarse_placement",
+    "neighbour_pairs",
+    "refine_poses",
+    "triangulate",
+]
+
+Progress = Callable[[int, int, str], None]
+
+
+# -- geometry helpers ----------------------------------------------------------------------
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    """Inverse of (..., 4, 4) rigid transforms."""
+    R = T[..., :3, :3]
+    t = T[..., :3, 3]
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _transform(rotvec: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) from rotation vectors (..., 3) and translations (..., 3)."""
+    rotvec = np.asarray(rotvec, float)
+    shape = rotvec.shape[:-1]
+    out = np.zeros(shape + (4, 4))
+    out[..., :3, :3] = (
+        Rotation.from_rotvec(rotvec.reshape(-1, 3)).as_matrix().reshape(shape + (3, 3))
+    )
+    out[..., :3, 3] = t
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _rotvec(T: np.ndarray) -> np.ndarray:
+    return (
+        Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3))
+        .as_rotvec()
+        .reshape(T.shape[:-2] + (3,))
+    )
+
+
+def neighbour_pairs(
+    world_from_cams: np.ndarray, *, neighbours: int = 8, max_angle_deg: float = 40.0
+) -> list[tuple[int, int]]:
+    """Photo pairs worth matching: each photo with its nearest by viewing direction.
+
+    Parameters
+    ----------
+    world_from_cams : (n, 4, 4)
+        Prior poses (any common frame).
+    neighbours : int
+        Pairs per photo (the union over photos is returned, each pair once, i < j).
+    max_angle_deg : float
+        Pairs whose optical axes differ by more are not matched.
+    """
+    axis = world_from_cams[:, :3, 2]
+    cos = np.clip(axis @ axis.T, -1.0, 1.0)
+    np.fill_diagonal(cos, -2.0)
+    out = set()
+    for i in range(len(axis)):
+        for j in np.argsort(-cos[i])[:neighbours]:
+            if cos[i, j] >= np.cos(np.radians(max_angle_deg)):
+                out.add((min(i, int(j)), max(i, int(j))))
+    return sorted(out)
+
+
+def _normalized(intrinsics: CameraIntrinsics, pixels: np.ndarray) -> np.ndarray:
+    """Undistorted normalised image coordinates (x/z, y/z) of pixels, (n, 2)."""
+    xd = np.stack(
+        [
+            (pixels[:, 0] - intrinsics.cx) / intrinsics.fx,
+            (pixels[:, 1] - intrinsics.cy) / intrinsics.fy,
+        ],
+        axis=1,
+    )
+    return intrinsics.undistort(xd)
+
+
+def triangulate(
+    tracks: Tracks, cam_from_world: np.ndarray, intrinsics: CameraIntrinsics
+) -> tuple[np.ndarray, np.ndarray]:
+    """Linear (DLT) triangulation of every track.
+
+    Parameters
+    ----------
+    tracks : Tracks
+    cam_from_world : (n_photos, 4, 4)
+    intrinsics : CameraIntrinsics
+
+    Returns
+    -------
+    points : (num_tracks, 3) float64
+        World frame; NaN where a track has fewer than two usable views or lies behind a
+        camera.
+    angle_deg : (num_tracks,) float64
+        Largest angle between the track's rays (small: depth is poorly determined).
+    """
+    xy = _normalized(intrinsics, tracks.pixel)
+    P = cam_from_world[tracks.photo, :3, :]  # (k, 3, 4)
+    rows = np.concatenate(
+        [xy[:, 0:1] * P[:, 2] - P[:, 0], xy[:, 1:2] * P[:, 2] - P[:, 1]], axis=1
+    ).reshape(-1, 2, 4)
+    # Normal equations per track: sum of A^T A (4x4), smallest eigenvector.
+    ata = np.einsum("kri,krj->kij", rows, rows)
+    M = np.zeros((tracks.num_tracks, 4, 4))
+    np.add.at(M, tracks.track, ata)
+    _, vectors = np.linalg.eigh(M)
+    h = vectors[:, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        points = h[:, :3] / h[:, 3:4]
+    # Depth must be positive in every view.
+    cam = np.einsum("kij,kj->ki", cam_from_world[tracks.photo, :3, :3], points[tracks.track])
+    cam += cam_from_world[tracks.photo, :3, 3]
+    behind = np.zeros(tracks.num_tracks, bool)
+    np.logical_or.at(behind, tracks.track, ~(cam[:, 2] > 0))
+    # Ray angles: largest angle between any view's ray and the track's mean ray.
+    centres = _inv(cam_from_world)[tracks.photo, :3, 3]
+    rays = points[tracks.track] - centres
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    mean = np.zeros((tracks.num_tracks, 3))
+    np.add.at(mean, tracks.track, rays)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
+    cos = np.einsum("ij,ij->i", rays, mean[tracks.track])
+    min_cos = np.ones(tracks.num_tracks)
+    np.minimum.at(min_cos, tracks.track, cos)
+    angle = 2 * np.degrees(np.arccos(np.clip(min_cos, -1, 1)))
+    points[behind | (tracks.lengths() < 2)] = np.nan
+    return points, angle
+
+
+# -- the mesh ------------------------------------------------------------------------------
+
+
+class MeshSurface:
+    """A mesh to keep points on: closest points, normals and ray casts (open3d).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64, world frame, metres
+    faces : (m, 3) int64
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self.vertices = np.asarray(vertices, np.float64)
+        self.faces = np.asarray(faces, np.int64)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(
+            o3d.core.Tensor(self.vertices.astype(np.float32)),
+            o3d.core.Tensor(self.faces.astype(np.uint32)),
+        )
+        self.size_m = float(np.linalg.norm(np.ptp(self.vertices, axis=0)))
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Closest points (n, 3), their face normals (n, 3) and distances (n,)."""
+        q = self.scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
+        closest = q["points"].numpy().astype(np.float64)
+        normals = q["primitive_normals"].numpy().astype(np.float64)
+        return closest, normals, np.linalg.norm(points - closest, axis=1)
+
+    def cast(self, origins: np.ndarray, directions: np.ndarray, *, normals: bool = False):
+        """Distance along each unit ray to the first hit, (n,); inf where it misses
+        (and with ``normals``, the hit faces' unit normals, (n, 3))."""
+        rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
+        hits = self.scene.cast_rays(o3d.core.Tensor(rays))
+        t = hits["t_hit"].numpy().astype(np.float64)
+        if normals:
+            return t, hits["primitive_normals"].numpy().astype(np.float64)
+        return t
+
+    def sample(self, count: int, seed: int = 0) -> o3d.geometry.PointCloud:
+        """A uniform sample of the surface with normals (for ICP)."""
+        mesh = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(self.vertices), o3d.utility.Vector3iVector(self.faces)
+        )
+        mesh.compute_triangle_normals()
+        o3d.utility.random.seed(seed)
+        return mesh.sample_points_uniformly(count, use_triangle_normal=True)
+
+
+# -- the pose model --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PoseModel:
+    """How poses follow from parameters.
+
+    Attributes
+    ----------
+    mode : {"rig", "free"}
+    kinematics : RigKinematics or None
+        Nominal kinematics (rig mode).
+    axes_deg : (n, 2) float64 or None
+        Per photo (horizontal, elevation) readings (rig mode).
+    """
+
+    mode: str
+    kinematics: RigKinematics | None = None
+    axes_deg: np.ndarray | None = None
+
+    def num_params(self, num_photos: int) -> int:
+        return 13 if self.mode == "rig" else 6 * num_photos
+
+    def world_from_cams(self, params: np.ndarray, num_photos: int) -> np.ndarray:
+        """(n, 4, 4) poses for a parameter vector."""
+        if self.mode == "free":
+            p = params.reshape(num_photos, 6)
+            return _transform(p[:, :3], p[:, 3:])
+        world_from_rig = _transform(params[0:3], params[3:6])
+        k = self.kinematics
+        kin = RigKinematics(
+            kind=k.kind,
+            arm_length_m=k.arm_length_m,
+            center_height_m=k.center_height_m,
+            azimuth_offset_rad=k.azimuth_offset_rad,
+            elevation_offset_rad=k.elevation_offset_rad + params[6],
+            ideal_cam_from_cam=_transform(params[7:10], params[10:13]),
+        )
+        rig_from_cams = np.stack([kin.rig_from_cam(h, e) for h, e in self.axes_deg])
+        return world_from_rig @ rig_from_cams
+
+    def initial(self, world_from_rig: np.ndarray, world_from_cams: np.ndarray) -> np.ndarray:
+        """Parameters that reproduce the nominal model (rig) or the given poses (free)."""
+        if self.mode == "free":
+            return np.concatenate([_rotvec(world_from_cams), world_from_cams[:, :3, 3]], 1).ravel()
+        H = self.kinematics.ideal_cam_from_cam
+        return np.concatenate(
+            [_rotvec(world_from_rig), world_from_rig[:3, 3], [0.0], _rotvec(H), H[:3, 3]]
+        )
+
+    def kinematics_of(self, params: np.ndarray) -> RigKinematics:
+        """The refined kinematics (rig mode)."""
+        k = self.kinematics
+        return RigKinematics(
+            kind=k.kind,
+            arm_length_m=k.arm_length_m,
+            center_height_m=k.center_height_m,
+            azimuth_offset_rad=k.azimuth_offset_rad,
+            elevation_offset_rad=k.elevation_offset_rad + float(params[6]),
+            ideal_cam_from_cam=_transform(params[7:10], params[10:13]),
+        )
+
+
+# -- coarse placement -----------------------------------------------------------------------
+
+
+def coarse_placement(
+    points_rig: np.ndarray,
+    surface: MeshSurface,
+    *,
+    yaw_steps: int = 24,
+    seed: int = 0,
+) -> tuple[np.ndarray, float]:
+    """``world_from_rig`` that puts triangulated points onto the mesh.
+
+    Parameters
+    ----------
+    points_rig : (n, 3)
+        Triangulated points on the object (rig frame; the platform's points removed).
+    surface : MeshSurface
+    yaw_steps : int
+        ICP starts: yaw angles about the rig's z axis, each with the point cloud's centre
+        moved onto the mesh's.
+
+    Returns
+    -------
+    world_from_rig : (4, 4)
+    fitness : float
+        Fraction of points within 1 % of the object's size of the mesh.
+    """
+    reg = o3d.pipelines.registration
+    target = surface.sample(100_000, seed=seed)
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_rig))
+    size = surface.size_m
+    mesh_centre = surface.vertices.mean(axis=0)
+    cloud_centre = np.median(points_rig, axis=0)
+    best = (-1.0, np.inf, np.eye(4))
+    for k in range(yaw_steps):
+        yaw = 2 * np.pi * k / yaw_steps
+        start = np.eye(4)
+        start[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+        start[:3, 3] = mesh_centre - start[:3, :3] @ cloud_centre
+        transform = start
+        for distance in (0.1 * size, 0.04 * size, 0.015 * size, 0.006 * size):
+            result = reg.registration_icp(
+                source,
+                target,
+                distance,
+                transform,
+                reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=distance)),
+                reg.ICPConvergenceCriteria(max_iteration=50),
+            )
+            transform = result.transformation
+        ev = reg.evaluate_registration(source, target, 0.01 * size, transform)
+        if (ev.fitness, -ev.inlier_rmse) > (best[0], -best[1]):
+            best = (ev.fitness, ev.inlier_rmse, np.array(transform))
+    return best[2], float(best[0])
+
+
+# -- refinement ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """Bundle-adjustment settings.
+
+    Attributes
+    ----------
+    rounds : int
+        Rig mode: outer rounds (solve, drop outliers).
+    max_alternations : int
+        Free and photos-only modes: rounds of points-then-poses at most.
+    converged : float
+        Stop when no parameter moved more than this (radians or metres) in a round.
+    huber_px : float
+        Scale of the Huber loss on reprojection residuals.
+    outlier_px : float
+        Observations whose residual exceeds this after a round are dropped.
+    on_mesh_m : float or None
+        A track whose point lies within this of the mesh is held on it; default 1 % of
+        the object's size.
+    prior_rotation_deg, prior_translation_m : float
+        Photos-only mode: standard deviations of the pose priors.
+    min_inliers : int
+        A photo with fewer inlier observations fails.
+    max_rms_px : float
+        A photo whose reprojection RMS exceeds this fails.
+    """
+
+    rounds: int = 4
+    huber_px: float = 0.7
+    outlier_px: float = 2.0
+    on_mesh_m: float | None = None
+    prior_rotation_deg: float = 1.0
+    prior_translation_m: float = 0.01
+    min_inliers: int = 20
+    max_rms_px: float = 2.0
+    max_alternations: int = 30
+    converged: float = 1e-7
+
+
+@dataclass
+class RefineResult:
+    """Refined poses and per-photo statistics.
+
+    Attributes
+    ----------
+    world_from_cams : (n, 4, 4)
+    params : (p,) the final parameters of the pose model
+    rms_px : (n,) reprojection RMS over each photo's inlier observations (NaN: none)
+    inliers : (n,) int
+    status : list of str, ``"ok"`` or ``"failed: ..."``
+    points : (t, 3) track points (NaN: unused)
+    on_mesh : (t,) bool
+    history : list of dict, per round
+    """
+
+    world_from_cams: np.ndarray
+    params: np.ndarray
+    rms_px: np.ndarray
+    inliers: np.ndarray
+    status: list
+    points: np.ndarray
+    on_mesh: np.ndarray
+    history: list = field(default_factory=list)
+
+    def params_world_from_rig(self, model: PoseModel) -> np.ndarray:
+        """Rig mode: the refined placement ``world_from_rig`` (4, 4)."""
+        if model.mode != "rig":
+            raise ValueError("world_from_rig is a rig-mode parameter")
+        return _transform(self.params[0:3], self.params[3:6])
+
+
+def _project(intrinsics: CameraIntrinsics, cam_from_world: np.ndarray, photo, points):
+    """Pixels of world points seen by the given photos, (k, 2); and depth (k,)."""
+    cam = (
+        np.einsum("kij,kj->ki", cam_from_world[photo, :3, :3], points)
+        + cam_from_world[photo, :3, 3]
+    )
+    return intrinsics.project(cam), cam[:, 2]
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """Which tracks are free and which are lifted, fixed for one round so that the
+    residuals are smooth in the pose parameters (no track or ray switching on or off
+    between the evaluations of a finite difference).
+
+    Attributes
+    ----------
+    free : (t,) bool
+        Triangulated tracks.
+    reference : (t,) int64
+        For lifted tracks, the observation whose ray is cast onto the mesh (the most
+        frontal one, far from silhouettes); -1 for the others.
+    """
+
+    free: np.ndarray
+    reference: np.ndarray
+
+    def used_observations(self, tracks: Tracks) -> np.ndarray:
+        """(k,) bool: observations with a residual (not a lifted track's reference)."""
+        lifted = self.reference[tracks.track] >= 0
+        use = self.free[tracks.track] | lifted
+        use[self.reference[self.reference >= 0]] = False
+        return use
+
+
+def _plan_round(tracks, cam_from_world, intrinsics, surface, near_m) -> _Plan:
+    """Free and lifted tracks for the current poses (see :class:`_Plan`)."""
+    points, angle = triangulate(tracks, cam_from_world, intrinsics)
+    ok = np.isfinite(points).all(axis=1) & (angle >= 1.0)
+    reference = np.full(tracks.num_tracks, -1, np.int64)
+    if surface is None or not np.any(ok):
+        return _Plan(ok, reference)
+    _, _, dist = surface.closest(np.nan_to_num(points))
+    near = ok & (dist <= near_m)
+    obs = np.flatnonzero(near[tracks.track])
+    world_from_cam = _inv(cam_from_world)
+    photo = tracks.photo[obs]
+    rays = np.einsum(
+        "kij,kj->ki", world_from_cam[photo, :3, :3], intrinsics.pixel_rays(tracks.pixel[obs])
+    )
+    origins = world_from_cam[photo, :3, 3]
+    t_hit, normals = surface.cast(origins, rays, normals=True)
+    frontal = np.where(np.isfinite(t_hit), -np.einsum("ij,ij->i", rays, normals), -np.inf)
+    # Per track, the observation with the most frontal hit (at least 0.3 = 73 degrees).
+    order = np.lexsort((-frontal, tracks.track[obs]))
+    first = np.ones(len(order), bool)
+    first[1:] = tracks.track[obs][order][1:] != tracks.track[obs][order][:-1]
+    best = order[first]
+    good = frontal[best] >= 0.3
+    reference[tracks.track[obs][best][good]] = obs[best][good]
+    return _Plan(ok & ~near, reference)
+
+
+def _track_points(
+    tracks: Tracks,
+    cam_from_world: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    surface: MeshSurface | None,
+    plan: _Plan,
+) -> np.ndarray:
+    """Track points for the given poses: free tracks triangulated, lifted tracks where
+    their reference observation's ray meets the mesh (the depth from the mesh, not from
+    the small baselines between neighbouring photos).
+
+    Returns
+    -------
+    (t, 3) float64, NaN for tracks that are neither (or whose ray missed)
+    """
+    points, _ = triangulate(tracks, cam_from_world, intrinsics)
+    points[~plan.free] = np.nan
+    lifted = np.flatnonzero(plan.reference >= 0)
+    if surface is not None and len(lifted):
+        obs = plan.reference[lifted]
+        world_from_cam = _inv(cam_from_world[tracks.photo[obs]])
+        rays = np.einsum(
+            "kij,kj->ki", world_from_cam[:, :3, :3], intrinsics.pixel_rays(tracks.pixel[obs])
+        )
+        origins = world_from_cam[:, :3, 3]
+        t_hit = surface.cast(origins, rays)
+        points[lifted] = origins + t_hit[:, None] * rays
+    return points
+
+
+def _mesh_tracks(tracks, cam_from_world, intrinsics, surface, near_m) -> np.ndarray:
+    """Tracks whose triangulated point lies within ``near_m`` of the mesh."""
+    points, angle = triangulate(tracks, cam_from_world, intrinsics)
+    ok = np.isfinite(points).all(axis=1) & (angle >= 1.0)
+    out = np.zeros(len(points), bool)
+    if surface is not None and np.any(ok):
+        _, _, dist = surface.closest(points[ok])
+        out[np.flatnonzero(ok)[dist <= near_m]] = True
+    return out
+
+
+def refine_poses(
+    tracks: Tracks,
+    intrinsics: CameraIntrinsics,
+    model: PoseModel,
+    params0: np.ndarray,
+    *,
+    num_photos: int,
+    surface: MeshSurface | None = None,
+    priors: np.ndarray | None = None,
+    options: RefineOptions = RefineOptions(),
+    progress: Progress | None = None,
+) -> RefineResult:
+    """Refine the pose model against the tracks (and the mesh).
+
+    Parameters
+    ----------
+    tracks : Tracks
+    intrinsics : CameraIntrinsics
+    model : PoseModel
+    params0 : (p,)
+        Start (from :meth:`PoseModel.initial`).
+    num_photos : int
+    surface : MeshSurface, optional
+        Track points near it are held on it; without it, ``priors`` fix the gauge.
+    priors : (n, 4, 4), optional
+        Photos-only mode: prior ``world_from_cam`` of each photo.
+
+    Notes
+    -----
+    Rig mode has few parameters, so the points are eliminated: every evaluation
+    re-triangulates the tracks with the candidate poses and snaps the object's points
+    onto the mesh (variable projection), and the reprojection error is minimised over
+    the 13 parameters alone. Free and photos-only modes alternate: points from the
+    current poses, then every pose against them (one block-diagonal least-squares
+    problem for all photos), until the poses stop moving.
+    """
+    if surface is None and (priors is None or model.mode != "free"):
+        raise ReconstructError("refine_poses: without a mesh, free mode with pose priors is needed")
+    params = np.asarray(params0, float).copy()
+    size = surface.size_m if surface is not None else 1.0
+    near = options.on_mesh_m or 0.01 * size
+    active = np.ones(len(tracks.photo), bool)
+    history = []
+    prior_inv = _inv(priors) if priors is not None else None
+    rounds = options.rounds if model.mode == "rig" else options.max_alternations
+    for round_ in range(rounds):
+        sub = _subset(tracks, active)
+        cfw0 = _inv(model.world_from_cams(params, num_photos))
+        plan = _plan_round(sub, cfw0, intrinsics, surface, near)
+        use = plan.used_observations(sub)
+        if model.mode == "rig":
+
+            def residuals(p, sub=sub, plan=plan, use=use):
+                cfw = _inv(model.world_from_cams(p, num_photos))
+                pts = _track_points(sub, cfw, intrinsics, surface, plan)
+                uv, _ = _project(intrinsics, cfw, sub.photo[use], pts[sub.track[use]])
+                # A lifted ray that slips off the mesh costs a fixed 10 px, not NaN.
+                return np.nan_to_num(uv - sub.pixel[use], nan=10.0).ravel()
+
+            fit = least_squares(
+                residuals,
+                params,
+                loss="cauchy",
+                f_scale=options.huber_px,
+                x_scale="jac",
+                method="trf",
+                diff_step=1e-5,  # ray casts and closest points are float32
+                max_nfev=50,
+                # The placement's cost valley is shallow (the mesh pins it only through
+                # its curvature): tolerances far below scipy's defaults.
+                gtol=1e-14,
+                xtol=1e-14,
+                ftol=1e-14,
+            )
+            moved = np.max(np.abs(fit.x - params))
+            params = fit.x
+        else:
+            pts = _track_points(sub, cfw0, intrinsics, surface, plan)
+            use = use & np.isfinite(pts[sub.track]).all(axis=1)
+            photo, pixel, X = sub.photo[use], sub.pixel[use], pts[sub.track[use]]
+            problem = _Resection(intrinsics, num_photos, photo, pixel, X, prior_inv, options)
+            fit = least_squares(
+                problem.residuals,
+                params,
+                jac_sparsity=problem.sparsity(),
+                loss="huber",
+                f_scale=options.huber_px,
+                x_scale="jac",
+                method="trf",
+                tr_solver="lsmr",
+                max_nfev=30,
+            )
+            moved = np.max(np.abs(fit.x - params))
+            params = fit.x
+        # Residuals at the new poses; drop outliers for the next round.
+        cfw = _inv(model.world_from_cams(params, num_photos))
+        pts = _track_points(sub, cfw, intrinsics, surface, plan)
+        use = plan.used_observations(sub) & np.isfinite(pts[sub.track]).all(axis=1)
+        uv, depth = _project(intrinsics, cfw, sub.photo[use], pts[sub.track[use]])
+        err = np.full(len(sub.photo), np.inf)
+        err[use] = np.where(depth > 0, np.linalg.norm(uv - sub.pixel[use], axis=1), np.inf)
+        # References have no residual of their own; they stay while their track does.
+        is_reference = np.zeros(len(sub.photo), bool)
+        is_reference[plan.reference[plan.reference >= 0]] = True
+        err[is_reference & np.isfinite(pts[sub.track]).all(axis=1)] = 0.0
+        bad = err > options.outlier_px
+        active[np.flatnonzero(active)[bad]] = False
+        good = ~bad & ~is_reference
+        history.append(
+            {
+                "round": round_ + 1,
+                "observations": int(good.sum()),
+                "tracks_on_mesh": int(np.sum(plan.reference >= 0)),
+                "tracks_free": int(plan.free.sum()),
+                "median_px": float(np.median(err[good])) if np.any(good) else float("nan"),
+                "rms_px": float(np.sqrt(np.mean(err[good] ** 2))) if np.any(good) else float("nan"),
+                "dropped": int(bad.sum()),
+                "max_param_change": float(moved),
+            }
+        )
+        if progress is not None:
+            progress(round_ + 1, rounds, f"round {round_ + 1}: rms {history[-1]['rms_px']:.3f} px")
+        if round_ > 0 and moved < options.converged and not np.any(bad):
+            break
+    world_from_cams = model.world_from_cams(params, num_photos)
+    photo = sub.photo[good]
+    e = err[good]
+    rms = np.full(num_photos, np.nan)
+    inliers = np.bincount(photo, minlength=num_photos)
+    sums = np.bincount(photo, weights=e**2, minlength=num_photos)
+    rms[inliers > 0] = np.sqrt(sums[inliers > 0] / inliers[inliers > 0])
+    status = []
+    for i in range(num_photos):
+        if inliers[i] < options.min_inliers:
+            status.append(f"failed: {inliers[i]} inlier observations (need {options.min_inliers})")
+        elif rms[i] > options.max_rms_px:
+            status.append(f"failed: reprojection RMS {rms[i]:.2f} px (limit {options.max_rms_px})")
+        else:
+            status.append("ok")
+    return RefineResult(
+        world_from_cams, params, rms, inliers, status, pts, plan.reference >= 0, history
+    )
+
+
+@dataclass(frozen=True)
+class _Resection:
+    """Every photo's pose against fixed points: block-diagonal least squares."""
+
+    intrinsics: CameraIntrinsics
+    n_photos: int
+    photo: np.ndarray
+    pixel: np.ndarray
+    points: np.ndarray
+    prior_inv: np.ndarray | None
+    options: RefineOptions
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        p = x.reshape(self.n_photos, 6)
+        wfc = _transform(p[:, :3], p[:, 3:])
+        uv, _ = _project(self.intrinsics, _inv(wfc), self.photo, self.points)
+        parts = [(uv - self.pixel).ravel()]
+        if self.prior_inv is not None:
+            delta = self.prior_inv @ wfc
+            rot = _rotvec(delta) / np.radians(self.options.prior_rotation_deg)
+            trans = delta[:, :3, 3] / self.options.prior_translation_m
+            parts.append(np.concatenate([rot, trans], 1).ravel())
+        return np.concatenate(parts)
+
+    def sparsity(self):
+        from scipy.sparse import coo_matrix
+
+        k = len(self.photo)
+        rows = np.repeat(np.arange(2 * k), 6)
+        cols = (6 * np.repeat(self.photo, 2)[:, None] + np.arange(6)).ravel()
+        if self.prior_inv is not None:
+            prior_rows = 2 * k + np.repeat(np.arange(6 * self.n_photos), 6)
+            prior_cols = (
+                6 * np.repeat(np.arange(self.n_photos), 6)[:, None] + np.arange(6)
+            ).ravel()
+            rows = np.concatenate([rows, prior_rows])
+            cols = np.concatenate([cols, prior_cols])
+        shape = (
+            2 * k + (6 * self.n_photos if self.prior_inv is not None else 0),
+            6 * self.n_photos,
+        )
+        return coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=shape).tocsr()
+
+
+def _subset(tracks: Tracks, keep: np.ndarray) -> Tracks:
+    return Tracks(tracks.photo[keep], tracks.pixel[keep], tracks.track[keep], tracks.num_tracks)
