@@ -1,29 +1,61 @@
-"""Range-scan registration: priors, coarse global registration, pairwise ICP, pose graph.
+"""Range-scan registration: priors, coarse global registration, joint point-to-plane ICP.
 
-1. Every scan is prepared twice: a coarse cloud (voxel-downsampled, with normals) for
-   finding the alignment, and its full-resolution trusted samples (away from grid edges,
-   not grazing) with grid normals for the final fit.
+1. Every scan is prepared twice: a coarse cloud (voxel-downsampled, with grid normals) for
+   finding the alignment, and its full-resolution samples for the final fit, with normals
+   of planes fitted over 7 x 7 cells and a flag: trusted (away from grid edges, not
+   grazing) or not.
 2. Scans join the registered set one at a time, the anchor first: each round, the
    pending scan that ICP (from its prior) fits best to the registered union joins it.
    When no prior fits, FPFH features + RANSAC find a coarse pose first. A candidate must
    also leave free the space the scanners saw through (below); a scan that still does not
    fit is reported as failed, never placed.
-3. Every overlapping pair is refined by ICP at full resolution and the relative poses
-   go into a pose graph, optimised with the anchor fixed (multiway registration).
+3. All placed scans are then refined together: point-to-plane ICP of every overlapping
+   pair, solved as one least-squares problem over every pose but the anchor's
+   (simultaneous registration: Neugebauer 1997, Pulli 1999).
 
-The final pairwise fit is point-to-point on full-resolution samples: point-to-plane
-converges faster from far away (used for the coarse stages), but on the Stanford bunny
-its optimum sits 0.3 degrees from the published alignment, point-to-point's within 0.16
-(measured: see the README and ``tests/bench/bench_register.py``).
+Why, as measured on the simulated blob (``tests/system/test_sim_reconstruct.py``: ten
+scans 60 degrees apart, 0.2 mm range noise, truth known) and on the Stanford bunny
+(``tests/reconstruct/test_bunny.py``). Errors are rotations of scans relative to the anchor.
 
-Free space: on a smooth object a wrong pose can overlap the registered scans as well as
-the right one. On the simulated blob (ten scans 60 degrees apart), FPFH + RANSAC poses
-110-160 degrees off covered 0.33 of their points, the true neighbour 0.24, so no fitness
-threshold separates them (the previous threshold, 0.35, placed none of the nine scans). A
-wrong pose puts surface where another scanner saw through to a surface farther away:
-6-22 % of such points against at most 0.6 % for right poses on the blob and on the bunny
-mesh scanned in the simulator, 2-3 % on the real bunny (a thin part another scanner missed
-at grazing incidence). Candidates are ranked by fitness discounted by that fraction.
+- Free space. On a smooth object a wrong pose can overlap the registered scans as well as
+  the right one: on the blob, FPFH + RANSAC poses 110-160 degrees off covered 0.33 of
+  their points, the true neighbour 0.24, so no fitness threshold separates them (the
+  previous one, 0.35, placed none of the nine scans). A wrong pose puts surface where
+  another scanner saw through to a surface farther away: 6-22 % of such points against at
+  most 0.6 % for right poses on the blob and on bun_zipper scanned in the simulator, 2-3 %
+  on the real bunny (a thin part another scanner missed at grazing incidence). Candidates
+  rank by fitness discounted by that fraction.
+- Point-to-plane in the final fit. Point-to-point creeps along smooth surfaces (nearest
+  samples of two sampling patterns pull sideways and nothing pulls back): started at the
+  truth on noise-free blob scans, pairs drifted 0.1-0.9 degrees, point-to-plane 0.01.
+  The previous point-to-point pairwise fits + pose graph slid the blob's scans 2-7
+  degrees from the truth, and those of bun_zipper scanned in the simulator up to 0.5
+  degrees (point-to-plane here: 0.014).
+- Partners are found, and lever arms taken, at the mean of each sample's grid neighbours,
+  while residuals use the samples themselves. Pairing and lever arms at the raw samples
+  correlate with the residual's own noise (range noise moves a sample sideways too) and
+  biased weakly constrained slides by 0.1-0.4 degrees on the blob (Monte Carlo over the
+  noise, started at the truth).
+- Fitted normals: normals from grid neighbours alone are 12 degrees off on the blob
+  (0.2 mm noise over 1.2 mm), which nearly tripled the spread of the weakly constrained
+  slides.
+- Trusted samples. Pairs whose partner is untrusted are dropped, not re-paired (Turk and
+  Levoy 1994): at the boundary of the other scan's trusted region they lean inwards
+  (1.1 -> 0.08 degrees on the pair this hit hardest). Holes of up to 2 cells (dropouts at
+  grazing incidence) do not make their neighbours edges: the samples around them are the
+  ones that pin slides about the object (blob worst scan 0.18 -> 0.08 degrees).
+- One joint problem rather than a pose graph of pairwise results: a pair's overlap
+  constrains sliding weakly, and the pose graph's point-to-point information matrices did
+  not say in which direction.
+
+On the real bunny the result lies up to 0.27 degrees from the published alignment
+(``bun.conf``, itself the result of an ICP of 1994) and fits the scans more closely than
+it does: point-to-plane RMS 0.164 against 0.170 mm, point-to-point RMS 0.578 against
+0.580 mm. The previous point-to-point fits agreed with ``bun.conf`` within 0.17 degrees.
+
+Known limits: rotations about an axis of symmetry (the turntable rig's torus) are not
+fixed by the geometry and may end anywhere; with 160 x 120 blob scans (1.2 mm spacing)
+wrong slid poses pass both fitness and free-space tests.
 """
 
 from __future__ import annotations
@@ -51,23 +83,27 @@ class RegistrationOptions:
     ----------
     coarse_voxel_m : float or None
         Voxel of the coarse clouds; default: 4 x the median sample spacing.
-    fine_method : {"point-to-point", "point-to-plane"}
-        ICP of the final pairwise fits.
+    fine_method : {"point-to-plane", "point-to-point"}
+        Residual of the final joint fit.
     fine_schedule : tuple of float
-        Correspondence distances of the final pairwise fits, in sample spacings, coarse to
-        fine (one entry: single-scale ICP).
+        Correspondence distances of the final joint fit, in sample spacings, coarse to
+        fine (one entry: a single scale).
+    fine_iterations : int
+        Most Gauss-Newton steps of the final fit per entry of ``fine_schedule``.
+    normal_cells : int
+        Side of the grid windows the fine fit's normals are fitted over (odd).
     edge_cells : float
-        Samples closer than this to a grid edge are left out of the fine fit.
+        Samples closer than this to a grid edge are not trusted (not used as sources of
+        the final fit; pairs landing on them are dropped).
+    hole_cells : int
+        Holes up to about twice this many cells across do not count as edges.
     min_cos : float
-        Samples more grazing than this (cosine to the line of sight) are left out.
+        Samples more grazing than this (cosine to the line of sight) are not trusted.
     min_fitness : float
         A scan joins only if at least this fraction of its coarse points lie within two
         sample spacings of the registered scans' samples after ICP.
     accept_prior_fitness : float
         Below this, ICP from the priors is not trusted and FPFH + RANSAC is tried too.
-    normal_cells : int
-        Side of the grid windows over which the normals of the free-space test are
-        fitted (odd).
     free_space_voxels : float
         A point nearer a scanner than the surface that scanner saw along the same line of
         sight, by more than this many coarse voxels, lies in space it saw through.
@@ -75,24 +111,23 @@ class RegistrationOptions:
         A candidate pose is rejected if more than this fraction of the points it and the
         registered scans show each other (its own in their views, theirs in its view)
         lie in space seen through; below, its fitness is discounted in proportion.
-    graph_rounds : int
-        Rounds of pairwise ICP + pose graph (each starts from the last one's poses).
     min_overlap : float
-        A pair gets a pose-graph edge when this fraction of one scan's trusted samples
-        lies within 4 sample spacings of the other's.
+        A pair takes part in the final fit when this fraction of one scan's trusted
+        samples lies within 4 sample spacings of the other's.
     """
 
     coarse_voxel_m: float | None = None
-    fine_method: str = "point-to-point"
-    fine_schedule: tuple = (2.0, 1.0)
+    fine_method: str = "point-to-plane"
+    fine_schedule: tuple = (4.0, 2.0)
+    fine_iterations: int = 30
+    normal_cells: int = 7
     edge_cells: float = 3.0
+    hole_cells: int = 2
     min_cos: float = 0.3
     min_fitness: float = 0.15
     accept_prior_fitness: float = 0.5
-    normal_cells: int = 7
     free_space_voxels: float = 1.0
     max_free_space: float = 0.1
-    graph_rounds: int = 1
     min_overlap: float = 0.2
 
 
@@ -123,10 +158,32 @@ class _SightIndex:
 
 @dataclass(frozen=True)
 class PreparedScan:
-    """A scan ready for registration: coarse and fine open3d clouds (scanner frame).
+    """A scan ready for registration (scanner frame).
 
-    ``sight`` indexes the lines of sight of the samples inside continuous surface and
-    ``probe`` holds those samples voxel-downsampled (for the free-space test).
+    Attributes
+    ----------
+    name : str
+    coarse : open3d.geometry.PointCloud
+        Voxel-downsampled samples with grid normals.
+    fine : open3d.geometry.PointCloud
+        The trusted samples with grid normals, full resolution (for scoring).
+    spacing_m : float
+        Median distance between grid neighbours.
+    prior : (4, 4) float64 or None
+    points : (n, 3) float64
+        Every sample with a grid normal.
+    normals : (n, 3) float64
+        Of planes fitted around each sample (``RegistrationOptions.normal_cells``).
+    smooth : (n, 3) float64
+        Mean of each sample's grid neighbours, itself left out: independent of its own
+        noise (where partners are looked for, and the lever arm of its residual).
+    trusted : (n,) bool
+    tree : scipy.spatial.cKDTree
+        Of ``smooth``.
+    sight : _SightIndex
+        Lines of sight of the samples inside continuous surface (for the free-space test).
+    probe : (m, 3) float64
+        Those samples voxel-downsampled (the points a candidate pose is tested with).
     """
 
     name: str
@@ -134,8 +191,13 @@ class PreparedScan:
     fine: o3d.geometry.PointCloud
     spacing_m: float
     prior: np.ndarray | None
-    sight: _SightIndex | None = None
-    probe: np.ndarray | None = None
+    points: np.ndarray
+    normals: np.ndarray
+    smooth: np.ndarray
+    trusted: np.ndarray
+    tree: cKDTree
+    sight: _SightIndex
+    probe: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -206,6 +268,34 @@ def _fitted_normals(scan: RangeGrid, cells: int) -> np.ndarray:
     return out
 
 
+def _neighbour_mean(scan: RangeGrid) -> np.ndarray:
+    """Mean position of each sample's valid 3 x 3 grid neighbours, itself left out."""
+    g, valid, p = _grid_image(scan)
+    kernel = np.ones((3, 3))
+    kernel[1, 1] = 0.0
+    count = ndimage.correlate(valid.astype(float), kernel, mode="constant")
+    total = np.stack([ndimage.correlate(p[..., a], kernel, mode="constant") for a in range(3)], -1)
+    out = scan.points_scan.copy()
+    has = valid & (count > 0)
+    out[g[has]] = total[has] / count[has][:, None]
+    return out
+
+
+def _edge_distance_past_holes(scan: RangeGrid, hole_cells: int) -> np.ndarray:
+    """Distance of each sample from the grid's edges, holes of up to ``2 hole_cells``
+    cells across closed first (scattered dropouts are not edges of the surface)."""
+    if hole_cells <= 0:
+        return edge_distance(scan)
+    g, valid, _ = _grid_image(scan)
+    padded = np.pad(valid, hole_cells)
+    closed = ndimage.binary_closing(padded, iterations=hole_cells)
+    closed = closed[hole_cells:-hole_cells, hole_cells:-hole_cells] | valid
+    distance = ndimage.distance_transform_edt(np.pad(closed, 1))[1:-1, 1:-1]
+    out = np.zeros(len(scan.points_scan))
+    out[g[valid]] = distance[valid]
+    return out
+
+
 def _solid(scan: RangeGrid, cos: np.ndarray, spacing: float, min_cos: float) -> np.ndarray:
     """Samples inside continuous surface: their four grid neighbours present and near
     (no depth jump), not grazing.
@@ -264,29 +354,35 @@ def _free_space(sight: _SightIndex, points_scan: np.ndarray, margin: float) -> t
 
 
 def prepare_scan(scan: RangeGrid, options: RegistrationOptions) -> PreparedScan:
-    """Coarse and fine clouds of one scan (see module notes)."""
+    """Coarse and fine data of one scan (see module notes)."""
     normals = grid_normals(scan)
     good = np.all(np.isfinite(normals), axis=1)
-    cos = sample_weights(scan, np.nan_to_num(normals), edge_cells=0.0)
-    trusted = good & (edge_distance(scan) > options.edge_cells) & (cos >= options.min_cos)
+    fitted = _fitted_normals(scan, options.normal_cells)
+    fitted = np.where(np.isfinite(fitted), fitted, normals)
+    cos = sample_weights(scan, np.nan_to_num(fitted), edge_cells=0.0)
+    edges = _edge_distance_past_holes(scan, options.hole_cells)
+    trusted = good & (edges > options.edge_cells) & (cos >= options.min_cos)
     spacing = _spacing(scan.points_scan, scan.grid())
+    voxel = options.coarse_voxel_m or 4.0 * spacing
     fine = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan.points_scan[trusted]))
     fine.normals = o3d.utility.Vector3dVector(normals[trusted])
-    voxel = options.coarse_voxel_m or 4.0 * spacing
     coarse = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan.points_scan[good]))
     coarse.normals = o3d.utility.Vector3dVector(normals[good])
     coarse = coarse.voxel_down_sample(voxel)
-    fitted = _fitted_normals(scan, options.normal_cells)
-    fitted = np.where(np.isfinite(fitted), fitted, normals)
-    cos_fitted = sample_weights(scan, np.nan_to_num(fitted), edge_cells=0.0)
-    solid = _solid(scan, cos_fitted, spacing, options.min_cos)
+    solid = _solid(scan, cos, spacing, options.min_cos)
     probe = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan.points_scan[solid]))
+    smooth = np.ascontiguousarray(_neighbour_mean(scan)[good])
     return PreparedScan(
-        scan.name,
-        coarse,
-        fine,
-        spacing,
-        scan.world_from_scan_prior,
+        name=scan.name,
+        coarse=coarse,
+        fine=fine,
+        spacing_m=spacing,
+        prior=scan.world_from_scan_prior,
+        points=np.ascontiguousarray(scan.points_scan[good]),
+        normals=np.ascontiguousarray(fitted[good]),
+        smooth=smooth,
+        trusted=trusted[good],
+        tree=cKDTree(smooth),
         sight=_sight_index(scan, solid),
         probe=np.asarray(probe.voxel_down_sample(voxel).points),
     )
@@ -412,6 +508,11 @@ def register_scans(
             f"RegistrationOptions.fine_schedule: expected positive distances (sample "
             f"spacings), found {options.fine_schedule!r}"
         )
+    if options.normal_cells < 3 or options.normal_cells % 2 == 0:
+        raise ValueError(
+            f"RegistrationOptions.normal_cells: expected an odd number >= 3, found "
+            f"{options.normal_cells!r}"
+        )
     n = len(scans)
     prepared = [prepare_scan(s, options) for s in scans]
     spacing = float(np.median([p.spacing_m for p in prepared]))
@@ -497,9 +598,7 @@ def register_scans(
             progress(done, n, f"placed {scans[i].name}")
 
     placed = sorted(poses)
-    refined = poses
-    for _ in range(options.graph_rounds):
-        refined = _pose_graph(prepared, placed, refined, anchor, spacing, options)
+    refined = _refine_jointly(prepared, placed, poses, anchor, spacing, options)
     results = []
     for i in range(n):
         if i not in refined:
@@ -516,51 +615,133 @@ def register_scans(
     return results
 
 
-def _pose_graph(prepared, placed, poses, anchor, spacing, options) -> dict[int, np.ndarray]:
-    """Pairwise full-resolution ICP between overlapping scans, then a pose graph."""
-    if len(placed) < 2:
-        return dict(poses)
-    index = {scan: k for k, scan in enumerate(placed)}
-    graph = _reg.PoseGraph()
-    for i in placed:
-        graph.nodes.append(_reg.PoseGraphNode(poses[i]))
-    fine_d = [k * spacing for k in options.fine_schedule]
-    for a_pos, i in enumerate(placed):
-        for j in placed[a_pos + 1 :]:
-            init = np.linalg.inv(poses[j]) @ poses[i]  # j_from_i
-            overlap = _reg.evaluate_registration(
-                prepared[i].fine, prepared[j].fine, 4 * spacing, init
+def _overlapping_pairs(prepared, placed, poses, spacing, min_overlap) -> list[tuple[int, int]]:
+    pairs = []
+    for a, i in enumerate(placed):
+        for j in placed[a + 1 :]:
+            j_from_i = np.linalg.inv(poses[j]) @ poses[i]
+            fraction = max(
+                _reg.evaluate_registration(
+                    prepared[s].fine, prepared[t].fine, 4 * spacing, pose
+                ).fitness
+                for s, t, pose in ((i, j, j_from_i), (j, i, np.linalg.inv(j_from_i)))
             )
-            if overlap.fitness < options.min_overlap:
-                continue
-            transform, _ = _icp(
-                prepared[i].fine, prepared[j].fine, init, [4 * spacing], robust=True
-            )
-            transform, result = _icp(
-                prepared[i].fine,
-                prepared[j].fine,
-                transform,
-                fine_d,
-                method=options.fine_method,
-                iters=100,
-            )
-            information = _reg.get_information_matrix_from_point_clouds(
-                prepared[i].fine, prepared[j].fine, 2 * spacing, transform
-            )
-            graph.edges.append(
-                _reg.PoseGraphEdge(index[i], index[j], transform, information, uncertain=False)
-            )
-    _reg.global_optimization(
-        graph,
-        _reg.GlobalOptimizationLevenbergMarquardt(),
-        _reg.GlobalOptimizationConvergenceCriteria(),
-        _reg.GlobalOptimizationOption(
-            max_correspondence_distance=2 * spacing,
-            edge_prune_threshold=0.25,
-            reference_node=index[anchor],
-        ),
+            if fraction >= min_overlap:
+                pairs.append((i, j))
+    return pairs
+
+
+def _correspondences(source: PreparedScan, target: PreparedScan, target_from_source, distance):
+    """Trusted samples of ``source`` paired with the nearest ``target`` sample.
+
+    Nearest by neighbour means (``PreparedScan.smooth``), not by the samples: which
+    partner a sample gets then does not depend on its own noise.
+
+    Returns
+    -------
+    rows : (m,) int
+        Source samples paired.
+    index : (m,) int
+        Their partners in ``target``.
+    """
+    rows = np.flatnonzero(source.trusted)
+    d, index = target.tree.query(
+        _transform(target_from_source, source.smooth[rows]), distance_upper_bound=distance
     )
-    optimised = {i: np.array(graph.nodes[index[i]].pose) for i in placed}
-    # The anchor keeps its prior pose exactly: re-anchor the whole graph on it.
-    fix = poses[anchor] @ np.linalg.inv(optimised[anchor])
-    return {i: fix @ pose for i, pose in optimised.items()}
+    keep = np.isfinite(d)
+    # Dropped, not re-paired: near the boundary of the target's trusted region they
+    # would all lean inwards.
+    keep[keep] = target.trusted[index[keep]]
+    # Facing opposite ways: the two sides of a thin part, not the same surface.
+    normals = source.normals[rows[keep]] @ target_from_source[:3, :3].T
+    keep[keep] = np.einsum("ij,ij->i", normals, target.normals[index[keep]]) > 0.5
+    return rows[keep], index[keep]
+
+
+def _refine_jointly(prepared, placed, poses, anchor, spacing, options) -> dict[int, np.ndarray]:
+    """Point-to-plane (or point-to-point) ICP of every overlapping pair at once.
+
+    Minimises the sum, over overlapping pairs both ways, of squared distances between
+    trusted samples and their partners, by Gauss-Newton over every pose but the anchor's.
+    Each pose is updated by a small rotation about the centre of the placed samples and
+    a shift (world frame), which keeps the normal equations well scaled.
+    """
+    poses = {i: np.array(poses[i], dtype=float) for i in placed}
+    if len(placed) < 2:
+        return poses
+    pairs = _overlapping_pairs(prepared, placed, poses, spacing, options.min_overlap)
+    free = [i for i in placed if i != anchor]
+    column = {i: 6 * k for k, i in enumerate(free)}
+    centre = np.mean([_transform(poses[i], prepared[i].points).mean(axis=0) for i in placed], 0)
+    plane = options.fine_method == "point-to-plane"
+    for step in options.fine_schedule:
+        for _ in range(options.fine_iterations):
+            h = np.zeros((6 * len(free), 6 * len(free)))
+            b = np.zeros(6 * len(free))
+            for i, j in pairs:
+                for s, t in ((i, j), (j, i)):
+                    src, tgt = prepared[s], prepared[t]
+                    rows, index = _correspondences(
+                        src, tgt, np.linalg.inv(poses[t]) @ poses[s], step * spacing
+                    )
+                    if len(rows) == 0:
+                        continue
+                    # World frame, about the centre. The lever arm is taken at the
+                    # neighbour mean: at the sample itself it would carry the sample's
+                    # sideways noise, correlated with the residual.
+                    p = _transform(poses[s], src.points[rows]) - centre
+                    q = _transform(poses[t], tgt.points[index]) - centre
+                    lever = _transform(poses[s], src.smooth[rows]) - centre
+                    if plane:
+                        normal = tgt.normals[index] @ poses[t][:3, :3].T
+                        jac = np.hstack([np.cross(lever, normal), normal])[:, None, :]
+                        res = np.einsum("ij,ij->i", normal, p - q)[:, None]
+                    else:
+                        skew = np.zeros((len(p), 3, 3))
+                        skew[:, 0, 1], skew[:, 0, 2] = -lever[:, 2], lever[:, 1]
+                        skew[:, 1, 2] = -lever[:, 0]
+                        skew -= skew.transpose(0, 2, 1)
+                        jac = np.concatenate([-skew, np.broadcast_to(np.eye(3), skew.shape)], 2)
+                        res = p - q
+                    jtj = np.einsum("nki,nkj->ij", jac, jac)
+                    jtr = np.einsum("nki,nk->i", jac, res)
+                    # The residual moves with s's pose (+) and against t's (-).
+                    for u, sign_u in ((s, 1.0), (t, -1.0)):
+                        if u not in column:
+                            continue
+                        cu = column[u]
+                        b[cu : cu + 6] -= sign_u * jtr
+                        for v, sign_v in ((s, 1.0), (t, -1.0)):
+                            if v in column:
+                                cv = column[v]
+                                h[cu : cu + 6, cv : cv + 6] += sign_u * sign_v * jtj
+            # A scan without pairs (or a part of the graph cut off from the anchor) has no
+            # information: a touch of damping keeps it where the join put it.
+            h += np.eye(len(h)) * 1e-9 * max(np.trace(h) / max(len(h), 1), 1e-30)
+            delta = np.linalg.solve(h, b)
+            largest = 0.0
+            for i in free:
+                omega = delta[column[i] : column[i] + 3]
+                shift = delta[column[i] + 3 : column[i] + 6]
+                poses[i] = _rigid(omega, shift, centre) @ poses[i]
+                largest = max(largest, 0.1 * np.linalg.norm(omega), np.linalg.norm(shift))
+            # Partners change between steps, so the steps do not shrink to nothing; at a
+            # hundredth of a sample spacing (10 cm lever for rotations) they are noise.
+            if largest < 0.01 * spacing:
+                break
+    return poses
+
+
+def _rigid(omega: np.ndarray, shift: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """World-frame update: rotate by ``omega`` (axis times angle) about ``centre``, shift."""
+    angle = float(np.linalg.norm(omega))
+    k = np.array([[0, -omega[2], omega[1]], [omega[2], 0, -omega[0]], [-omega[1], omega[0], 0]])
+    if angle < 1e-12:
+        rotation = np.eye(3) + k
+    else:
+        k /= angle
+        rotation = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+    out = np.eye(4)
+    out[:3, :3] = rotation
+    out[:3, 3] = centre - rotation @ centre + shift
+    return out

@@ -1,0 +1,101 @@
+"""Registration and merge of the simulated gantry's range scans, against the simulator's truth.
+
+The rig is the shipped ``rigs/sim.toml`` with small photos and four shots (photos are not
+used here): the blob, ten 320 x 240 range scans 60 degrees apart with 0.2 mm range noise,
+every scan's pose prior off by 3 degrees about the scanner and 3 mm. The range grids keep
+their size: at 160 x 120 (1.2 mm sample spacing) two of the blob's scans were placed on
+wrong, slid poses that pass the fitness and free-space tests.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from capture import Session
+from capture._cli import main
+from reconstruct import MERGED, REGISTRATION, run_merge, run_register
+from rigs import rotation_angle_deg
+from rigs._ply import read_ply
+from tests.conftest import SMALL, write_rig
+
+MAX_ROTATION_DEG = 0.1
+MAX_SHIFT_M = 0.0002
+
+PHOTOS = {k: SMALL[k] for k in ("width", "height", "cx", "cy")}
+
+
+@pytest.fixture(scope="module")
+def registered(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("sim-reconstruct")
+    rig = write_rig(folder / "rigs", "sim.toml", **PHOTOS, num_shots="4")
+    path = folder / "session"
+    assert main([str(path), "--rig", str(rig)]) == 0
+    session = Session.open(path)
+    run_register(session)
+    merge = run_merge(session).summary
+    registration = json.loads(session.path(REGISTRATION).read_text())
+    truth = json.loads(session.path("ground_truth/scans.json").read_text())
+    truth = {e["file"]: np.array(e["world_from_scan"]) for e in truth["scans"]}
+    return session, registration, truth, merge
+
+
+def _anchor_correction(registration, truth) -> np.ndarray:
+    """truth world_from_anchor @ inv(registered world_from_anchor): registered world -> truth.
+
+    The anchor keeps its prior pose, and the simulator perturbs every prior, the anchor's
+    as well (3 degrees about the scanner, 3 mm: some 15 mm at the object). Nothing in the
+    session fixes the world frame better than that prior, so registration is checked in
+    the anchor's frame: every scan's anchor_from_scan against the truth's.
+    """
+    anchor = registration["anchor"]
+    estimate = {e["file"]: e for e in registration["scans"]}
+    return truth[anchor] @ np.linalg.inv(np.array(estimate[anchor]["world_from_scan"]))
+
+
+def test_every_scan_registers_within_a_tenth_of_a_degree_and_0_2_mm(registered):
+    """Each scan's pose relative to the anchor against the truth's.
+
+    The shift is measured at the centroid of the scan's samples, not at the scanner's
+    origin 0.4 m away, where a rotation error of 0.1 degrees alone moves 0.7 mm while
+    moving the samples by at most 0.1 mm: what the model needs is where the samples land.
+    """
+    session, registration, truth, _ = registered
+    correction = _anchor_correction(registration, truth)
+    errors = {}
+    for entry in registration["scans"]:
+        assert entry["status"] == "ok", entry
+        estimate = correction @ np.array(entry["world_from_scan"])
+        true = truth[entry["file"]]
+        centroid = read_ply(session.path(entry["file"])).vertices.mean(axis=0)
+        shift = (estimate - true)[:3, :3] @ centroid + (estimate - true)[:3, 3]
+        errors[entry["file"]] = (
+            round(rotation_angle_deg(estimate, true), 4),
+            round(float(np.linalg.norm(shift)), 6),
+        )
+    assert max(e[0] for e in errors.values()) <= MAX_ROTATION_DEG, errors
+    assert max(e[1] for e in errors.values()) <= MAX_SHIFT_M, errors
+
+
+def test_merged_mesh_lies_within_half_a_voxel_of_the_true_surface(registered):
+    """Median distance from the merged mesh's vertices to the true mesh (world frame of the
+    truth, through the anchor correction); the object's underside, never scanned, does not
+    enter this direction."""
+    session, registration, truth, merge = registered
+    # Every scan merged: one scan alone would lie on the truth just as well.
+    assert merge["scans_merged"] == len(truth), merge
+    voxel_m = merge["voxel_mm"] / 1000.0
+    correction = _anchor_correction(registration, truth)
+    merged = read_ply(session.path(MERGED))
+    vertices = merged.vertices @ correction[:3, :3].T + correction[:3, 3]
+    mesh = read_ply(session.path("ground_truth/mesh.ply"))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+        o3d.core.Tensor(mesh.faces.astype(np.uint32)),
+    )
+    d = scene.compute_distance(o3d.core.Tensor(vertices.astype(np.float32))).numpy()
+    assert np.median(d) <= voxel_m / 2, (float(np.median(d)), voxel_m)
