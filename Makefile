@@ -41,7 +41,10 @@ bench: setup
 
 demo: setup
 	$(VENV)/bin/slf-capture demo-session --rig rigs/sim.toml
-	@echo "demo: photos in demo-session/capture/images/, contact sheet demo-session/capture/contact-sheet.png, manifest demo-session/session.json"
+	$(VENV)/bin/slf-reconstruct demo-session register
+	$(VENV)/bin/slf-reconstruct demo-session merge
+	$(VENV)/bin/slf-reconstruct demo-session basemesh
+	@echo "demo: photos in demo-session/capture/images/, contact sheet demo-session/capture/contact-sheet.png, meshes in demo-session/reconstruct/, manifest demo-session/session.json"
 
 clean:
 	rm -rf $(VENV) demo-session bench-results .pytest_cache
