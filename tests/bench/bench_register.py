@@ -28,10 +28,11 @@ BUNNY = ROOT.parent / "shared" / "data" / "stanford-bunny-scans"
 # (label, fine_method, fine_schedule in sample spacings)
 VARIANTS = [
     ("point-to-point single", "point-to-point", (1.0,)),
-    ("point-to-point multi (default)", "point-to-point", (2.0, 1.0)),
+    ("point-to-point multi", "point-to-point", (2.0, 1.0)),
     ("point-to-point 3-level", "point-to-point", (4.0, 2.0, 1.0)),
     ("point-to-plane single", "point-to-plane", (1.0,)),
     ("point-to-plane multi", "point-to-plane", (2.0, 1.0)),
+    ("point-to-plane (4, 2) (default)", "point-to-plane", (4.0, 2.0)),
     ("point-to-plane 3-level", "point-to-plane", (4.0, 2.0, 1.0)),
 ]
 VOXELS_MM = [0.5, 0.7, 1.0, 1.5, 2.0, None]  # None: the merge's default (sample spacing)
