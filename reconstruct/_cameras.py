@@ -113,18 +113,6 @@ def neighbour_pairs(
     return sorted(out)
 
 
-def _normalized(intrinsics: CameraIntrinsics, pixels: np.ndarray) -> np.ndarray:
-    """Undistorted normalised image coordinates (x/z, y/z) of pixels, (n, 2)."""
-    xd = np.stack(
-        [
-            (pixels[:, 0] - intrinsics.cx) / intrinsics.fx,
-            (pixels[:, 1] - intrinsics.cy) / intrinsics.fy,
-        ],
-        axis=1,
-    )
-    return intrinsics.undistort(xd)
-
-
 def triangulate(
     tracks: Tracks, cam_from_world: np.ndarray, intrinsics: CameraIntrinsics
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -144,7 +132,8 @@ def triangulate(
     angle_deg : (num_tracks,) float64
         Largest angle between the track's rays (small: depth is poorly determined).
     """
-    xy = _normalized(intrinsics, tracks.pixel)
+    rays = intrinsics.pixel_rays(tracks.pixel)  # undistorted
+    xy = rays[:, :2] / rays[:, 2:]
     P = cam_from_world[tracks.photo, :3, :]  # (k, 3, 4)
     rows = np.concatenate(
         [xy[:, 0:1] * P[:, 2] - P[:, 0], xy[:, 1:2] * P[:, 2] - P[:, 1]], axis=1
@@ -360,8 +349,9 @@ class RefineOptions:
         Free and photos-only modes: rounds of points-then-poses at most.
     converged : float
         Stop when no parameter moved more than this (radians or metres) in a round.
-    huber_px : float
-        Scale of the Huber loss on reprojection residuals.
+    loss_scale_px : float
+        Scale of the robust loss on reprojection residuals (Cauchy in rig mode, Huber in
+        the resections).
     outlier_px : float
         Observations whose residual exceeds this after a round are dropped.
     on_mesh_m : float or None
@@ -376,7 +366,7 @@ class RefineOptions:
     """
 
     rounds: int = 4
-    huber_px: float = 0.7
+    loss_scale_px: float = 0.7
     outlier_px: float = 2.0
     on_mesh_m: float | None = None
     prior_rotation_deg: float = 1.0
@@ -512,17 +502,6 @@ def _track_points(
     return points
 
 
-def _mesh_tracks(tracks, cam_from_world, intrinsics, surface, near_m) -> np.ndarray:
-    """Tracks whose triangulated point lies within ``near_m`` of the mesh."""
-    points, angle = triangulate(tracks, cam_from_world, intrinsics)
-    ok = np.isfinite(points).all(axis=1) & (angle >= 1.0)
-    out = np.zeros(len(points), bool)
-    if surface is not None and np.any(ok):
-        _, _, dist = surface.closest(points[ok])
-        out[np.flatnonzero(ok)[dist <= near_m]] = True
-    return out
-
-
 def refine_poses(
     tracks: Tracks,
     intrinsics: CameraIntrinsics,
@@ -586,7 +565,7 @@ def refine_poses(
                 residuals,
                 params,
                 loss="cauchy",
-                f_scale=options.huber_px,
+                f_scale=options.loss_scale_px,
                 x_scale="jac",
                 method="trf",
                 diff_step=1e-5,  # ray casts and closest points are float32
@@ -609,7 +588,7 @@ def refine_poses(
                 params,
                 jac_sparsity=problem.sparsity(),
                 loss="huber",
-                f_scale=options.huber_px,
+                f_scale=options.loss_scale_px,
                 x_scale="jac",
                 method="trf",
                 tr_solver="lsmr",

@@ -163,17 +163,12 @@ def match_pair(
 
 
 def _undistorted_pixels(intrinsics: CameraIntrinsics, pixels: np.ndarray) -> np.ndarray:
-    xd = np.stack(
-        [
-            (pixels[:, 0] - intrinsics.cx) / intrinsics.fx,
-            (pixels[:, 1] - intrinsics.cy) / intrinsics.fy,
-        ],
-        axis=1,
-    )
-    xy = intrinsics.undistort(xd)
-    return np.stack(
-        [xy[:, 0] * intrinsics.fx + intrinsics.cx, xy[:, 1] * intrinsics.fy + intrinsics.cy], 1
-    )
+    """Where the pixels would be without lens distortion, (n, 2)."""
+    rays = intrinsics.pixel_rays(pixels)
+    return rays[:, :2] / rays[:, 2:] * [intrinsics.fx, intrinsics.fy] + [
+        intrinsics.cx,
+        intrinsics.cy,
+    ]
 
 
 def match_photos(

@@ -317,12 +317,12 @@ def run_cameras(
         raise ReconstructError("cameras: --no-mesh is photos-only bundle adjustment: use free mode")
     mesh_path = None
     if not no_mesh:
-        mesh_path = session.path(mesh) if mesh and not mesh.startswith("/") else None
-        if mesh and mesh.startswith("/"):
-            from pathlib import Path
+        from pathlib import Path
 
-            mesh_path = Path(mesh)
-        mesh_path = mesh_path or session.path(MERGED)
+        if mesh is None:
+            mesh_path = session.path(MERGED)
+        else:  # a mesh of this session (relative) or any file (absolute)
+            mesh_path = Path(mesh) if Path(mesh).is_absolute() else session.path(mesh)
         if not mesh_path.exists():
             raise ReconstructError(
                 f"{mesh_path}: no mesh (run slf-reconstruct SESSION merge, or use --no-mesh "
