@@ -165,10 +165,14 @@ def _import(args) -> int:
 
 class _StopOnInterrupt:
     """First Ctrl-C: finish the current shot, then stop cleanly. Second: stop at once
-    (the engine's finally clauses still turn the motors off)."""
+    (the engine's finally clauses still turn the motors off). Once the capture has
+    returned (``finished``), further Ctrl-C are ignored until the handler is removed:
+    there is nothing left to stop, and dying then would lose the exit code and the
+    resume hint."""
 
     def __init__(self):
         self.requested = False
+        self.finished = False
         self._previous = None
 
     def __enter__(self):
@@ -181,6 +185,8 @@ class _StopOnInterrupt:
             signal.signal(signal.SIGINT, self._previous)
 
     def _handle(self, signum, frame):
+        if self.finished:
+            return
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
@@ -215,22 +221,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.rig:
         print("slf-capture: --rig is required for a capture run", file=sys.stderr)
         return 2
+    stop = _StopOnInterrupt()
+    # The handler stays installed while the outcome is reported, so a late second
+    # Ctrl-C cannot kill the process between the stop and its message.
+    with stop:
+        return _run_capture(args, stop)
+
+
+def _run_capture(args: argparse.Namespace, stop: _StopOnInterrupt) -> int:
     try:
         rig = load_rig(args.rig)
         if args.plan_only:
             for line in plan_only(rig, num_shots=args.shots).summary_lines():
                 print(line)
             return 0
-        with _StopOnInterrupt() as stop:
-            options = CaptureOptions(
-                num_shots=args.shots,
-                scans=not args.no_scans,
-                resume=args.resume,
-                force=args.force,
-                real_time=args.real_time,
-                should_stop=stop,
-            )
+        options = CaptureOptions(
+            num_shots=args.shots,
+            scans=not args.no_scans,
+            resume=args.resume,
+            force=args.force,
+            real_time=args.real_time,
+            should_stop=stop,
+        )
+        try:
             result = run_capture(args.session, rig, options, progress=ProgressPrinter("capture"))
+        finally:
+            stop.finished = True
     except CapturePaused as exc:
         print(f"slf-capture: {exc}", file=sys.stderr)
         return 3
@@ -254,7 +270,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"(rig time {s['rig_time_s']:.0f} s) -> {args.session}"
         )
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

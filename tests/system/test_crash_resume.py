@@ -126,3 +126,18 @@ def test_stray_unrecorded_image_is_replaced_on_resume(tmp_path, rig):
     _, err = resumed.communicate(timeout=300)
     assert resumed.returncode == 0, err
     _check_complete(session)
+
+
+def test_late_second_interrupt_after_the_capture_returned_is_ignored():
+    """CI once saw exit -2 instead of 130: the second Ctrl-C arrived after the capture
+    had stopped, while the resume hint was printed, with the default handler back. The
+    handler now stays installed until main returns and ignores Ctrl-C once finished."""
+    from capture._cli import _StopOnInterrupt
+
+    stop = _StopOnInterrupt()
+    stop._handle(signal.SIGINT, None)
+    assert stop()
+    with pytest.raises(KeyboardInterrupt):
+        stop._handle(signal.SIGINT, None)  # second, mid-capture: stop at once
+    stop.finished = True
+    stop._handle(signal.SIGINT, None)  # after the capture returned: nothing to stop
