@@ -271,5 +271,6 @@ def _run_capture(args: argparse.Namespace, stop: _StopOnInterrupt) -> int:
         )
     return 0
 
+
 if __name__ == "__main__":
     sys.exit(main())
