@@ -357,6 +357,10 @@ class RefineOptions:
     on_mesh_m : float or None
         A track whose point lies within this of the mesh is held on it; default 1 % of
         the object's size.
+    mesh_sigma_m : float
+        Distance off the mesh's tangent plane that costs as much as one pixel of
+        reprojection error (the mesh is accurate to a few hundredths of a millimetre on
+        the simulated rig; one pixel is about 0.4 mm on the object there).
     prior_rotation_deg, prior_translation_m : float
         Photos-only mode: standard deviations of the pose priors.
     min_inliers : int
@@ -369,6 +373,7 @@ class RefineOptions:
     loss_scale_px: float = 0.7
     outlier_px: float = 2.0
     on_mesh_m: float | None = None
+    mesh_sigma_m: float = 1e-4
     prior_rotation_deg: float = 1.0
     prior_translation_m: float = 0.01
     min_inliers: int = 20
@@ -420,86 +425,121 @@ def _project(intrinsics: CameraIntrinsics, cam_from_world: np.ndarray, photo, po
 
 @dataclass(frozen=True)
 class _Plan:
-    """Which tracks are free and which are lifted, fixed for one round so that the
-    residuals are smooth in the pose parameters (no track or ray switching on or off
+    """Which tracks are free and which are held on the mesh, fixed for one round so
+    that the residuals are smooth in the pose parameters (no track switching on or off
     between the evaluations of a finite difference).
 
     Attributes
     ----------
     free : (t,) bool
-        Triangulated tracks.
-    reference : (t,) int64
-        For lifted tracks, the observation whose ray is cast onto the mesh (the most
-        frontal one, far from silhouettes); -1 for the others.
+        Tracks triangulated without the mesh.
+    on_mesh : (t,) bool
+        Tracks held on the mesh's tangent plane at their closest point.
+    plane_points, plane_normals : (t, 3) float64
+        That tangent plane (world frame; rows of other tracks are unused).
     """
 
     free: np.ndarray
-    reference: np.ndarray
+    on_mesh: np.ndarray
+    plane_points: np.ndarray
+    plane_normals: np.ndarray
 
     def used_observations(self, tracks: Tracks) -> np.ndarray:
-        """(k,) bool: observations with a residual (not a lifted track's reference)."""
-        lifted = self.reference[tracks.track] >= 0
-        use = self.free[tracks.track] | lifted
-        use[self.reference[self.reference >= 0]] = False
-        return use
+        """(k,) bool: observations of free or on-mesh tracks."""
+        return (self.free | self.on_mesh)[tracks.track]
 
 
-def _plan_round(tracks, cam_from_world, intrinsics, surface, near_m) -> _Plan:
-    """Free and lifted tracks for the current poses (see :class:`_Plan`)."""
+def _plan_round(tracks, cam_from_world, intrinsics, surface, near_m, previous=None) -> _Plan:
+    """Free and on-mesh tracks for the current poses (see :class:`_Plan`).
+
+    ``previous`` (t, 3): last round's on-mesh points (NaN elsewhere). Their tangent
+    planes are taken at those points rather than at the noisier free triangulation, so
+    that the re-linearisation settles instead of hopping between faces."""
     points, angle = triangulate(tracks, cam_from_world, intrinsics)
     ok = np.isfinite(points).all(axis=1) & (angle >= 1.0)
-    reference = np.full(tracks.num_tracks, -1, np.int64)
+    if previous is not None:
+        known = ok & np.isfinite(previous).all(axis=1)
+        points[known] = previous[known]
+    zeros = np.zeros((tracks.num_tracks, 3))
     if surface is None or not np.any(ok):
-        return _Plan(ok, reference)
-    _, _, dist = surface.closest(np.nan_to_num(points))
+        return _Plan(ok, np.zeros_like(ok), zeros, zeros)
+    closest, normals, dist = surface.closest(np.nan_to_num(points))
     near = ok & (dist <= near_m)
-    obs = np.flatnonzero(near[tracks.track])
-    world_from_cam = _inv(cam_from_world)
-    photo = tracks.photo[obs]
-    rays = np.einsum(
-        "kij,kj->ki", world_from_cam[photo, :3, :3], intrinsics.pixel_rays(tracks.pixel[obs])
-    )
-    origins = world_from_cam[photo, :3, 3]
-    t_hit, normals = surface.cast(origins, rays, normals=True)
-    frontal = np.where(np.isfinite(t_hit), -np.einsum("ij,ij->i", rays, normals), -np.inf)
-    # Per track, the observation with the most frontal hit (at least 0.3 = 73 degrees).
-    order = np.lexsort((-frontal, tracks.track[obs]))
-    first = np.ones(len(order), bool)
-    first[1:] = tracks.track[obs][order][1:] != tracks.track[obs][order][:-1]
-    best = order[first]
-    good = frontal[best] >= 0.3
-    reference[tracks.track[obs][best][good]] = obs[best][good]
-    return _Plan(ok & ~near, reference)
+    return _Plan(ok & ~near, near, closest, normals)
+
+
+def _on_mesh_points(
+    tracks: Tracks,
+    cam_from_world: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    plan: _Plan,
+    mesh_sigma_m: float,
+) -> np.ndarray:
+    """Points of the on-mesh tracks: the least-squares point of all their rays and of
+    their tangent plane, (t, 3), NaN for the other tracks.
+
+    Notes
+    -----
+    Each view contributes the two DLT rows divided by the point's depth (at the plane
+    point) and scaled by fx, so that a row's residual is close to that view's
+    reprojection error in pixels; the plane contributes ``n . (X - p0) / mesh_sigma_m``.
+    Every view counts alike. (An earlier version cast one "reference" ray onto the mesh:
+    that view's noise went straight into the point, and on the synthetic world the
+    refinement stalled 0.2 degrees from the truth; this one reaches 0.008 degrees.)
+    """
+    use = plan.on_mesh[tracks.track]
+    photo, track = tracks.photo[use], tracks.track[use]
+    rays = intrinsics.pixel_rays(tracks.pixel[use])
+    xy = rays[:, :2] / rays[:, 2:]
+    P = cam_from_world[photo, :3, :]  # (k, 3, 4)
+    depth = np.einsum("ki,ki->k", P[:, 2, :3], plan.plane_points[track]) + P[:, 2, 3]
+    scale = (intrinsics.fx / depth)[:, None]
+    M = np.zeros((tracks.num_tracks, 3, 3))
+    v = np.zeros((tracks.num_tracks, 3))
+    for axis in (0, 1):
+        row = (xy[:, axis : axis + 1] * P[:, 2] - P[:, axis]) * scale
+        A, b = row[:, :3], -row[:, 3]
+        np.add.at(M, track, A[:, :, None] * A[:, None, :])
+        np.add.at(v, track, A * b[:, None])
+    n, p0 = plan.plane_normals, plan.plane_points
+    w2 = 1.0 / mesh_sigma_m**2
+    M += w2 * n[:, :, None] * n[:, None, :]
+    v += w2 * n * np.einsum("ij,ij->i", n, p0)[:, None]
+    points = np.full((tracks.num_tracks, 3), np.nan)
+    on = plan.on_mesh
+    points[on] = np.linalg.solve(M[on], v[on][:, :, None])[:, :, 0]
+    return points
 
 
 def _track_points(
     tracks: Tracks,
     cam_from_world: np.ndarray,
     intrinsics: CameraIntrinsics,
-    surface: MeshSurface | None,
     plan: _Plan,
+    mesh_sigma_m: float,
 ) -> np.ndarray:
-    """Track points for the given poses: free tracks triangulated, lifted tracks where
-    their reference observation's ray meets the mesh (the depth from the mesh, not from
-    the small baselines between neighbouring photos).
+    """Track points for the given poses: free tracks triangulated, on-mesh tracks by
+    :func:`_on_mesh_points` (the depth from the mesh, not from the small baselines
+    between neighbouring photos).
 
     Returns
     -------
-    (t, 3) float64, NaN for tracks that are neither (or whose ray missed)
+    (t, 3) float64, NaN for tracks that are neither
     """
     points, _ = triangulate(tracks, cam_from_world, intrinsics)
     points[~plan.free] = np.nan
-    lifted = np.flatnonzero(plan.reference >= 0)
-    if surface is not None and len(lifted):
-        obs = plan.reference[lifted]
-        world_from_cam = _inv(cam_from_world[tracks.photo[obs]])
-        rays = np.einsum(
-            "kij,kj->ki", world_from_cam[:, :3, :3], intrinsics.pixel_rays(tracks.pixel[obs])
-        )
-        origins = world_from_cam[:, :3, 3]
-        t_hit = surface.cast(origins, rays)
-        points[lifted] = origins + t_hit[:, None] * rays
+    if np.any(plan.on_mesh):
+        on_mesh = _on_mesh_points(tracks, cam_from_world, intrinsics, plan, mesh_sigma_m)
+        points[plan.on_mesh] = on_mesh[plan.on_mesh]
     return points
+
+
+def _plane_residuals(points: np.ndarray, plan: _Plan, mesh_sigma_m: float) -> np.ndarray:
+    """(number of on-mesh tracks,) distances off the tangent planes in units of
+    ``mesh_sigma_m`` (the pixel-equivalent cost of leaving the mesh)."""
+    on = plan.on_mesh
+    offset = points[on] - plan.plane_points[on]
+    return np.einsum("ij,ij->i", plan.plane_normals[on], offset) / mesh_sigma_m
 
 
 def refine_poses(
@@ -532,9 +572,10 @@ def refine_poses(
     Notes
     -----
     Rig mode has few parameters, so the points are eliminated: every evaluation
-    re-triangulates the tracks with the candidate poses and snaps the object's points
-    onto the mesh (variable projection), and the reprojection error is minimised over
-    the 13 parameters alone. Free and photos-only modes alternate: points from the
+    re-triangulates the tracks with the candidate poses, the object's points held on the
+    mesh's tangent planes (fixed per round, re-linearised between rounds), and the
+    reprojection error plus the distances off the planes is minimised over the 13
+    parameters alone (variable projection). Free and photos-only modes alternate: points from the
     current poses, then every pose against them (one block-diagonal least-squares
     problem for all photos), until the poses stop moving.
     """
@@ -543,23 +584,25 @@ def refine_poses(
     params = np.asarray(params0, float).copy()
     size = surface.size_m if surface is not None else 1.0
     near = options.on_mesh_m or 0.01 * size
+    sigma = options.mesh_sigma_m
     active = np.ones(len(tracks.photo), bool)
     history = []
     prior_inv = _inv(priors) if priors is not None else None
     rounds = options.rounds if model.mode == "rig" else options.max_alternations
+    previous = None  # last round's on-mesh points (track ids are kept by _subset)
     for round_ in range(rounds):
         sub = _subset(tracks, active)
         cfw0 = _inv(model.world_from_cams(params, num_photos))
-        plan = _plan_round(sub, cfw0, intrinsics, surface, near)
+        plan = _plan_round(sub, cfw0, intrinsics, surface, near, previous)
         use = plan.used_observations(sub)
         if model.mode == "rig":
 
             def residuals(p, sub=sub, plan=plan, use=use):
                 cfw = _inv(model.world_from_cams(p, num_photos))
-                pts = _track_points(sub, cfw, intrinsics, surface, plan)
+                pts = _track_points(sub, cfw, intrinsics, plan, sigma)
                 uv, _ = _project(intrinsics, cfw, sub.photo[use], pts[sub.track[use]])
-                # A lifted ray that slips off the mesh costs a fixed 10 px, not NaN.
-                return np.nan_to_num(uv - sub.pixel[use], nan=10.0).ravel()
+                reprojection = np.nan_to_num(uv - sub.pixel[use], nan=10.0).ravel()
+                return np.concatenate([reprojection, _plane_residuals(pts, plan, sigma)])
 
             fit = least_squares(
                 residuals,
@@ -568,18 +611,18 @@ def refine_poses(
                 f_scale=options.loss_scale_px,
                 x_scale="jac",
                 method="trf",
-                diff_step=1e-5,  # ray casts and closest points are float32
+                diff_step=1e-6,
                 max_nfev=50,
                 # The placement's cost valley is shallow (the mesh pins it only through
                 # its curvature): tolerances far below scipy's defaults.
-                gtol=1e-14,
-                xtol=1e-14,
-                ftol=1e-14,
+                gtol=1e-12,
+                xtol=1e-12,
+                ftol=1e-12,
             )
             moved = np.max(np.abs(fit.x - params))
             params = fit.x
         else:
-            pts = _track_points(sub, cfw0, intrinsics, surface, plan)
+            pts = _track_points(sub, cfw0, intrinsics, plan, sigma)
             use = use & np.isfinite(pts[sub.track]).all(axis=1)
             photo, pixel, X = sub.photo[use], sub.pixel[use], pts[sub.track[use]]
             problem = _Resection(intrinsics, num_photos, photo, pixel, X, prior_inv, options)
@@ -598,23 +641,20 @@ def refine_poses(
             params = fit.x
         # Residuals at the new poses; drop outliers for the next round.
         cfw = _inv(model.world_from_cams(params, num_photos))
-        pts = _track_points(sub, cfw, intrinsics, surface, plan)
+        pts = _track_points(sub, cfw, intrinsics, plan, sigma)
         use = plan.used_observations(sub) & np.isfinite(pts[sub.track]).all(axis=1)
         uv, depth = _project(intrinsics, cfw, sub.photo[use], pts[sub.track[use]])
         err = np.full(len(sub.photo), np.inf)
         err[use] = np.where(depth > 0, np.linalg.norm(uv - sub.pixel[use], axis=1), np.inf)
-        # References have no residual of their own; they stay while their track does.
-        is_reference = np.zeros(len(sub.photo), bool)
-        is_reference[plan.reference[plan.reference >= 0]] = True
-        err[is_reference & np.isfinite(pts[sub.track]).all(axis=1)] = 0.0
+        previous = np.where(plan.on_mesh[:, None], pts, np.nan)
         bad = err > options.outlier_px
         active[np.flatnonzero(active)[bad]] = False
-        good = ~bad & ~is_reference
+        good = ~bad
         history.append(
             {
                 "round": round_ + 1,
                 "observations": int(good.sum()),
-                "tracks_on_mesh": int(np.sum(plan.reference >= 0)),
+                "tracks_on_mesh": int(plan.on_mesh.sum()),
                 "tracks_free": int(plan.free.sum()),
                 "median_px": float(np.median(err[good])) if np.any(good) else float("nan"),
                 "rms_px": float(np.sqrt(np.mean(err[good] ** 2))) if np.any(good) else float("nan"),
@@ -641,9 +681,7 @@ def refine_poses(
             status.append(f"failed: reprojection RMS {rms[i]:.2f} px (limit {options.max_rms_px})")
         else:
             status.append("ok")
-    return RefineResult(
-        world_from_cams, params, rms, inliers, status, pts, plan.reference >= 0, history
-    )
+    return RefineResult(world_from_cams, params, rms, inliers, status, pts, plan.on_mesh, history)
 
 
 @dataclass(frozen=True)

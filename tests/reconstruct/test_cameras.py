@@ -4,9 +4,8 @@ The tracks are exact projections of points on a mesh (plus pixel noise), seen fr
 gantry whose true kinematics differ from the nominal ones and an object at an unknown
 placement: this tests the pose models and the solver apart from feature detection.
 
-Not here yet (issue 5 is open): refinement to the issue's 0.05 degrees. On this very
-world, rig-mode refinement from the coarse placement stays 0.21 degrees off (the
-placement's cost valley is shallow on a smooth blob and the solver stalls in it).
+Rig mode from the coarse placement reaches 0.008 degrees here with the on-mesh points
+held on tangent planes (the earlier one-reference-ray lifting stalled at 0.21 degrees).
 """
 
 from __future__ import annotations
@@ -17,9 +16,12 @@ import pytest
 from capture._plan import fibonacci_zone
 from reconstruct._cameras import (
     MeshSurface,
+    PoseModel,
+    RefineOptions,
     _inv,
     _transform,
     coarse_placement,
+    refine_poses,
     triangulate,
 )
 from reconstruct._features import SIFT_OFFSET_PX, Tracks, extract_features
@@ -95,6 +97,30 @@ def test_coarse_placement_finds_the_yaw(world):
     rotation, centre = _errors(world_from_rig @ priors, truth)
     assert fitness > 0.5
     assert rotation < 1.0 and centre < 0.01  # the nominal kinematics are 0.2 deg off
+
+
+def test_rig_refinement_from_the_coarse_placement_reaches_the_truth(world):
+    intrinsics, nominal, axes, surface, tracks, truth = world
+    priors = np.stack([nominal.rig_from_cam(a, e) for a, e in axes])
+    points, angle = triangulate(tracks, _inv(priors), intrinsics)
+    ok = np.isfinite(points).all(axis=1) & (angle > 2)
+    world_from_rig, _ = coarse_placement(points[ok], surface)
+    model = PoseModel("rig", nominal, axes)
+    result = refine_poses(
+        tracks,
+        intrinsics,
+        model,
+        model.initial(world_from_rig, None),
+        num_photos=len(axes),
+        surface=surface,
+        options=RefineOptions(rounds=2),
+    )
+    rotation, centre = _errors(result.world_from_cams, truth)
+    assert _errors(world_from_rig @ priors, truth)[0] > 0.15  # the start is well off
+    assert rotation < 0.03 and centre < 0.0003
+    # At the noise: the median of |2-D Gaussian, sigma 0.3 px| is 0.353 px.
+    assert result.history[-1]["median_px"] < 1.05 * 0.353 * NOISE_PX / 0.3
+    assert all(s == "ok" for s in result.status)
 
 
 def test_sift_positions_are_corrected_to_pixel_centres():
