@@ -321,4 +321,5 @@ class World:
         """
         points = np.asarray(points, dtype=np.float64)
         surface = self.closest_surface(points)
-        return self.shade(surface.geometry_ids, surface.primitive_ids, points, directions)
+        # Shade the snapped point: one a hair inside the surface would shadow itself.
+        return self.shade(surface.geometry_ids, surface.primitive_ids, surface.points, directions)

@@ -1,0 +1,79 @@
+"""``slf-estimate SESSION --method {fair,fq,pfa,hybrid}``: estimate and compress the
+surface light field (Wood et al. 2000, Sec. 4), and report its quality and size."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from capture import CaptureError, Session
+from capture._progress import ProgressPrinter
+from rigs import RigError
+
+from ._field import METHODS
+from ._lumisphere import EstimateError
+from ._stages import run_estimate
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="slf-estimate", description=__doc__.splitlines()[0])
+    p.add_argument("session", help="session folder")
+    p.add_argument("--method", choices=METHODS, default="pfa", help="default pfa")
+    p.add_argument("--codewords", type=int, default=256, help="FQ codebook size; hybrid: subspaces")
+    p.add_argument("--dim", type=int, default=2, help="PFA / hybrid dimension q (default 2)")
+    p.add_argument("--lambda", dest="lam", type=float, default=1e-3, help="thin-plate weight")
+    p.add_argument("--mu", type=float, default=1e-3, help="PFA spring weight")
+    p.add_argument("--subdivision", type=int, default=3, help="lumisphere s (3: 258 vertices)")
+    p.add_argument("--holdout", type=int, default=8, help="every K-th photo kept out (0: none)")
+    p.add_argument(
+        "--geometry",
+        choices=("reconstruct", "ground-truth"),
+        default="reconstruct",
+        help="ground-truth: a simulated session's true mesh and cameras",
+    )
+    p.add_argument("--spacing-px", type=float, default=1.0, help="grid spacing in the photos")
+    p.add_argument("--base-faces", type=int, default=1000, help="ground-truth geometry: K0 faces")
+    p.add_argument("--levels", type=int, default=4, help="ground-truth geometry: levels r")
+    p.add_argument("--force", action="store_true", help="rerun even if up to date")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (0 ok, 1 error, 2 usage)."""
+    args = _parser().parse_args(argv)
+    if args.spacing_px <= 0:
+        print(f"slf-estimate: --spacing-px: expected > 0, found {args.spacing_px}", file=sys.stderr)
+        return 2
+    try:
+        session = Session.open(args.session)
+        result = run_estimate(
+            session,
+            method=args.method,
+            codewords=args.codewords,
+            dim=args.dim,
+            lam=args.lam,
+            mu=args.mu,
+            subdivision=args.subdivision,
+            holdout=args.holdout,
+            geometry=args.geometry,
+            spacing_px=args.spacing_px,
+            base_faces=args.base_faces,
+            levels=args.levels,
+            force=args.force,
+            progress=ProgressPrinter("estimate"),
+        )
+    except (EstimateError, CaptureError, RigError) as exc:
+        print(f"slf-estimate: error: {exc}", file=sys.stderr)
+        return 1
+    if result.status == "skipped":
+        print(f"estimate: skipped, {result.reason}")
+    else:
+        print("estimate: " + ", ".join(f"{k} {v}" for k, v in result.summary.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,559 @@
+"""The ``estimate`` stage: photos + cameras + subdivision mesh -> ``slf.npz``, ``report.json``.
+
+Steps (Wood et al. 2000, Sec. 4): grid points spaced about a pixel apart in the photos;
+data lumispheres from the photos that see each point (depth test against the mesh and
+a conservative platform), chunk by chunk of base faces; median removal and reflection;
+then the method: pointwise fairing, function quantization, principal function analysis
+or the hybrid (a codebook of PFA subspaces); points whose median-removed samples are
+within the noise store their median only. Every ``holdout``-th photo is kept out and
+used for the report alone: the stored (quantised) field is rendered at its pose and
+compared with it, and on simulated sessions with the exact radiance too.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from capture import (
+    Session,
+    StageOutput,
+    StageResult,
+    atomic_write_bytes,
+    atomic_write_json,
+    run_stage,
+)
+from capture import code_version as _code_version
+from rigs import CameraIntrinsics, load_rig
+from rigs._ply import PlyError, read_ply
+
+from ._field import METHODS, SurfaceLightField
+from ._fit import (
+    DataLumispheres,
+    fair,
+    hybrid,
+    median_and_reflect,
+    principal_functions,
+    project_codebook,
+    project_hybrid,
+    project_prototypes,
+    quantize,
+)
+from ._gather import check_photos, default_depth_tolerance, depth_images, gather, load_photo
+from ._grid import finest_face_parameters, grid_points
+from ._lumisphere import EstimateError, LumisphereBasis
+from ._views import ViewRenderer, psnr_db, to_srgb8
+
+__all__ = ["run_estimate", "run_name"]
+
+Progress = Callable[[int, int, str], None]
+
+# Linear RGB: about 1.2 times the simulated camera's noise (1 level in 8-bit sRGB is
+# 0.0033 linear at mid grey).
+DEFAULT_DIFFUSE_RMS = 0.004
+
+GT_CAMERAS = "ground_truth/cameras.json"
+GT_MESH = "ground_truth/mesh.ply"
+GT_PLATFORM = "ground_truth/platform.ply"
+CAMERAS = "reconstruct/cameras.json"
+SUBDIV = "reconstruct/subdiv.npz"
+
+
+def _code() -> str:
+    return _code_version("rigs", "capture", "reconstruct", "estimate")
+
+
+def run_name(method: str, settings: dict) -> str:
+    """``estimate/<run>/`` folder name, e.g. ``pfa-q2-l0.001-s3``."""
+    parts = [method]
+    if method == "fq":
+        parts.append(f"k{settings['codewords']}")
+    elif method == "pfa":
+        parts.append(f"q{settings['dim']}")
+    elif method == "hybrid":
+        parts.append(f"k{settings['codewords']}-q{settings['dim']}")
+    parts.append(f"l{settings['lambda']:g}")
+    parts.append(f"s{settings['subdivision']}")
+    # Non-default settings name their own folder, so runs never overwrite each other.
+    if settings["spacing_px"] != 1.0:
+        parts.append(f"px{settings['spacing_px']:g}")
+    if settings["diffuse_rms"] != DEFAULT_DIFFUSE_RMS:
+        parts.append(f"d{settings['diffuse_rms']:g}")
+    if settings["geometry"] == "ground-truth":
+        parts.append("gt")
+    return "-".join(parts)
+
+
+def _cameras(session: Session, rel: str):
+    """Usable cameras of a cameras.json: [(intrinsics, world_from_cam)], image paths,
+    shot indices, world_from_rig (or None)."""
+    path = session.path(rel)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise EstimateError(f"{path}: cannot read ({exc})") from None
+    if data.get("schema") != 1:
+        raise EstimateError(f"{path}: schema: expected 1, found {data.get('schema')}")
+    intrinsics = CameraIntrinsics.from_json(data["intrinsics"])
+    cameras, images, indices = [], [], []
+    for shot in data.get("shots", []):
+        # Photos that could not be registered are excluded, never used with a wrong pose.
+        if shot.get("status", "ok") != "ok" or shot.get("world_from_cam") is None:
+            continue
+        world_from_cam = np.asarray(shot["world_from_cam"], np.float64)
+        if world_from_cam.shape != (4, 4):
+            raise EstimateError(
+                f"{path}: shot {shot.get('index')}: world_from_cam: expected 4x4, found "
+                f"{world_from_cam.shape}"
+            )
+        cameras.append((intrinsics, world_from_cam))
+        images.append(shot["image"])
+        indices.append(int(shot["index"]))
+    if not cameras:
+        raise EstimateError(f"{path}: expected registered shots, found none")
+    wfr = data.get("world_from_rig")
+    return cameras, images, indices, None if wfr is None else np.asarray(wfr, np.float64)
+
+
+def _platform_disc(world_from_rig: np.ndarray, radius_m: float, segments: int = 64):
+    """A disc at the rig frame's z = 0 (the platform's top): conservative occluder for
+    sessions without the simulator's platform mesh."""
+    angles = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    ring = np.stack([radius_m * np.cos(angles), radius_m * np.sin(angles), np.zeros(segments)], 1)
+    vertices = np.vstack([[0.0, 0.0, 0.0], ring])
+    vertices = vertices @ world_from_rig[:3, :3].T + world_from_rig[:3, 3]
+    faces = np.array([[0, 1 + k, 1 + (k + 1) % segments] for k in range(segments)])
+    return vertices, faces
+
+
+def _read_mesh(path: Path):
+    try:
+        mesh = read_ply(path)
+    except PlyError as exc:
+        raise EstimateError(str(exc)) from None
+    if mesh.faces is None or len(mesh.faces) == 0:
+        raise EstimateError(f"{path}: expected a mesh, found no faces")
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+
+
+def _concat(parts: list[DataLumispheres]) -> DataLumispheres:
+    offsets = [np.zeros(1, np.int64)]
+    total = 0
+    for p in parts:
+        offsets.append(p.offsets[1:] + total)
+        total += int(p.offsets[-1])
+    return DataLumispheres(
+        np.concatenate(offsets),
+        np.concatenate([p.directions for p in parts]),
+        np.concatenate([p.colors for p in parts]),
+        np.concatenate([p.photo_ids for p in parts]),
+    )
+
+
+def _residual_rms(lumis: DataLumispheres) -> np.ndarray:
+    """(n,) RMS over samples and channels of the median-removed colours (0: no samples)."""
+    counts = np.diff(lumis.offsets)
+    sq = np.add.reduceat(
+        np.concatenate([np.sum(lumis.colors.astype(np.float64) ** 2, axis=1), [0.0]]),
+        np.minimum(lumis.offsets[:-1], len(lumis.colors)),
+    )[: len(counts)]
+    sq = np.where(counts > 0, sq, 0.0)
+    return np.sqrt(sq / np.maximum(3 * counts, 1))
+
+
+def run_estimate(
+    session: Session,
+    *,
+    method: str = "pfa",
+    codewords: int = 256,
+    dim: int = 2,
+    lam: float = 1e-3,
+    mu: float = 1e-3,
+    subdivision: int = 3,
+    holdout: int = 8,
+    geometry: str = "reconstruct",
+    spacing_px: float = 1.0,
+    base_faces: int = 1000,
+    levels: int = 4,
+    diffuse_rms: float = DEFAULT_DIFFUSE_RMS,
+    training_size: int = 10000,
+    max_heldout_views: int = 8,
+    force: bool = False,
+    progress: Progress | None = None,
+) -> StageResult:
+    """Estimate and compress the surface light field; write ``estimate/<run>/``.
+
+    Parameters
+    ----------
+    method : {"fair", "fq", "pfa", "hybrid"}
+    codewords : int
+        FQ codebook size; hybrid: number of subspaces.
+    dim : int
+        PFA / hybrid subspace dimension q.
+    lam : float
+        Weight of the thin-plate term (Wood et al. 2000, Sec. 4.2, lambda).
+    mu : float
+        PFA spring weight (Sec. 4.6).
+    subdivision : int
+        s, lumisphere subdivision (3: 258 vertices).
+    holdout : int
+        Every ``holdout``-th photo (positions 0, K, 2K, ...) is kept out of the estimate
+        and used only for the report; 0 keeps none out.
+    geometry : {"reconstruct", "ground-truth"}
+        ``ground-truth`` (simulated sessions): the true mesh (decimated and subdivided
+        here with ``base_faces`` and ``levels``) and the true cameras.
+    spacing_px : float
+        Largest spacing of neighbouring grid points projected into any photo.
+    diffuse_rms : float
+        Linear RGB: a point whose median-removed samples have an RMS below this stores
+        its median only.
+    max_heldout_views : int
+        The report renders at most this many held-out photos (evenly chosen).
+    """
+    if method not in METHODS:
+        raise EstimateError(f"--method: expected one of {METHODS}, found {method!r}")
+    if geometry not in ("reconstruct", "ground-truth"):
+        raise EstimateError(
+            f"--geometry: expected 'reconstruct' or 'ground-truth', found {geometry!r}"
+        )
+    for name, value, low in (("--codewords", codewords, 1), ("--dim", dim, 1)):
+        if int(value) < low:
+            raise EstimateError(f"{name}: expected an integer >= {low}, found {value}")
+    if not 0 <= subdivision <= 5:
+        raise EstimateError(f"--subdivision: expected 0 to 5, found {subdivision}")
+    if not lam >= 0:
+        raise EstimateError(f"--lambda: expected >= 0, found {lam}")
+    if holdout < 0 or holdout == 1:
+        raise EstimateError(f"--holdout: expected 0 or >= 2, found {holdout}")
+    settings = {
+        "method": method,
+        "codewords": int(codewords),
+        "dim": int(dim),
+        "lambda": float(lam),
+        "mu": float(mu),
+        "subdivision": int(subdivision),
+        "holdout": int(holdout),
+        "geometry": geometry,
+        "spacing_px": float(spacing_px),
+        "diffuse_rms": float(diffuse_rms),
+        "training_size": int(training_size),
+        "max_heldout_views": int(max_heldout_views),
+    }
+    if geometry == "ground-truth":
+        settings.update(base_faces=int(base_faces), levels=int(levels))
+        inputs = [GT_CAMERAS, GT_MESH]
+        if session.path(GT_PLATFORM).exists():
+            inputs.append(GT_PLATFORM)
+        cameras_rel = GT_CAMERAS
+    else:
+        inputs = [CAMERAS, SUBDIV]
+        cameras_rel = CAMERAS
+    for rel in inputs:
+        if not session.path(rel).exists():
+            hint = (
+                "(a simulated session's ground_truth/ is written by slf-capture)"
+                if geometry == "ground-truth"
+                else "(run slf-reconstruct SESSION first, or --geometry ground-truth on a "
+                "simulated session)"
+            )
+            raise EstimateError(f"{session.path(rel)}: not found {hint}")
+    cameras, images, shot_indices, world_from_rig = _cameras(session, cameras_rel)
+    inputs += sorted(set(images))
+    name = run_name(method, settings)
+    out_dir = f"estimate/{name}"
+
+    def step(k, total, text):
+        if progress is not None:
+            progress(k, total, text)
+
+    def body() -> StageOutput:
+        from reconstruct import read_subdivision_npz
+        from reconstruct._mesh import build_base_mesh
+
+        started = time.perf_counter()
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        check_photos([session.path(p) for p in images], cameras)
+        occluders = []
+        if geometry == "ground-truth":
+            vertices, faces = _read_mesh(session.path(GT_MESH))
+            mesh = build_base_mesh(vertices, faces, base_faces=base_faces, levels=levels)
+            if session.path(GT_PLATFORM).exists():
+                occluders.append(_read_mesh(session.path(GT_PLATFORM)))
+        else:
+            mesh = read_subdivision_npz(session.path(SUBDIV))
+            if world_from_rig is not None:
+                size = float(np.linalg.norm(np.ptp(mesh.vertices[-1], axis=0)))
+                occluders.append(_platform_disc(world_from_rig, 3.0 * size))
+        timings["geometry_s"] = round(time.perf_counter() - t0, 1)
+        num = len(cameras)
+        held = np.zeros(num, bool) if holdout == 0 else (np.arange(num) % holdout == 0)
+        used = np.flatnonzero(~held)
+        if len(used) < 2:
+            raise EstimateError(f"{session.path(cameras_rel)}: too few photos left ({len(used)})")
+        used_cameras = [cameras[k] for k in used]
+
+        # Grid points and data lumispheres, chunk by chunk of base faces.
+        t0 = time.perf_counter()
+        step(0, 4, "grid points")
+        grid = grid_points(mesh, cameras=used_cameras, max_spacing_px=spacing_px)
+        step(1, 4, "depth images")
+        finest = (mesh.vertices[-1], mesh.faces[-1])
+        depths = depth_images(used_cameras, [finest, *occluders])
+        tolerance = default_depth_tolerance(grid, used_cameras)
+        timings["grid_s"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        photos = [load_photo(session.path(images[k]), cameras[k][0]) for k in used]
+        m0 = len(mesh.faces[0])
+        chunk_faces = max(1, int(np.ceil(m0 / 32)))
+        parts, totals = [], None
+        for first in range(0, m0, chunk_faces):
+            stop = min(m0, first + chunk_faces)
+            lumis, stats = gather(
+                grid,
+                used_cameras,
+                photos.__getitem__,
+                depths,
+                depth_tolerance_m=tolerance,
+                point_range=grid.point_range(first, stop),
+            )
+            parts.append(lumis)
+            s = stats.summary()
+            totals = s if totals is None else {k: totals[k] + s[k] for k in totals}
+            step(stop, m0, f"data lumispheres, base faces {stop}/{m0}")
+        del photos, depths
+        data = _concat(parts)
+        del parts
+        timings["gather_s"] = round(time.perf_counter() - t0, 1)
+
+        # Median removal, reflection, the skip test, then the method.
+        t0 = time.perf_counter()
+        basis = LumisphereBasis.build(subdivision)
+        medians, residual = median_and_reflect(data, grid.normals)
+        counts = np.diff(data.offsets)
+        rms = _residual_rms(residual)
+        diffuse = rms < diffuse_rms
+        fitted = np.flatnonzero(~diffuse & (counts > 0))
+        sub = residual.subset(fitted)
+        fit: dict = {}
+        n = grid.num_points
+        nv = len(basis.directions)
+        if len(fitted) == 0:  # every point diffuse or unseen: nothing to fit
+            fit = {
+                "fair": {"values": np.zeros((n, nv, 3), np.float32)},
+                "fq": {"codewords": np.zeros((1, nv, 3)), "indices": np.zeros(n, np.int64)},
+                "pfa": {
+                    "prototypes": np.zeros((dim + 1, nv, 3)),
+                    "coefficients": np.full((n, dim + 1), 1.0 / (dim + 1)),
+                },
+                "hybrid": {
+                    "prototypes": np.zeros((1, dim + 1, nv, 3)),
+                    "assignments": np.zeros(n, np.int64),
+                    "coefficients": np.full((n, dim + 1), 1.0 / (dim + 1)),
+                },
+            }[method]
+        elif method == "fair":
+            values = np.zeros((n, nv, 3), np.float32)
+            if len(fitted):
+                values[fitted] = fair(sub, basis, lam=lam)
+            fit["values"] = values
+        elif method == "fq":
+            book = quantize(
+                sub, basis, num_codewords=codewords, lam=lam, training_size=training_size
+            )
+            indices = np.zeros(n, np.int64)
+            if len(fitted):
+                indices[fitted], _ = project_codebook(sub, book, basis, lam=lam)
+            fit.update(codewords=book.codewords, indices=indices)
+        elif method == "pfa":
+            protos = principal_functions(
+                sub, basis, dim=dim, lam=lam, mu=mu, training_size=training_size
+            )
+            coefficients = np.zeros((n, dim + 1), np.float32)
+            coefficients[:, 0] = 1.0
+            if len(fitted):
+                coefficients[fitted], _ = project_prototypes(sub, protos, basis, lam=lam)
+            fit.update(prototypes=protos.prototypes, coefficients=coefficients)
+        else:
+            book = hybrid(
+                sub,
+                basis,
+                num_subspaces=codewords,
+                dim=dim,
+                lam=lam,
+                mu=mu,
+                training_size=training_size,
+            )
+            assignments = np.zeros(n, np.int64)
+            coefficients = np.zeros((n, dim + 1), np.float32)
+            coefficients[:, 0] = 1.0
+            if len(fitted):
+                a, c, _ = project_hybrid(sub, book, basis, lam=lam, mu=mu)
+                assignments[fitted], coefficients[fitted] = a, c
+            fit.update(
+                prototypes=book.prototypes, assignments=assignments, coefficients=coefficients
+            )
+        timings["fit_s"] = round(time.perf_counter() - t0, 1)
+        field = SurfaceLightField.from_fit(
+            method, basis, grid.normals, medians, diffuse | (counts == 0), fit, settings
+        )
+
+        # The report: the stored field rendered at held-out poses.
+        t0 = time.perf_counter()
+        base_of, corner_bary = finest_face_parameters(mesh)
+        renderer = ViewRenderer(finest[0], finest[1], base_of, corner_bary, grid, occluders)
+        held_idx = np.flatnonzero(held)
+        if len(held_idx) > max_heldout_views:
+            pick = np.linspace(0, len(held_idx) - 1, max_heldout_views).round().astype(int)
+            held_idx = held_idx[pick]
+        world = None
+        if session.path("ground_truth/world.json").exists() and session.path("rig.toml").exists():
+            world = _truth_camera(session)
+        per_view, sq_photo, sq_truth, num_px, num_px_truth = [], 0.0, 0.0, 0, 0
+        for k in held_idx:
+            intrinsics, world_from_cam = cameras[k]
+            view = renderer.render(field, basis, intrinsics, world_from_cam)
+            photo8 = np.round(
+                np.clip(_linear_to_srgb01(load_photo(session.path(images[k]), intrinsics)), 0, 1)
+                * 255
+            ).astype(np.uint8)
+            rendered8 = to_srgb8(view.linear)
+            mask = _interior(view.object_mask)
+            psnr, rms8 = psnr_db(rendered8, photo8, mask)
+            entry = {
+                "shot": shot_indices[k],
+                "image": images[k],
+                "pixels": int(mask.sum()),
+                "psnr_db": round(psnr, 3),
+                "rms": round(rms8, 3),
+            }
+            sq_photo += rms8**2 * mask.sum()
+            if world is not None:
+                truth8, truth_mask = world(shot_indices[k], intrinsics)
+                both = mask & truth_mask
+                psnr_t, _ = psnr_db(rendered8, truth8, both)
+                entry["psnr_truth_db"] = round(psnr_t, 3)
+                d = rendered8[both].astype(np.float64) - truth8[both].astype(np.float64)
+                sq_truth += float(np.sum(d**2)) / 3.0
+                num_px_truth += int(both.sum())
+            num_px += int(mask.sum())
+            per_view.append(entry)
+        timings["report_s"] = round(time.perf_counter() - t0, 1)
+
+        def psnr_of(mse):
+            return None if not num_px else round(10 * np.log10(255.0**2 / max(mse, 1e-12)), 3)
+
+        values_per_point = len(basis.directions) * 3
+        geometry_arrays = _geometry_arrays(mesh, grid)
+        bytes_color = field.color_bytes()
+        bytes_geometry = int(sum(a.nbytes for a in geometry_arrays.values()) + field.normals.nbytes)
+        bytes_faired = int(grid.num_points * values_per_point)
+        report = {
+            "schema": 1,
+            "method": method,
+            "settings": settings,
+            "num_grid_points": int(grid.num_points),
+            "num_photos_used": int(len(used)),
+            "num_photos_heldout": int(held.sum()),
+            "num_heldout_rendered": len(per_view),
+            "psnr_heldout_db": psnr_of(sq_photo / num_px) if num_px else None,
+            "rms_heldout": round(float(np.sqrt(sq_photo / num_px)), 3) if num_px else None,
+            "psnr_truth_db": psnr_of(sq_truth / num_px_truth) if num_px_truth else None,
+            "bytes_color": bytes_color,
+            "bytes_geometry": bytes_geometry,
+            "bytes_faired": bytes_faired,
+            "compression_ratio": round(bytes_faired / bytes_color, 2),
+            "points": {
+                "fitted": int(len(fitted)),
+                "diffuse_median_only": int(np.sum(diffuse & (counts > 0))),
+                "unseen": int(np.sum(counts == 0)),
+                # Median-only points skip the fit and the projection (the time saved
+                # shows in fit_s); they still hold a slot in the per-point arrays.
+            },
+            "samples": int(data.offsets[-1]),
+            "visibility": totals,
+            "depth_tolerance_m": tolerance,
+            "views": per_view,
+            "seconds": {**timings, "total_s": round(time.perf_counter() - started, 1)},
+        }
+        atomic_write_bytes(session.path(f"{out_dir}/slf.npz"), field.encode_npz(geometry_arrays))
+        atomic_write_json(session.path(f"{out_dir}/report.json"), report)
+        summary = {
+            "run": name,
+            "grid_points": report["num_grid_points"],
+            "photos_used": report["num_photos_used"],
+            "heldout": report["num_photos_heldout"],
+            "psnr_heldout_db": report["psnr_heldout_db"],
+            "psnr_truth_db": report["psnr_truth_db"],
+            "bytes_color": bytes_color,
+            "compression_ratio": report["compression_ratio"],
+            "diffuse_points": report["points"]["diffuse_median_only"],
+            "seconds": report["seconds"]["total_s"],
+        }
+        return StageOutput(
+            outputs=[f"{out_dir}/slf.npz", f"{out_dir}/report.json"], summary=summary
+        )
+
+    return run_stage(
+        session, f"estimate:{name}", settings, inputs, body, force=force, code_version=_code()
+    )
+
+
+def _linear_to_srgb01(linear: np.ndarray) -> np.ndarray:
+    from rigs._color import linear_to_srgb
+
+    return linear_to_srgb(linear)
+
+
+def _interior(mask: np.ndarray) -> np.ndarray:
+    """Object pixels whose 8 neighbours are object pixels too: silhouette pixels of a
+    photo mix object and background, a pixel-centre render cannot match them."""
+    inner = mask.copy()
+    inner[1:, :] &= mask[:-1, :]
+    inner[:-1, :] &= mask[1:, :]
+    inner[:, 1:] &= mask[:, :-1]
+    inner[:, :-1] &= mask[:, 1:]
+    inner[1:, 1:] &= mask[:-1, :-1]
+    inner[:-1, :-1] &= mask[1:, 1:]
+    inner[1:, :-1] &= mask[:-1, 1:]
+    inner[:-1, 1:] &= mask[1:, :-1]
+    return inner
+
+
+def _truth_camera(session: Session):
+    """A function shot -> (exact 8-bit sRGB image at pixel centres, object mask) for a
+    simulated session (the true pose of that shot, no noise)."""
+    from rigs.sim import SimCamera, build_world
+
+    rig = load_rig(session.path("rig.toml"))
+    world, _ = build_world(rig)
+    truth = json.loads(session.path(GT_CAMERAS).read_text())
+    poses = {int(s["index"]): np.asarray(s["world_from_cam"], np.float64) for s in truth["shots"]}
+    exposure = float(rig.camera.exposure)
+
+    def render(shot: int, intrinsics: CameraIntrinsics):
+        camera = SimCamera(world, intrinsics, samples_per_pixel=1, noise_sigma=0.0)
+        result = camera.render_linear(poses[shot], pixel_centres=True)
+        return to_srgb8(result.radiance * exposure), result.object_coverage > 0.5
+
+    return render
+
+
+def _geometry_arrays(mesh, grid) -> dict:
+    """Geometry stored beside the colour (and counted as ``bytes_geometry``): the base
+    mesh, every level's new vertex positions and parents, the grid layout and normals."""
+    out = {
+        "base_vertices": np.asarray(mesh.vertices[0], np.float32),
+        "base_faces": np.asarray(mesh.faces[0], np.int32),
+        "levels": np.array(len(mesh.faces) - 1, np.int32),
+        "face_resolution": np.asarray(grid.face_resolution, np.int32),
+    }
+    for level in range(1, len(mesh.faces)):
+        born = slice(len(mesh.vertices[level - 1]), len(mesh.vertices[level]))
+        out[f"vertices_{level}"] = np.asarray(mesh.vertices[level][born], np.float32)
+        out[f"parents_{level}"] = np.asarray(mesh.parents[level - 1], np.int32)
+    return out

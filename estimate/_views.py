@@ -1,0 +1,134 @@
+"""Views of an estimated surface light field, for the report: ray cast per pixel centre.
+
+Pass 1 (Wood et al. 2000, Sec. 5.1) here is one open3d ray cast per pixel against the
+finest subdivision mesh (plus the platform, which hides what it covers); the hit face
+and its barycentric coordinates give the base face and parameter point, hence the grid
+point (the light field is piecewise constant over texels, as in the paper). Pass 2
+evaluates the lumisphere at the reflected view direction. ``render/`` has the fast
+renderer; this one is the reference the report is computed with.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from rigs import CameraIntrinsics
+from rigs._color import linear_to_srgb
+
+from ._field import SurfaceLightField
+from ._grid import GridPoints, texel_of
+from ._lumisphere import LumisphereBasis
+
+__all__ = ["ViewRenderer", "psnr_db"]
+
+
+@dataclass
+class View:
+    """One rendered view.
+
+    Attributes
+    ----------
+    linear : (h, w, 3) float32, linear RGB (0 off the object)
+    object_mask : (h, w) bool, pixel centre ray hits the object first
+    point_idx : (h, w) int64, grid point per object pixel (-1 elsewhere)
+    """
+
+    linear: np.ndarray
+    object_mask: np.ndarray
+    point_idx: np.ndarray
+
+
+class ViewRenderer:
+    """Ray-casting renderer of grid-point light fields.
+
+    Parameters
+    ----------
+    finest_vertices : (n, 3) float64, world frame, metres
+    finest_faces : (m, 3) int
+    finest_base_face : (m,) int
+        The base face of every finest face.
+    finest_corner_bary : (m, 3, 3) float
+        Barycentric coordinates, in the base face, of each finest face's corners.
+    grid : GridPoints
+    occluders : list of ((v, 3), (f, 3)) meshes that hide the object (the platform)
+    """
+
+    def __init__(
+        self,
+        finest_vertices,
+        finest_faces,
+        finest_base_face,
+        finest_corner_bary,
+        grid: GridPoints,
+        occluders=(),
+    ):
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.object_id = self.scene.add_triangles(
+            o3d.core.Tensor(np.asarray(finest_vertices, np.float32)),
+            o3d.core.Tensor(np.asarray(finest_faces, np.uint32)),
+        )
+        for vertices, faces in occluders:
+            self.scene.add_triangles(
+                o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                o3d.core.Tensor(np.asarray(faces, np.uint32)),
+            )
+        self.base_face = np.asarray(finest_base_face, np.int64)
+        self.corner_bary = np.asarray(finest_corner_bary, np.float64)
+        self.grid = grid
+
+    def locate(self, intrinsics: CameraIntrinsics, world_from_cam: np.ndarray):
+        """Pass 1: per pixel centre, the grid point seen and the unit view direction.
+
+        Returns
+        -------
+        point_idx : (h, w) int64, -1 where the object is not the first hit
+        view_dirs : (h, w, 3) float64, from the surface towards the camera
+        """
+        h, w = intrinsics.height, intrinsics.width
+        v, u = np.mgrid[0:h, 0:w]
+        rays_cam = intrinsics.pixel_rays(np.stack([u.ravel(), v.ravel()], 1).astype(np.float64))
+        rays_cam /= np.linalg.norm(rays_cam, axis=1, keepdims=True)
+        rays = rays_cam @ np.asarray(world_from_cam)[:3, :3].T
+        origins = np.broadcast_to(np.asarray(world_from_cam)[:3, 3], rays.shape)
+        cast = self.scene.cast_rays(
+            o3d.core.Tensor(np.concatenate([origins, rays], 1).astype(np.float32))
+        )
+        geometry = cast["geometry_ids"].numpy().astype(np.int64)
+        hit = geometry == self.object_id
+        face = cast["primitive_ids"].numpy().astype(np.int64)[hit]
+        uv = cast["primitive_uvs"].numpy().astype(np.float64)[hit]
+        local = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
+        bary = np.einsum("kc,kcj->kj", local, self.corner_bary[face])
+        point_idx = np.full(h * w, -1, np.int64)
+        point_idx[hit] = texel_of(self.grid, self.base_face[face], bary)
+        return point_idx.reshape(h, w), -rays.reshape(h, w, 3)
+
+    def render(
+        self,
+        field: SurfaceLightField,
+        basis: LumisphereBasis,
+        intrinsics: CameraIntrinsics,
+        world_from_cam: np.ndarray,
+    ) -> View:
+        """Both passes: the field seen from a camera (pixel centres, no antialiasing)."""
+        point_idx, view_dirs = self.locate(intrinsics, world_from_cam)
+        mask = point_idx >= 0
+        linear = np.zeros((*mask.shape, 3), np.float32)
+        linear[mask] = field.evaluate(basis, point_idx[mask], view_dirs[mask])
+        return View(linear, mask, point_idx)
+
+
+def to_srgb8(linear: np.ndarray) -> np.ndarray:
+    """Linear RGB to 8-bit sRGB, as a camera would store it."""
+    return np.round(linear_to_srgb(linear) * 255.0).astype(np.uint8)
+
+
+def psnr_db(a_srgb8: np.ndarray, b_srgb8: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """PSNR (dB, peak 255) and RMS (0-255) between two 8-bit images over masked pixels."""
+    diff = a_srgb8[mask].astype(np.float64) - b_srgb8[mask].astype(np.float64)
+    mse = float(np.mean(diff**2)) if diff.size else float("nan")
+    rms = float(np.sqrt(mse))
+    return (float("inf") if mse == 0 else 10.0 * np.log10(255.0**2 / mse)), rms

@@ -1,0 +1,116 @@
+"""slf-estimate on a small simulated session with its true geometry and cameras.
+
+Measured against the simulated world's exact radiance and against held-out photos.
+The PSNR floors are what this small session (160x120, 24 photos, 3 held out) reaches
+today, a few tenths of a dB below, so that a regression fails; they are far from what
+the paper's 600-photo sessions reach (see the README).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from capture import CaptureOptions, Session, run_capture
+from estimate import EstimateError, LumisphereBasis, read_slf_npz, run_estimate
+from estimate._cli import main as estimate_main
+from rigs import load_rig
+from tests.conftest import SMALL, write_rig
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("sim-estimate")
+    rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="24")
+    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=False))
+    return Session.open(folder / "session")
+
+
+def _estimate(session, method, **kw):
+    return run_estimate(
+        session,
+        method=method,
+        geometry="ground-truth",
+        base_faces=200,
+        levels=3,
+        spacing_px=2.0,
+        **kw,
+    )
+
+
+@pytest.fixture(scope="module")
+def pfa(session):
+    return _estimate(session, "pfa", dim=2)
+
+
+def test_report_has_the_issue_fields_and_they_add_up(session, pfa):
+    report = json.loads(session.path(f"estimate/{pfa.summary['run']}/report.json").read_text())
+    assert report["method"] == "pfa" and report["settings"]["dim"] == 2
+    assert report["num_photos_heldout"] == 3 and report["num_photos_used"] == 21
+    points = report["points"]
+    assert (
+        points["fitted"] + points["diffuse_median_only"] + points["unseen"]
+        == (report["num_grid_points"])
+    )
+    assert report["bytes_faired"] == report["num_grid_points"] * 258 * 3
+    assert report["compression_ratio"] == pytest.approx(
+        report["bytes_faired"] / report["bytes_color"], rel=1e-2
+    )
+    assert report["compression_ratio"] > 20
+    v = report["visibility"]  # every (point, photo) pair counted once, by its outcome
+    outcomes = ("backfacing", "frustum", "edge", "occluded", "off_surface", "kept")
+    assert sum(v[k] for k in outcomes) == v["num_points"] * report["num_photos_used"]
+    assert v["kept"] == report["samples"] and v["num_points"] == report["num_grid_points"]
+
+
+def test_pfa_against_truth_and_held_out_photos(pfa):
+    # Measured: 24.02 dB held out, 24.01 dB against the exact radiance (the median
+    # alone: 23.1 and 23.2).
+    assert pfa.summary["psnr_heldout_db"] > 23.7
+    assert pfa.summary["psnr_truth_db"] > 23.7
+
+
+def test_the_stored_field_renders_the_reported_psnr(session, pfa):
+    """slf.npz read back gives the same images: the report is computed from what is
+    stored, not from the float fit."""
+    run = pfa.summary["run"]
+    field, geometry = read_slf_npz(session.path(f"estimate/{run}/slf.npz"))
+    assert field.method == "pfa" and field.num_points == pfa.summary["grid_points"]
+    assert geometry["base_faces"].shape[1] == 3
+    basis = LumisphereBasis.build(field.subdivision)
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, field.num_points, 1000)
+    dirs = rng.normal(size=(1000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    values = field.evaluate(basis, idx, dirs)
+    assert values.shape == (1000, 3) and np.all(np.isfinite(values)) and np.all(values >= 0)
+    medians_only = field.diffuse[idx]
+    from rigs._color import srgb_to_linear
+
+    np.testing.assert_allclose(
+        values[medians_only],
+        srgb_to_linear(field.medians_srgb[idx[medians_only]] / 255.0),
+        atol=1e-6,
+    )
+
+
+def test_fq_beats_the_median_alone(session):
+    fq = _estimate(session, "fq", codewords=16)
+    # Every point forced onto the median-only path: the diffuse texture alone.
+    median = _estimate(session, "fq", codewords=16, diffuse_rms=1e9)
+    assert median.summary["diffuse_points"] > 0.8 * median.summary["grid_points"]
+    # Measured: FQ 24.44 dB, the median alone 23.19 dB against the truth.
+    assert fq.summary["psnr_truth_db"] > median.summary["psnr_truth_db"] + 0.8
+    skipped = _estimate(session, "fq", codewords=16)
+    assert skipped.status == "skipped"  # same settings, inputs and code: not redone
+
+
+def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path):
+    with pytest.raises(EstimateError, match="--method: expected one of"):
+        run_estimate(session, method="svd")
+    with pytest.raises(EstimateError, match=r"reconstruct/cameras.json: not found"):
+        run_estimate(session, method="pfa")
+    assert estimate_main([str(session.root), "--spacing-px", "0"]) == 2
+    assert estimate_main([str(session.root), "--method", "pfa"]) == 1
