@@ -14,34 +14,38 @@ solve; nothing iterates to a tolerance except the Lloyd-type alternations themse
 
 Pointwise fairing: how it is solved
 -----------------------------------
-The paper minimises E_lambda per point with conjugate gradients. Three exact-or-iterative
-solvers were measured on 2000 points x 40 samples, s = 3 (V = 258), one core of the
-shared 2-core machine (``fair(..., method=...)``, all in this module):
+The paper minimises E_lambda per point with conjugate gradients. Three solvers were
+measured on 2000 points x 40 samples (upper hemisphere), s = 3 (V = 258), wall time on
+the shared 2-core machine with ``OPENBLAS_NUM_THREADS=1`` (``fair(..., method=...)``):
 
-============  ===============  ===============  =======================================
-method        lam = 1e-3       lam = 1e-1       what it solves
-============  ===============  ===============  =======================================
-``"kernel"``  0.33 s           0.33 s           (m_i + 1)^2 saddle system per point
-``"dense"``   12.0 s           12.0 s           V x V normal equations per point
-``"cg"``      4.2 s, 477 it.   1.4 s, 153 it.   V x V, Jacobi-preconditioned CG, 1e-8
-============  ===============  ===============  =======================================
+============  ================  ================  =====================================
+method        lam = 1e-3        lam = 1e-1        what it solves
+============  ================  ================  =====================================
+``"kernel"``  0.3-0.8 s         0.3-0.9 s         (m_i + 1)^2 saddle system per point
+``"dense"``   1.8-3.1 s         2.0-3.1 s         V x V normal equations per point
+``"cg"``      29 s, 317 it.     14 s, 144 it.     the same, Jacobi-preconditioned CG
+============  ================  ================  =====================================
 
-The kernel form is exact and 4-40 times faster than CG, and unlike CG its cost does not
-grow as lam shrinks (CG needs more iterations because a small lam leaves the unobserved
-directions weakly determined: the system's condition number grows like 1/lam). It uses
-that the thin-plate Gram T = Delta^T Delta / V has exactly the constants as null space:
-with G = pinv(T) (one V x V matrix for all points), the minimiser is
-F = G A^T a + b 1 where (a, b) solve
+(CG to a relative residual of 1e-8 still differs from the exact solution by 3.5e-5 at
+lam = 1e-3. With OpenBLAS's default threads on the loaded machine the dense solves took
+52 s: small LAPACK calls suffer badly from thread oversubscription.) The kernel form is
+exact, 3-6 times faster than the dense solves and 20-50 times faster than CG, whose
+iteration count grows as lam shrinks (a small lam leaves the unobserved directions
+weakly determined, so the condition number grows like 1/lam). It uses that the
+thin-plate Gram T = Delta^T Delta / V has exactly the constants as null space: with
+G = pinv(T) (one V x V matrix for all points), the minimiser is F = G A^T a + b 1 where
+(a, b) solve
 
     [ A G A^T + m lam I   1 ] [a]   [c]
     [ 1^T                 0 ] [b] = [0],
 
 A (m x V) being the sparse barycentric design matrix of the point's samples (rows sum to
-1). This is the smoothing-spline / kriging form of the same minimisation, derived from its
-stationarity condition; it is m + 1 unknowns per channel instead of V. When a point has
-more samples than about V / 2 the dense V x V normal equations are cheaper, and
-``method="auto"`` (the default) switches per point. Zero-sample points get the zero
-function (E_dist is 0 and every constant minimises E_thin).
+1). This is the smoothing-spline / kriging form of the same minimisation, derived from
+its stationarity condition; it has m + 1 unknowns per channel instead of V. Its cost
+grows like m^3, and from about 0.4 V samples per point (measured: 100 for V = 258) the
+dense V x V normal equations are cheaper; ``method="auto"`` (the default) switches per
+point. Zero-sample points get the zero function (E_dist is 0 and every constant
+minimises E_thin).
 
 FQ, PFA and the hybrid: one engine
 ----------------------------------
@@ -61,6 +65,15 @@ coefficients, one exact linear solve of size QV shared by the three colour chann
 K = 1 this is exactly the paper's PFA objective (Sec. 4.6), fitted by exact alternation
 instead of the paper's non-linear CG; for Q = 1 it is the paper's FQ (Sec. 4.5). Each
 step cannot increase J, so the recorded energy history is non-increasing.
+
+Both steps only need, per point, the sufficient statistics of its samples: G = A^T A
+(which couples only vertices sharing a triangle, so it is stored on the V + E vertex
+pairs: 1026 numbers for s = 3), b = A^T c and c0 = sum |c|^2, since
+sum_j |F(w_j) - c_j|^2 = <F, G F> - 2 <F, b> + c0. Projecting n points onto K codewords is
+then two dense matrix products, (n x 1026) (1026 x K) and (n x 3V) (3V x K), instead of
+evaluating K lumispheres at every sample (15 times faster at K = 256). A training set's
+statistics are computed once and kept (up to 512 MB); all-points projections compute
+them chunk by chunk.
 
 Codebooks grow by splitting (Sec. 4.5): after convergence the highest-distortion
 subspaces are cloned. FQ perturbs the clone by small random noise; a subspace with Q > 1
@@ -569,7 +582,7 @@ def fair(
     lumis : DataLumispheres, n points
     basis : LumisphereBasis
     lam : float > 0, weight of E_thin
-    method : "auto" (kernel form for points with fewer than V/2 samples, dense normal
+    method : "auto" (kernel form for points with fewer than 0.4 V samples, dense normal
         equations otherwise), "kernel", "dense" (both exact) or "cg" (the paper's
         conjugate gradients, Jacobi preconditioned; for comparison)
     cg_tolerance, cg_max_iterations : stopping rule of "cg" (relative residual)
@@ -601,8 +614,10 @@ def fair(
 
 
 def _kernel_limit(basis: LumisphereBasis) -> int:
-    """Sample count from which the V x V normal equations beat the kernel form."""
-    return max(basis.num_vertices // 2, 8)
+    """Sample count from which the V x V normal equations beat the kernel form: measured
+    at about 100 for V = 258 (kernel 0.8 ms per point at 80 samples, 2.2 ms at 130;
+    dense 1.1-1.2 ms whatever the count)."""
+    return max(int(0.4 * basis.num_vertices), 8)
 
 
 def _fair_samples(samples: _Samples, basis: LumisphereBasis, lam: float, *, method="auto"):
@@ -1009,7 +1024,7 @@ def _update_prototypes(
     rhs_sum = np.zeros((nb, q, v, 3))
     outer_sum = np.zeros((nb, q, q))
     max_points = max(1, _CHUNK_BYTES // (8 * (num_pairs + 3 * v) * 2))
-    for p0, p1 in _point_chunks(samples.offsets, max_samples=1 << 20, max_points=max_points):
+    for p0, p1 in _point_chunks(samples.offsets, max_samples=_OUTER_SAMPLES, max_points=max_points):
         lab = labels[p0:p1]
         slot = np.where(lab >= 0, local[np.where(lab >= 0, lab, 0)], -1)
         keep = np.flatnonzero(slot >= 0)
@@ -1065,8 +1080,13 @@ def _regular_simplex(q: int) -> np.ndarray:
 
 def _pca_simplex(samples: _Samples, basis: LumisphereBasis, q: int, lam: float) -> np.ndarray:
     """Initial PFA prototypes (q+1, V, 3): a regular simplex in the q leading principal
-    directions of the faired training lumispheres, centred at their mean and just large
-    enough to contain all their principal coordinates."""
+    directions of the faired training lumispheres, the smallest one (of its orientation)
+    that contains all their principal coordinates.
+
+    With unit vertices e_k (sum e_k = 0), y lies in the simplex of centre c and scale s
+    iff e_k . (y - c) >= -s / q for every k. The least s has all q+1 constraints tight
+    at m_k = min_i e_k . y_i: s = -q sum_k m_k / (q+1) and e_k . c = m_k + s / q.
+    """
     faired = _fair_samples(samples, basis, lam).reshape(samples.num_points, -1)
     mean = faired.mean(axis=0)
     if q == 0:
@@ -1077,9 +1097,10 @@ def _pca_simplex(samples: _Samples, basis: LumisphereBasis, q: int, lam: float) 
     axes = vectors[:, ::-1][:, :q].T
     coords = centred @ axes.T  # (T, q)
     vertices = _regular_simplex(q)
-    # barycentric coordinate k of y in the simplex of scale s: (1 + q e_k . y / s) / (q+1)
-    scale = max(float(np.max(-q * coords @ vertices.T, initial=0.0)), 1e-6)
-    protos = mean + scale * vertices @ axes
+    lowest = np.min(coords @ vertices.T, axis=0)  # m_k
+    scale = max(-q * float(lowest.sum()) / (q + 1), 1e-6)
+    centre = np.linalg.lstsq(vertices, lowest + scale / q, rcond=None)[0]
+    protos = mean + (centre + scale * vertices) @ axes
     return protos.reshape(q + 1, basis.num_vertices, 3)
 
 
@@ -1271,7 +1292,8 @@ class Codebook:
     ----------
     codewords : (K, V, 3) float32, lumisphere vertex values (median-removed, reflected
         frame), linear RGB
-    energy_history : mean training E_lambda after every Lloyd projection, non-increasing
+    energy_history : mean training E_lambda after every Lloyd projection (and after each
+        accepted relocation), non-increasing
     training_points : (T,) int64, the grid points trained on, or None
     """
 
@@ -1429,7 +1451,8 @@ class Prototypes:
     Attributes
     ----------
     prototypes : (q+1, V, 3) float32, lumisphere vertex values, linear RGB
-    energy_history : training objective after every projection, non-increasing
+    energy_history : training objective 1/T sum_i E_lambda + mu sum_k ||P_k - P_mean||^2
+        after every projection, non-increasing
     training_points : (T,) int64 or None
     """
 
@@ -1557,7 +1580,8 @@ class SubspaceCodebook:
     Attributes
     ----------
     prototypes : (K, q+1, V, 3) float32, linear RGB
-    energy_history : training objective after every projection, non-increasing
+    energy_history : training objective J (module docstring) after every projection and
+        accepted relocation, non-increasing
     training_points : (T,) int64 or None
     """
 

@@ -423,8 +423,8 @@ def _project(intrinsics: CameraIntrinsics, cam_from_world: np.ndarray, photo, po
     return intrinsics.project(cam), cam[:, 2]
 
 
-# Cosine of the largest angle between a held-on-mesh track's surface normal and the
-# direction to any camera that sees it (73 degrees).
+# A track held on the mesh must be seen by at least one of its cameras within this
+# cosine of its surface normal (73 degrees).
 _MIN_VIEW_COS = 0.3
 
 
@@ -472,15 +472,16 @@ def _plan_round(tracks, cam_from_world, intrinsics, surface, near_m, previous=No
     near = ok & (dist <= near_m)
     # Near the silhouette a feature is no fixed surface point: the outline slides over
     # the surface as the view changes, and held on the mesh such tracks pull every
-    # camera towards the object (1.8 mm on the simulated gantry). Tracks seen at a
-    # grazing angle from any of their photos are left out.
+    # camera towards the object. Tracks seen at a grazing angle from all of their
+    # photos are left out.
     centres = _inv(cam_from_world)[tracks.photo, :3, 3]
     view = centres - closest[tracks.track]
     view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
-    cos = np.einsum("ij,ij->i", view, normals[tracks.track])
-    min_cos = np.ones(tracks.num_tracks)
-    np.minimum.at(min_cos, tracks.track, cos)
-    grazing = near & (min_cos < _MIN_VIEW_COS)
+    # abs: a mesh's winding (hence its face normals) may point either way.
+    cos = np.abs(np.einsum("ij,ij->i", view, normals[tracks.track]))
+    max_cos = np.zeros(tracks.num_tracks)
+    np.maximum.at(max_cos, tracks.track, cos)
+    grazing = near & (max_cos < _MIN_VIEW_COS)
     return _Plan(ok & ~near, near & ~grazing, closest, normals)
 
 

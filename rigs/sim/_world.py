@@ -321,5 +321,4 @@ class World:
         """
         points = np.asarray(points, dtype=np.float64)
         surface = self.closest_surface(points)
-        # Shade the snapped point: one a hair inside the surface would shadow itself.
-        return self.shade(surface.geometry_ids, surface.primitive_ids, surface.points, directions)
+        return self.shade(surface.geometry_ids, surface.primitive_ids, points, directions)

@@ -206,7 +206,7 @@ def test_larger_lambda_trades_distance_for_smoothness(basis):
 def test_fairing_methods_agree_and_are_optimal(basis):
     rng = np.random.default_rng(3)
     truth = np.stack([smooth_function(basis, rng) for _ in range(5)])
-    # Counts below and above the kernel/dense switch (V / 2 = 33), and an empty point.
+    # Counts below and above the kernel/dense switch (0.4 V = 26), and an empty point.
     lumis = sample(basis, truth, [12, 0, 40, 150, 3], rng, upper=True)
     kernel = fair(lumis, basis, lam=LAM, method="kernel")
     dense = fair(lumis, basis, lam=LAM, method="dense")
@@ -267,8 +267,11 @@ def test_fq_recovers_four_functions(basis, four_functions):
     assert all(len(m) == 1 for m in mapping)
     mapping = np.array([m[0] for m in mapping])
     assert len(set(mapping.tolist())) == 4
-    # 1200 samples per codeword with 0.01 noise: every vertex value within 0.03.
-    assert np.max(np.abs(codebook.codewords[mapping] - truth)) < 0.03
+    # 1200 samples per codeword (about 20 per vertex) with colour noise sigma = 0.01:
+    # vertex values within sigma in RMS, the worst of the 792 within a few sigma.
+    error = codebook.codewords[mapping] - truth
+    assert np.sqrt(np.mean(error**2)) < 0.6 * NOISE
+    assert np.max(np.abs(error)) < 6 * NOISE
     # The reported energies are E_lambda of the chosen codewords.
     direct = energy(codebook.codewords[indices].astype(np.float64), lumis, basis, lam=LAM)
     np.testing.assert_allclose(energies, direct, rtol=1e-9, atol=1e-12)
@@ -283,23 +286,25 @@ def test_fq_codebook_size_need_not_be_a_power_of_two(basis, four_functions):
 
 
 def test_projection_chunking_does_not_change_results(basis, four_functions):
+    # Same assignments; energies equal up to the rounding of differently blocked matrix
+    # products (absolute 1e-14 on energies of order 1e-4, colours of order 1).
     _, _, lumis = four_functions
     codebook = quantize(lumis, basis, num_codewords=4, lam=LAM, max_relocations=0)
     whole = project_codebook(lumis, codebook, basis, lam=LAM)
     chunked = project_codebook(lumis, codebook, basis, lam=LAM, chunk_samples=7)
     np.testing.assert_array_equal(whole[0], chunked[0])
-    np.testing.assert_allclose(whole[1], chunked[1], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(whole[1], chunked[1], rtol=1e-12, atol=1e-14)
     prototypes = codebook.codewords[:3]
     whole = project_prototypes(lumis, prototypes, basis, lam=LAM)
     chunked = project_prototypes(lumis, prototypes, basis, lam=LAM, chunk_samples=11)
     np.testing.assert_allclose(whole[0], chunked[0], atol=1e-7)
-    np.testing.assert_allclose(whole[1], chunked[1], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(whole[1], chunked[1], rtol=1e-12, atol=1e-14)
     subspaces = codebook.codewords.reshape(2, 2, basis.num_vertices, 3)
     whole = project_hybrid(lumis, subspaces, basis, lam=LAM)
     chunked = project_hybrid(lumis, subspaces, basis, lam=LAM, chunk_samples=5)
     np.testing.assert_array_equal(whole[0], chunked[0])
     np.testing.assert_allclose(whole[1], chunked[1], atol=1e-7)
-    np.testing.assert_allclose(whole[2], chunked[2], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(whole[2], chunked[2], rtol=1e-12, atol=1e-14)
 
 
 # --------------------------------------------------------------------------------------
