@@ -1080,12 +1080,14 @@ def _regular_simplex(q: int) -> np.ndarray:
 
 def _pca_simplex(samples: _Samples, basis: LumisphereBasis, q: int, lam: float) -> np.ndarray:
     """Initial PFA prototypes (q+1, V, 3): a regular simplex in the q leading principal
-    directions of the faired training lumispheres, the smallest one (of its orientation)
-    that contains all their principal coordinates.
+    directions of the faired training lumispheres, centred at their mean and just large
+    enough to contain all their principal coordinates.
 
-    With unit vertices e_k (sum e_k = 0), y lies in the simplex of centre c and scale s
-    iff e_k . (y - c) >= -s / q for every k. The least s has all q+1 constraints tight
-    at m_k = min_i e_k . y_i: s = -q sum_k m_k / (q+1) and e_k . c = m_k + s / q.
+    Notes
+    -----
+    The smallest containing simplex of that orientation (not centred at the mean) was
+    tried too: on the simulated session of tests/system it converged to a worse optimum
+    (training J 8.63e-4 against 8.52e-4, held-out PSNR 23.7 against 24.2 dB).
     """
     faired = _fair_samples(samples, basis, lam).reshape(samples.num_points, -1)
     mean = faired.mean(axis=0)
@@ -1097,10 +1099,9 @@ def _pca_simplex(samples: _Samples, basis: LumisphereBasis, q: int, lam: float) 
     axes = vectors[:, ::-1][:, :q].T
     coords = centred @ axes.T  # (T, q)
     vertices = _regular_simplex(q)
-    lowest = np.min(coords @ vertices.T, axis=0)  # m_k
-    scale = max(-q * float(lowest.sum()) / (q + 1), 1e-6)
-    centre = np.linalg.lstsq(vertices, lowest + scale / q, rcond=None)[0]
-    protos = mean + (centre + scale * vertices) @ axes
+    # y lies in the simplex of scale s iff e_k . y >= -s / q for every unit vertex e_k.
+    scale = max(float(np.max(-q * coords @ vertices.T, initial=0.0)), 1e-6)
+    protos = mean + scale * vertices @ axes
     return protos.reshape(q + 1, basis.num_vertices, 3)
 
 
@@ -1130,6 +1131,7 @@ class _Engine:
         self.rng = rng
         self.chunk_samples = chunk_samples
         self.history: list[float] = []
+        self.max_extrapolation = 64.0
         samples.cache_statistics()
 
     def project(self, prototypes) -> _Projection:
@@ -1173,8 +1175,12 @@ class _Engine:
             history.append(proj.objective)
         for _ in range(self.max_iterations):
             updated = self.update(prototypes, proj.labels, proj.beta)
-            updated = self.reseed(updated, proj)
-            new = self.project(updated)
+            reseeded = self.reseed(updated, proj)
+            new = self.project(reseeded)
+            if reseeded is updated and prototypes.shape[1] > 1:
+                updated, new = self.extrapolate(prototypes, updated, new)
+            else:
+                updated = reseeded
             if history is not None:
                 history.append(new.objective)
             decrease = proj.objective - new.objective
@@ -1182,6 +1188,23 @@ class _Engine:
             if decrease <= self.tolerance * max(abs(proj.objective), 1e-300):
                 break
         return prototypes, proj
+
+    def extrapolate(self, old, updated, proj):
+        """Over-relaxation of a prototype step: with Q > 1 the alternation creeps (the
+        spring pulls the prototypes in, the hull constraint holds them), so the step is
+        doubled while that lowers J. Only improvements are kept: J stays monotone."""
+        if self.max_extrapolation < 2:
+            return updated, proj
+        step = updated - old
+        factor = 2.0
+        while factor <= self.max_extrapolation:
+            trial = old + factor * step
+            trial_proj = self.project(trial)
+            if not trial_proj.objective < proj.objective:
+                break
+            updated, proj = trial, trial_proj
+            factor *= 2.0
+        return updated, proj
 
     def _perturbation(self, prototypes, proj, s):
         members = proj.labels == s

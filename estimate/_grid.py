@@ -1,14 +1,16 @@
-"""Grid points: texel centres of per-base-face triangular textures (Wood et al. 2000, Sec. 2).
+"""Grid points: the lattice vertices of per-base-face triangular textures (Wood et al.
+2000, Sec. 2).
 
 Every base face f of K0 carries a triangular texture of resolution ``N_f``: its parameter
 domain (barycentric coordinates ``(b0, b1, b2)`` of the base face) is cut into the
-``N_f**2`` sub-triangles of the regular ``N_f``-subdivision, and the grid points are
-their centroids. In lattice coordinates ``x = N b1``, ``y = N b2`` row ``j`` (``j <= y <
-j + 1``) holds ``2 (N - j) - 1`` texels alternating upright ``(i, j), (i + 1, j), (i, j +
-1)`` (even index ``2i``, centroid ``(i + 1/3, j + 1/3)``) and inverted ``(i + 1, j), (i +
-1, j + 1), (i, j + 1)`` (odd index ``2i + 1``, centroid ``(i + 2/3, j + 2/3)``). Inside
-row ``j`` the texel of a point is ``floor(x) + floor(x + y - j)``, and row ``j`` starts at
-``j (2N - j)``: :func:`texel_of` maps any parameter point to its texel in O(1).
+``N_f**2`` sub-triangles of the regular ``N_f``-subdivision, and the grid points are the
+``(N_f + 1)(N_f + 2) / 2`` lattice vertices ``(b1, b2) = (i, j) / N_f``, row by row
+(row ``j`` holds ``i = 0 .. N_f - j`` and starts at ``j (N_f + 1) - j (j - 1) / 2``).
+The field is interpolated linearly over each sub-triangle: :func:`grid_weights` finds
+the three grid points around any parameter point and their weights in O(1). (An earlier
+layout put one grid point at each sub-triangle's centroid and held the field constant
+over it; on the small simulated session the interpolated lattice renders training views
+with a third of the error, see the README.)
 
 A grid point's position is the finest subdivision level evaluated at its parameter point:
 the finest face whose parameter triangle contains it (found by descending the 4-to-1
@@ -34,6 +36,7 @@ __all__ = [
     "grid_resolution",
     "locate_finest",
     "project_in_view",
+    "grid_weights",
     "texel_of",
     "to_camera",
 ]
@@ -51,9 +54,9 @@ class GridPoints:
         Unit, interpolated area-weighted vertex normals of the finest level.
     base_face : (n,) int32
     bary : (n, 3) float64
-        Barycentric coordinates in the base face (the texel centroid).
+        Barycentric coordinates in the base face (a lattice vertex).
     face_resolution : (m0,) int32
-        ``N_f``; base face f owns ``N_f**2`` grid points.
+        ``N_f``; base face f owns ``(N_f + 1)(N_f + 2) / 2`` grid points.
     face_offsets : (m0 + 1,) int64
         Grid points of base face f are rows ``face_offsets[f]:face_offsets[f + 1]``.
     finest_face : (n,) int64
@@ -186,22 +189,24 @@ def locate_finest(
 # -- texels -------------------------------------------------------------------------------
 
 
-def _texel_centroids(n: int) -> np.ndarray:
-    """(n*n, 3) barycentrics of the texel centroids of one base face, in texel order."""
-    rows = []
-    for j in range(n):
-        k = np.arange(2 * (n - j) - 1)
-        i = k // 2
-        odd = k % 2
-        x = i + np.where(odd == 1, 2 / 3, 1 / 3)
-        y = j + np.where(odd == 1, 2 / 3, 1 / 3)
-        rows.append(np.stack([x, y], 1))
-    xy = np.concatenate(rows) / n
-    return np.column_stack([1 - xy[:, 0] - xy[:, 1], xy[:, 0], xy[:, 1]])
+def _lattice(n: int) -> np.ndarray:
+    """((n+1)(n+2)/2, 3) barycentrics of the lattice vertices (i/n, j/n) of one base
+    face, row by row (row j holds i = 0..n-j)."""
+    rows = [np.stack([np.arange(n - j + 1), np.full(n - j + 1, j)], 1) for j in range(n + 1)]
+    ij = np.concatenate(rows)
+    # From integers, so that corners and edges are exact (b0 never -1e-17).
+    return np.column_stack([n - ij[:, 0] - ij[:, 1], ij[:, 0], ij[:, 1]]) / n
 
 
-def texel_of(grid: GridPoints, base_face: np.ndarray, bary: np.ndarray) -> np.ndarray:
-    """The grid point (texel) owning each parameter point.
+def _lattice_index(n, i, j):
+    """Row-major index of lattice vertex (i, j) in a face of resolution n."""
+    return j * (n + 1) - (j * (j - 1)) // 2 + i
+
+
+def grid_weights(
+    grid: GridPoints, base_face: np.ndarray, bary: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The three grid points around each parameter point and their linear weights.
 
     Parameters
     ----------
@@ -209,18 +214,22 @@ def texel_of(grid: GridPoints, base_face: np.ndarray, bary: np.ndarray) -> np.nd
     base_face : (k,) int
     bary : (k, 3) float64
         Barycentric coordinates in the base face; slightly outside values (rounding)
-        are clamped to the nearest texel of the face.
+        are clamped into the face.
 
     Returns
     -------
-    (k,) int64
-        Row of the grid point in ``grid``.
+    ids : (k, 3) int64
+        Rows of the grid points in ``grid`` (the lattice sub-triangle's corners).
+    weights : (k, 3) float64
+        Non-negative, summing to one.
 
     Notes
     -----
-    O(1) per point: row ``j = floor(N b2)``, index in the row ``floor(x) + floor(x + y -
-    j)`` with ``x = N b1``, ``y = N b2`` (module docstring). Points on a texel edge go
-    to either side consistently.
+    O(1) per point: with ``x = N b1``, ``y = N b2``, the cell is ``(floor x, floor y)``;
+    its lower (upright) triangle when the fractional parts sum to at most one, else the
+    upper one. The light field is interpolated linearly between grid points (the paper
+    holds it constant over a texel; PAPER.md Sec. 2 allows either, and interpolation
+    measures better: see the README).
     """
     base_face = np.asarray(base_face, np.int64)
     bary = np.asarray(bary, np.float64)
@@ -228,10 +237,32 @@ def texel_of(grid: GridPoints, base_face: np.ndarray, bary: np.ndarray) -> np.nd
     x = np.maximum(bary[:, 1], 0.0) * n
     y = np.maximum(bary[:, 2], 0.0) * n
     j = np.clip(np.floor(y).astype(np.int64), 0, n - 1)
-    yr = np.clip(y - j, 0.0, 1.0)
-    k = np.floor(x).astype(np.int64) + np.floor(x + yr).astype(np.int64)
-    k = np.clip(k, 0, 2 * (n - j) - 2)
-    return grid.face_offsets[base_face] + j * (2 * n - j) + k
+    i = np.clip(np.floor(x).astype(np.int64), 0, n - 1 - j)
+    fx = np.clip(x - i, 0.0, 1.0)
+    fy = np.clip(y - j, 0.0, 1.0)
+    upper = (fx + fy > 1.0) & (i + j <= n - 2)
+    base = grid.face_offsets[base_face]
+    ids = np.empty((len(n), 3), np.int64)
+    w = np.empty((len(n), 3))
+    lo = ~upper
+    ids[lo, 0] = _lattice_index(n[lo], i[lo], j[lo])
+    ids[lo, 1] = _lattice_index(n[lo], i[lo] + 1, j[lo])
+    ids[lo, 2] = _lattice_index(n[lo], i[lo], j[lo] + 1)
+    w[lo] = np.stack([1.0 - fx[lo] - fy[lo], fx[lo], fy[lo]], 1)
+    up = upper
+    ids[up, 0] = _lattice_index(n[up], i[up] + 1, j[up] + 1)
+    ids[up, 1] = _lattice_index(n[up], i[up], j[up] + 1)
+    ids[up, 2] = _lattice_index(n[up], i[up] + 1, j[up])
+    w[up] = np.stack([fx[up] + fy[up] - 1.0, 1.0 - fx[up], 1.0 - fy[up]], 1)
+    w = np.maximum(w, 0.0)
+    w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+    return ids + base[:, None], w
+
+
+def texel_of(grid: GridPoints, base_face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """The nearest grid point (largest weight of :func:`grid_weights`), (k,) int64."""
+    ids, w = grid_weights(grid, base_face, bary)
+    return ids[np.arange(len(ids)), np.argmax(w, axis=1)]
 
 
 # -- resolution ---------------------------------------------------------------------------
@@ -423,7 +454,10 @@ def grid_points(
 
     Notes
     -----
-    Wood et al. 2000, Sec. 2 (grid points at texel centres of per-base-face textures).
+    Wood et al. 2000, Sec. 2: per-base-face textures. Here the grid points are the
+    vertices of the face's regular N_f-subdivision in its parameter domain ((N_f+1)(N_f+2)/2
+    a face; points on a base edge exist once per face), and the field is interpolated
+    between them (:func:`grid_weights`).
     """
     m0 = len(mesh.faces[0])
     if resolution is None:
@@ -435,16 +469,16 @@ def grid_points(
     res = np.broadcast_to(np.asarray(resolution, np.int64), (m0,)).copy()
     if np.any(res < 1):
         raise ValueError(f"resolution: expected >= 1 per base face, found {res.min()}")
-    counts = res * res
+    counts = (res + 1) * (res + 2) // 2
     offsets = np.zeros(m0 + 1, np.int64)
     np.cumsum(counts, out=offsets[1:])
     base_face = np.repeat(np.arange(m0, dtype=np.int64), counts)
     bary = np.empty((int(offsets[-1]), 3))
     for n in np.unique(res):
         faces_n = np.flatnonzero(res == n)
-        centroids = _texel_centroids(int(n))
-        rows = (offsets[faces_n][:, None] + np.arange(n * n)[None, :]).ravel()
-        bary[rows] = np.tile(centroids, (len(faces_n), 1))
+        lattice = _lattice(int(n))
+        rows = (offsets[faces_n][:, None] + np.arange(len(lattice))[None, :]).ravel()
+        bary[rows] = np.tile(lattice, (len(faces_n), 1))
     finest, local = locate_finest(mesh, base_face, bary)
     v, f = mesh.vertices[-1], mesh.faces[-1]
     corners = f[finest]

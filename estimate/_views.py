@@ -19,7 +19,7 @@ from rigs import CameraIntrinsics
 from rigs._color import linear_to_srgb
 
 from ._field import SurfaceLightField
-from ._grid import GridPoints, texel_of
+from ._grid import GridPoints, grid_weights
 from ._lumisphere import LumisphereBasis
 
 __all__ = ["ViewRenderer", "psnr_db"]
@@ -33,7 +33,7 @@ class View:
     ----------
     linear : (h, w, 3) float32, linear RGB (0 off the object)
     object_mask : (h, w) bool, pixel centre ray hits the object first
-    point_idx : (h, w) int64, grid point per object pixel (-1 elsewhere)
+    point_idx : (h, w) int64, the nearest grid point per object pixel (-1 elsewhere)
     """
 
     linear: np.ndarray
@@ -80,12 +80,14 @@ class ViewRenderer:
         self.grid = grid
 
     def locate(self, intrinsics: CameraIntrinsics, world_from_cam: np.ndarray):
-        """Pass 1: per pixel centre, the grid point seen and the unit view direction.
+        """Pass 1: per pixel centre, the grid points around the surface point seen, their
+        weights, and the unit view direction.
 
         Returns
         -------
-        point_idx : (h, w) int64, -1 where the object is not the first hit
-        view_dirs : (h, w, 3) float64, from the surface towards the camera
+        mask : (h, w) bool, the object is the first hit
+        ids, weights : (k, 3) int64 and float64, for the k object pixels (row-major)
+        view_dirs : (k, 3) float64, from the surface towards the camera
         """
         h, w = intrinsics.height, intrinsics.width
         v, u = np.mgrid[0:h, 0:w]
@@ -102,9 +104,8 @@ class ViewRenderer:
         uv = cast["primitive_uvs"].numpy().astype(np.float64)[hit]
         local = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
         bary = np.einsum("kc,kcj->kj", local, self.corner_bary[face])
-        point_idx = np.full(h * w, -1, np.int64)
-        point_idx[hit] = texel_of(self.grid, self.base_face[face], bary)
-        return point_idx.reshape(h, w), -rays.reshape(h, w, 3)
+        ids, weights = grid_weights(self.grid, self.base_face[face], bary)
+        return hit.reshape(h, w), ids, weights, -rays[hit]
 
     def render(
         self,
@@ -113,11 +114,18 @@ class ViewRenderer:
         intrinsics: CameraIntrinsics,
         world_from_cam: np.ndarray,
     ) -> View:
-        """Both passes: the field seen from a camera (pixel centres, no antialiasing)."""
-        point_idx, view_dirs = self.locate(intrinsics, world_from_cam)
-        mask = point_idx >= 0
+        """Both passes: the field seen from a camera (pixel centres, no antialiasing),
+        interpolated linearly between the three grid points around each surface point."""
+        mask, ids, weights, view_dirs = self.locate(intrinsics, world_from_cam)
+        colour = np.zeros((len(ids), 3), np.float32)
+        for t in range(3):
+            colour += weights[:, t : t + 1].astype(np.float32) * field.evaluate(
+                basis, ids[:, t], view_dirs
+            )
         linear = np.zeros((*mask.shape, 3), np.float32)
-        linear[mask] = field.evaluate(basis, point_idx[mask], view_dirs[mask])
+        linear[mask] = colour
+        point_idx = np.full(mask.shape, -1, np.int64)
+        point_idx[mask] = ids[np.arange(len(ids)), np.argmax(weights, axis=1)]
         return View(linear, mask, point_idx)
 
 

@@ -317,7 +317,9 @@ def test_pfa_recovers_barycentric_coefficients(basis):
     t = np.concatenate([[0.0, 1.0], rng.uniform(0, 1, 148)])
     coef = np.stack([t, 1 - t], axis=1)
     lumis = sample(basis, np.einsum("nk,kvc->nvc", coef, ends), np.full(150, 30), rng)
-    result = principal_functions(lumis, basis, dim=1, lam=LAM, mu=1e-6)
+    # The spring makes the hull tight (any segment containing the data fits them as
+    # well); mu = 3e-4 pulls it in within the default iterations, biasing b by < 0.02.
+    result = principal_functions(lumis, basis, dim=1, lam=LAM, mu=3e-4)
     assert result.prototypes.shape == (2, basis.num_vertices, 3) and result.dim == 1
     assert_non_increasing(result.energy_history)
     got, energies = project_prototypes(lumis, result, basis, lam=LAM)

@@ -10,6 +10,7 @@ from estimate._grid import (
     finest_face_parameters,
     grid_points,
     grid_resolution,
+    grid_weights,
     locate_finest,
     project_in_view,
     texel_of,
@@ -82,46 +83,42 @@ def test_counts_offsets_and_texel_of_round_trip(mesh):
     m0 = len(mesh.faces[0])
     resolution = np.arange(1, m0 + 1)
     grid = grid_points(mesh, resolution=resolution)
-    assert grid.num_points == int(np.sum(resolution**2))
-    np.testing.assert_array_equal(np.diff(grid.face_offsets), resolution**2)
+    per_face = (resolution + 1) * (resolution + 2) // 2
+    assert grid.num_points == int(np.sum(per_face))
+    np.testing.assert_array_equal(np.diff(grid.face_offsets), per_face)
     for f in range(m0):
         start, stop = grid.point_range(f, f + 1)
         assert np.all(grid.base_face[start:stop] == f)
     np.testing.assert_allclose(grid.bary.sum(axis=1), 1.0)
-    assert grid.bary.min() > 0  # centroids are inside
+    assert grid.bary.min() >= 0  # lattice vertices, the face's corners included
     own = texel_of(grid, grid.base_face, grid.bary)
     np.testing.assert_array_equal(own, np.arange(grid.num_points))
+    ids, w = grid_weights(grid, grid.base_face, grid.bary)
+    assert np.allclose(w.max(axis=1), 1.0)  # a grid point interpolates to itself
 
 
-def test_every_parameter_point_maps_to_the_texel_that_contains_it(mesh):
-    grid = grid_points(mesh, resolution=5)
+def test_interpolation_weights_reproduce_the_parameter_point(mesh):
+    n = 5
+    grid = grid_points(mesh, resolution=n)
     rng = np.random.default_rng(0)
     k = 20000
     face = rng.integers(0, len(mesh.faces[0]), k)
     bary = rng.dirichlet([1, 1, 1], k)
-    texel = texel_of(grid, face, bary)
-    assert np.all(grid.base_face[texel] == face)
-    # The texel's triangle contains the point: its centroid is the nearest centroid of
-    # the same face in the lattice metric, within the texel's circumradius 2/3 of a step.
-    n = 5
-    d = (bary - grid.bary[texel])[:, 1:] * n
-    assert np.max(np.abs(d)) <= 2 / 3 + 1e-9
-    # Brute force on a few: the point's barycentrics in the texel triangle are >= 0.
-    for i in range(200):
-        x, y = bary[i, 1] * n, bary[i, 2] * n
-        cx, cy = grid.bary[texel[i], 1] * n, grid.bary[texel[i], 2] * n
-        fx, fy = cx - np.floor(cx), cy - np.floor(cy)
-        i0, j0 = np.floor(cx), np.floor(cy)
-        if fx < 0.5:  # upright: corners (i, j), (i+1, j), (i, j+1)
-            assert x >= i0 - 1e-12 and y >= j0 - 1e-12 and (x - i0) + (y - j0) <= 1 + 1e-12
-        else:  # inverted: corners (i+1, j), (i+1, j+1), (i, j+1)
-            assert x <= i0 + 1 + 1e-12 and y <= j0 + 1 + 1e-12
-            assert (x - i0) + (y - j0) >= 1 - 1e-12
-        assert fx == pytest.approx(fy)
+    ids, w = grid_weights(grid, face, bary)
+    assert np.all(grid.base_face[ids] == face[:, None])
+    assert w.min() >= 0 and np.allclose(w.sum(axis=1), 1.0)
+    # Linear precision: the weights of the corners give back the point exactly, and the
+    # corners are one lattice step apart (a sub-triangle of the face's N-subdivision).
+    np.testing.assert_allclose(np.einsum("kt,ktj->kj", w, grid.bary[ids]), bary, atol=1e-12)
+    steps = np.abs(np.diff(grid.bary[ids][:, [0, 1, 2, 0]], axis=1)[:, :, 1:]) * n
+    assert np.allclose(steps.max(axis=(1, 2)), 1.0)
     # Corners and edges of the face (rounding outside by 1e-12) stay in the face.
     edge = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [0.5, 0.5, 0], [-1e-12, 0.5, 0.5 + 1e-12]])
-    texel = texel_of(grid, np.zeros(len(edge), np.int64), edge)
-    assert np.all(grid.base_face[texel] == 0)
+    ids, w = grid_weights(grid, np.zeros(len(edge), np.int64), edge)
+    assert np.all(grid.base_face[ids] == 0)
+    np.testing.assert_allclose(
+        np.einsum("kt,ktj->kj", w, grid.bary[ids]), np.clip(edge, 0, None), atol=1e-9
+    )
 
 
 def test_grid_points_lie_on_the_finest_mesh(mesh):

@@ -2,8 +2,9 @@
 
 Measured against the simulated world's exact radiance and against held-out photos.
 The PSNR floors are what this small session (160x120, 24 photos, 3 held out) reaches
-today, a few tenths of a dB below, so that a regression fails; they are far from what
-the paper's 600-photo sessions reach (see the README).
+today, a few tenths of a dB below (FQ's gain over the median alone: 0.8 dB below), so
+that a regression fails; they are far from what the paper's 600-photo sessions reach
+(see the README).
 """
 
 from __future__ import annotations
@@ -66,10 +67,10 @@ def test_report_has_the_issue_fields_and_they_add_up(session, pfa):
 
 
 def test_pfa_against_truth_and_held_out_photos(pfa):
-    # Measured: 23.49 dB held out, 23.53 dB against the exact radiance (the median
-    # alone: 23.13 and 23.19; an earlier PFA fit reached 24.0).
-    assert pfa.summary["psnr_heldout_db"] > 23.3
-    assert pfa.summary["psnr_truth_db"] > 23.3
+    # Measured: 24.58 dB held out, 24.58 dB against the exact radiance (the median
+    # alone: 23.22 and 23.26).
+    assert pfa.summary["psnr_heldout_db"] > 24.3
+    assert pfa.summary["psnr_truth_db"] > 24.3
 
 
 def test_the_stored_field_renders_the_reported_psnr(session, pfa):
@@ -101,8 +102,8 @@ def test_fq_beats_the_median_alone(session):
     # Every point forced onto the median-only path: the diffuse texture alone.
     median = _estimate(session, "fq", codewords=16, diffuse_rms=1e9)
     assert median.summary["diffuse_points"] > 0.8 * median.summary["grid_points"]
-    # Measured: FQ 24.44 dB, the median alone 23.19 dB against the truth.
-    assert fq.summary["psnr_truth_db"] > median.summary["psnr_truth_db"] + 0.8
+    # Measured: FQ 26.06 dB, the median alone 23.26 dB against the truth.
+    assert fq.summary["psnr_truth_db"] > median.summary["psnr_truth_db"] + 2.0
     skipped = _estimate(session, "fq", codewords=16)
     assert skipped.status == "skipped"  # same settings, inputs and code: not redone
 
