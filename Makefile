@@ -33,6 +33,11 @@ lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
+# One BLAS thread per process: with OpenBLAS's default two threads the many small dense
+# solves of the estimate stage ran 10 to 30 times slower on this 2-core machine whenever
+# anything else was running (measured: FQ training 88 s against 11 s).
+export OPENBLAS_NUM_THREADS ?= 1
+
 test: setup lint
 	$(PY) -m pytest -q tests --ignore=tests/bench
 

@@ -3,17 +3,24 @@ surface light field (Wood et al. 2000, Sec. 4), and report its quality and size.
 
 from __future__ import annotations
 
-import argparse
-import sys
-from collections.abc import Sequence
+import os
 
-from capture import CaptureError, Session
-from capture._progress import ProgressPrinter
-from rigs import RigError
+# Before numpy loads: one BLAS thread. The fits are many small dense solves, and with
+# OpenBLAS's threads they ran 10 to 30 times slower whenever another process shared the
+# 2-core machine (FQ training 88 s against 11 s). Set the variable to override.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from ._field import METHODS
-from ._lumisphere import EstimateError
-from ._stages import run_estimate
+import argparse  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+
+from capture import CaptureError, Session  # noqa: E402
+from capture._progress import ProgressPrinter  # noqa: E402
+from rigs import RigError  # noqa: E402
+
+from ._field import METHODS  # noqa: E402
+from ._lumisphere import EstimateError  # noqa: E402
+from ._stages import run_estimate  # noqa: E402
 
 __all__ = ["main"]
 
@@ -22,7 +29,11 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="slf-estimate", description=__doc__.splitlines()[0])
     p.add_argument("session", help="session folder")
     p.add_argument("--method", choices=METHODS, default="pfa", help="default pfa")
-    p.add_argument("--codewords", type=int, default=256, help="FQ codebook size; hybrid: subspaces")
+    p.add_argument(
+        "--codewords",
+        type=int,
+        help="FQ codebook size (default 256); hybrid: number of subspaces (default 8)",
+    )
     p.add_argument("--dim", type=int, default=2, help="PFA / hybrid dimension q (default 2)")
     p.add_argument("--lambda", dest="lam", type=float, default=1e-3, help="thin-plate weight")
     p.add_argument("--mu", type=float, default=1e-3, help="PFA spring weight")
@@ -52,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = run_estimate(
             session,
             method=args.method,
-            codewords=args.codewords,
+            codewords=args.codewords or (8 if args.method == "hybrid" else 256),
             dim=args.dim,
             lam=args.lam,
             mu=args.mu,

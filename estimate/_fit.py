@@ -64,7 +64,12 @@ optimisation: per subspace, the prototypes minimising its members' energy for fi
 coefficients, one exact linear solve of size QV shared by the three colour channels. For
 K = 1 this is exactly the paper's PFA objective (Sec. 4.6), fitted by exact alternation
 instead of the paper's non-linear CG; for Q = 1 it is the paper's FQ (Sec. 4.5). Each
-step cannot increase J, so the recorded energy history is non-increasing.
+step cannot increase J, so the recorded energy history is non-increasing. With Q > 1
+plain alternation creeps (the spring pulls the prototypes in while the hull constraint
+holds them out), so each prototype step is over-relaxed, doubled while J still falls: on
+the simulated session of tests/system (grid points of commit f640b95) PFA (q = 2) then
+reaches J = 8.55e-4 in 50 iterations instead of 8.83e-4 (converged: 8.50e-4), 24.15 dB
+held-out PSNR against 24.02.
 
 Both steps only need, per point, the sufficient statistics of its samples: G = A^T A
 (which couples only vertices sharing a triangle, so it is stored on the V + E vertex
