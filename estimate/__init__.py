@@ -7,7 +7,12 @@ from ._fit import (
     DataLumispheres,
     Prototypes,
     SubspaceCodebook,
+    dist_energy,
     energy,
+    evaluate_faired,
+    evaluate_fq,
+    evaluate_hybrid,
+    evaluate_pfa,
     fair,
     hybrid,
     median_and_reflect,
@@ -16,10 +21,16 @@ from ._fit import (
     project_hybrid,
     project_prototypes,
     quantize,
+    thin_energy,
 )
 from ._gather import GatherStats, PhotoError, depth_images, gather, load_photo
-from ._grid import GridPoints, grid_points, texel_of
-from ._lumisphere import EstimateError, LumisphereBasis
+from ._grid import GridPoints, grid_points, grid_weights, texel_of
+from ._lumisphere import (
+    EstimateError,
+    LumisphereBasis,
+    direction_from_octahedron,
+    octahedron_from_direction,
+)
 from ._stages import run_estimate
 from ._views import ViewRenderer, psnr_db
 
@@ -37,13 +48,21 @@ __all__ = [
     "SurfaceLightField",
     "ViewRenderer",
     "depth_images",
+    "direction_from_octahedron",
+    "dist_energy",
     "energy",
+    "evaluate_faired",
+    "evaluate_fq",
+    "evaluate_hybrid",
+    "evaluate_pfa",
     "fair",
     "gather",
     "grid_points",
+    "grid_weights",
     "hybrid",
     "load_photo",
     "median_and_reflect",
+    "octahedron_from_direction",
     "principal_functions",
     "project_codebook",
     "project_hybrid",
@@ -54,4 +73,5 @@ __all__ = [
     "reflect",
     "run_estimate",
     "texel_of",
+    "thin_energy",
 ]
