@@ -747,3 +747,163 @@ class _Resection:
 
 def _subset(tracks: Tracks, keep: np.ndarray) -> Tracks:
     return Tracks(tracks.photo[keep], tracks.pixel[keep], tracks.track[keep], tracks.num_tracks)
+
+
+# -- observations re-measured on the mesh ----------------------------------------------------
+
+
+def _bilinear_with_gradient(images: np.ndarray, index: np.ndarray, u: np.ndarray, v: np.ndarray):
+    """Bilinear samples of ``images[index]`` at (u, v) and their u, v derivatives.
+
+    images : (n, h, w) float32; index, u, v : same shape (...); outside is clamped.
+    """
+    _, h, w = images.shape
+    u = np.clip(u, 0.0, w - 1.001)
+    v = np.clip(v, 0.0, h - 1.001)
+    u0 = np.floor(u).astype(np.int64)
+    v0 = np.floor(v).astype(np.int64)
+    fu, fv = u - u0, v - v0
+    i00 = images[index, v0, u0]
+    i01 = images[index, v0, u0 + 1]
+    i10 = images[index, v0 + 1, u0]
+    i11 = images[index, v0 + 1, u0 + 1]
+    top = i00 + fu * (i01 - i00)
+    bottom = i10 + fu * (i11 - i10)
+    value = top + fv * (bottom - top)
+    du = (1 - fv) * (i01 - i00) + fv * (i11 - i10)
+    dv = bottom - top
+    return value, du, dv
+
+
+def remeasure_on_mesh(
+    tracks: Tracks,
+    images: np.ndarray,
+    cam_from_world: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    surface: MeshSurface,
+    points: np.ndarray,
+    on_mesh: np.ndarray,
+    *,
+    half_size: int = 5,
+    iterations: int = 10,
+    min_ncc: float = 0.8,
+    max_shift_px: float = 2.0,
+) -> tuple[Tracks, dict]:
+    """Re-measure the observations of on-mesh tracks by aligning patches warped
+    through the mesh's tangent plane; the reference (most frontal) view keeps its
+    keypoint.
+
+    SIFT finds a texture blob where its image is centred, and the image of a blob on a
+    curved surface is centred on different surface points from different views: on the
+    simulated gantry, triangulated keypoints sit 0.2 mm inside the object even with the
+    true poses, and every camera ends 2 mm too close. Here the surface points seen by a
+    square of pixels around the reference keypoint (ray cast onto the mesh) are
+    projected into every other view of the track, and a shift, gain and offset are
+    fitted (Gauss-Newton) so that the two photos agree on them: the foreshortening is
+    in the warp, not in the measurement.
+
+    Parameters
+    ----------
+    images : (n_photos, h, w) float32
+        Grey photos (any linear scale).
+    points, on_mesh : (t, 3), (t,) bool
+        The tracks' current points and which are held on the mesh (from
+        :func:`refine_poses`).
+
+    Returns
+    -------
+    tracks : Tracks
+        The same observations, re-measured where the alignment held; observations
+        whose alignment failed (correlation below ``min_ncc``, or a shift beyond
+        ``max_shift_px`` from the keypoint) are dropped.
+    stats : dict
+        Counts and the median change, pixels.
+    """
+    world_from_cam = _inv(cam_from_world)
+    # No blur first: blurring each photo in its own image space is a different blur on
+    # the surface in each view, the very bias this removes (a 1 px Gaussian raised the
+    # test's error from 0.09 to 0.13 px).
+    use = on_mesh & np.isfinite(points).all(axis=1)
+    closest, normals, _ = surface.closest(np.nan_to_num(points))
+    obs = np.flatnonzero(use[tracks.track])
+    track = tracks.track[obs]
+    photo = tracks.photo[obs]
+    rays = np.einsum(
+        "kij,kj->ki", world_from_cam[photo, :3, :3], intrinsics.pixel_rays(tracks.pixel[obs])
+    )
+    n = normals[track]
+    cos = np.abs(np.einsum("ij,ij->i", rays, n))
+    # Reference per track: its most frontal observation.
+    order = np.lexsort((-cos, track))
+    first = np.ones(len(order), bool)
+    first[1:] = track[order][1:] != track[order][:-1]
+    reference = np.full(tracks.num_tracks, -1, np.int64)
+    reference[track[order][first]] = obs[order][first]
+    ref_obs = reference[track]
+    is_ref = ref_obs == obs
+    others = np.flatnonzero(~is_ref)
+    # A square of pixels around the reference keypoint, cast onto the mesh: the surface
+    # points the reference photo sees there (not a tangent plane: its curvature would
+    # bias the warp the same way, a little).
+    r_photo = tracks.photo[ref_obs[others]]
+    g = np.arange(-half_size, half_size + 1, dtype=np.float64)
+    a, b = [x.ravel() for x in np.meshgrid(g, g)]
+    ref_uv = tracks.pixel[ref_obs[others]][:, None, :] + np.stack([a, b], 1)[None]  # (k, s, 2)
+    k, s_ = ref_uv.shape[:2]
+    r_rays = np.einsum(
+        "kij,ksj->ksi",
+        world_from_cam[r_photo, :3, :3],
+        intrinsics.pixel_rays(ref_uv.reshape(-1, 2)).reshape(k, s_, 3),
+    )
+    r_origin = np.broadcast_to(world_from_cam[r_photo, None, :3, 3], r_rays.shape)
+    t_hit = surface.cast(r_origin.reshape(-1, 3), r_rays.reshape(-1, 3)).reshape(k, s_)
+    patch = r_origin + np.nan_to_num(t_hit, posinf=0.0)[..., None] * r_rays  # (k, s, 3)
+    whole = np.isfinite(t_hit).all(axis=1)
+    anchor = patch[:, (len(a) - 1) // 2]  # the keypoint's own surface point
+
+    def project(photos, world_points):
+        cam = np.einsum("kij,ksj->ksi", cam_from_world[photos, :3, :3], world_points)
+        cam += cam_from_world[photos, None, :3, 3]
+        return intrinsics.project(cam)
+
+    ref_idx = np.broadcast_to(r_photo[:, None], ref_uv.shape[:2])
+    ref_val, _, _ = _bilinear_with_gradient(images, ref_idx, ref_uv[..., 0], ref_uv[..., 1])
+    o_photo = photo[others]
+    pred = project(o_photo, patch)  # (k, s, 2)
+    centre = project(o_photo, anchor[:, None, :])[:, 0]
+    shift = tracks.pixel[obs[others]] - centre  # start where the keypoint is
+    start = shift.copy()
+    gain = np.ones(len(others))
+    offset = np.zeros(len(others))
+    idx = np.broadcast_to(o_photo[:, None], pred.shape[:2])
+    for _ in range(iterations):
+        uv = pred + shift[:, None, :]
+        val, du, dv = _bilinear_with_gradient(images, idx, uv[..., 0], uv[..., 1])
+        r = val - (gain[:, None] * ref_val + offset[:, None])
+        J = np.stack([du, dv, -ref_val, -np.ones_like(ref_val)], axis=2)  # (k, s, 4)
+        H = np.einsum("ksi,ksj->kij", J, J) + 1e-9 * np.eye(4)
+        delta = -np.linalg.solve(H, np.einsum("ksi,ks->ki", J, r)[:, :, None])[:, :, 0]
+        shift += delta[:, :2]
+        gain += delta[:, 2]
+        offset += delta[:, 3]
+    uv = pred + shift[:, None, :]
+    val, _, _ = _bilinear_with_gradient(images, idx, uv[..., 0], uv[..., 1])
+    x = val - val.mean(axis=1, keepdims=True)
+    y = ref_val - ref_val.mean(axis=1, keepdims=True)
+    ncc = np.sum(x * y, axis=1) / np.maximum(
+        np.sqrt(np.sum(x * x, axis=1) * np.sum(y * y, axis=1)), 1e-12
+    )
+    moved = np.linalg.norm(shift - start, axis=1)
+    good = whole & np.isfinite(moved) & (ncc >= min_ncc) & (moved <= max_shift_px)
+    pixel = tracks.pixel.copy()
+    pixel[obs[others[good]]] = centre[good] + shift[good]
+    keep = np.ones(len(pixel), bool)
+    keep[obs[others[~good]]] = False
+    stats = {
+        "remeasured": int(good.sum()),
+        "dropped": int((~good).sum()),
+        "references": int(is_ref.sum()),
+        "median_change_px": float(np.median(moved[good])) if np.any(good) else float("nan"),
+    }
+    refined = Tracks(tracks.photo, pixel, tracks.track, tracks.num_tracks)
+    return _subset(refined, keep), stats

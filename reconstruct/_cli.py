@@ -40,6 +40,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh", help="cameras: mesh to register to (default reconstruct/merged.ply)")
     p.add_argument("--no-mesh", action="store_true", help="cameras: photos-only bundle adjustment")
     p.add_argument("--features", type=int, default=4000, help="cameras: SIFT keypoints per photo")
+    p.add_argument(
+        "--no-remeasure",
+        action="store_true",
+        help="cameras: keep the SIFT positions (skip the mesh-warped patch alignment)",
+    )
     p.add_argument("--force", action="store_true", help="rerun even if up to date")
     return p
 
@@ -88,6 +93,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     mesh=args.mesh,
                     no_mesh=args.no_mesh,
                     max_features=args.features,
+                    remeasure=not args.no_remeasure,
                     force=args.force,
                     progress=progress,
                 )

@@ -257,6 +257,7 @@ def run_cameras(
     no_mesh: bool = False,
     max_features: int = 4000,
     neighbours: int = 8,
+    remeasure: bool = True,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
@@ -271,6 +272,9 @@ def run_cameras(
         Mesh file (session-relative or absolute); default ``reconstruct/merged.ply``.
     no_mesh : bool
         Photos-only mode: bundle adjustment against the pose priors, no mesh.
+    remeasure : bool
+        With a mesh: after a first refinement, re-measure the object's observations by
+        aligning mesh-warped patches (:func:`remeasure_on_mesh`) and refine again.
     """
     import cv2
 
@@ -285,6 +289,7 @@ def run_cameras(
         coarse_placement,
         neighbour_pairs,
         refine_poses,
+        remeasure_on_mesh,
         triangulate,
     )
     from ._features import build_tracks, extract_features, match_photos
@@ -335,6 +340,7 @@ def run_cameras(
         "no_mesh": no_mesh,
         "max_features": max_features,
         "neighbours": neighbours,
+        "remeasure": bool(remeasure),
     }
 
     def body() -> StageOutput:
@@ -342,6 +348,7 @@ def run_cameras(
         timings = {}
         n = len(records)
         features = []
+        grey = np.zeros((n, intrinsics.height, intrinsics.width), np.float32)
         for k, record in enumerate(records):
             image = cv2.imread(str(session.path(record["image"])), cv2.IMREAD_GRAYSCALE)
             if image is None:
@@ -352,6 +359,7 @@ def run_cameras(
                     f"{intrinsics.height} (the intrinsics), found {image.shape[1]}x{image.shape[0]}"
                 )
             features.append(extract_features(image, max_features=max_features))
+            grey[k] = image
             if progress is not None:
                 progress(k + 1, n, f"features {k}")
         timings["features_s"] = round(time.perf_counter() - started, 1)
@@ -394,26 +402,41 @@ def run_cameras(
             kinematics = RigKinematics.from_config(rig.rig.kind, rig.kinematics)
             model = PoseModel("rig", kinematics, axes)
             params0 = model.initial(world_from_rig, None)
-            result = refine_poses(
-                tracks,
-                intrinsics,
-                model,
-                params0,
-                num_photos=n,
-                surface=surface,
-                progress=progress,
-            )
+            params_start = params0
         else:
             model = PoseModel("free")
             start = world_from_rig @ priors
-            result = refine_poses(
+            params_start = model.initial(None, start)
+        result = refine_poses(
+            tracks,
+            intrinsics,
+            model,
+            params_start,
+            num_photos=n,
+            surface=surface,
+            priors=None if surface is not None else priors,
+            progress=progress,
+        )
+        remeasured = None
+        if surface is not None and remeasure:
+            # Keypoints are biased on curved surfaces; re-measure against the mesh at the
+            # refined poses, then refine again (see remeasure_on_mesh).
+            tracks_mesh, remeasured = remeasure_on_mesh(
                 tracks,
+                grey,
+                _inv(result.world_from_cams),
+                intrinsics,
+                surface,
+                result.points,
+                result.on_mesh,
+            )
+            result = refine_poses(
+                tracks_mesh,
                 intrinsics,
                 model,
-                model.initial(None, start),
+                result.params,
                 num_photos=n,
                 surface=surface,
-                priors=None if surface is not None else priors,
                 progress=progress,
             )
         timings["refine_s"] = round(time.perf_counter() - t0, 1)
@@ -451,6 +474,7 @@ def run_cameras(
             "tracks": int(tracks.num_tracks),
             "tracks_on_mesh": int(result.on_mesh.sum()),
             "placement_fitness": None if placement_fitness is None else round(placement_fitness, 3),
+            "remeasured": remeasured,
             "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
             **timings,
             "seconds": round(time.perf_counter() - started, 1),

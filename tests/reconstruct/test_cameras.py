@@ -150,3 +150,96 @@ def test_cameras_stage_names_what_is_missing(tmp_path, small_rig_path):
         run_cameras(session)
     with pytest.raises(ReconstructError, match="--no-mesh is photos-only"):
         run_cameras(session, mode="rig", no_mesh=True)
+
+
+def _look_at(centre, eye):
+    """world_from_cam of a camera at ``eye`` looking at ``centre`` (+z forward, y down)."""
+    z = centre - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, y, z], 1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def test_remeasured_observations_land_on_the_true_projections(tmp_path):
+    """Photos of the simulated blob from two views 10 degrees apart: observations in
+    the second view, moved 0.7 px off the true projection of the surface point the
+    first view's pixel sees, come back to it (the alignment is against the truth)."""
+    from reconstruct._cameras import remeasure_on_mesh
+    from rigs.sim import SimCamera, build_world
+    from rigs.sim._camera import encode_photo
+    from tests.conftest import write_rig
+
+    rig = load_rig(
+        write_rig(tmp_path, "sim.toml", width="320", height="240", cx="159.5", cy="119.5")
+    )
+    world, _ = build_world(rig)
+    intrinsics = rig.intrinsics()
+    vertices, faces, _ = world.object_mesh
+    centre = world.object_center
+    surface = MeshSurface(vertices, faces)
+    poses = []
+    for azimuth in (0.0, np.radians(10.0)):
+        eye = centre + 0.55 * np.array([np.cos(azimuth), np.sin(azimuth), 0.3])
+        poses.append(_look_at(centre, eye))
+    poses = np.stack(poses)
+    camera = SimCamera(world, intrinsics, samples_per_pixel=4, noise_sigma=0.0)
+    grey = np.stack(
+        [
+            encode_photo(camera.render_linear(p), exposure=1.0, noise_sigma=0.0, rng=None)
+            .mean(axis=2)
+            .astype(np.float32)
+            for p in poses
+        ]
+    )
+    # Pixels of view 0 on the object, away from its outline; their surface points.
+    rng = np.random.default_rng(1)
+    pixels0 = np.column_stack([rng.uniform(120, 200, 300), rng.uniform(90, 150, 300)])
+    rays = intrinsics.pixel_rays(pixels0) @ poses[0][:3, :3].T
+    origins = np.broadcast_to(poses[0][:3, 3], rays.shape)
+    t_hit, normals = surface.cast(origins.copy(), rays, normals=True)
+    ok = np.isfinite(t_hit) & (np.abs(np.einsum("ij,ij->i", rays, normals)) > 0.7)
+    pixels0, points = pixels0[ok], origins[ok] + t_hit[ok, None] * rays[ok]
+    cam1 = points @ _inv(poses[1])[:3, :3].T + _inv(poses[1])[:3, 3]
+    truth1 = intrinsics.project(cam1)
+    k = len(points)
+    tracks = Tracks(
+        np.tile([0, 1], k),
+        np.stack([pixels0, truth1 + [0.5, -0.5]], 1).reshape(-1, 2),
+        np.repeat(np.arange(k), 2),
+        k,
+    )
+    remeasured, stats = remeasure_on_mesh(
+        tracks, grey, _inv(poses), intrinsics, surface, points, np.ones(k, bool)
+    )
+    assert stats["remeasured"] > 0.8 * k
+    # Per track, one view (the more frontal) keeps its pixel; the other must now show
+    # the surface point that pixel sees, at its true projection.
+    before = tracks.pixel.reshape(k, 2, 2)
+    both = np.bincount(remeasured.track, minlength=k) == 2  # a dropped view leaves one
+    assert both.sum() == stats["remeasured"]
+    kept_tracks = np.flatnonzero(both)
+    after = remeasured.pixel[both[remeasured.track]].reshape(-1, 2, 2)
+    errors = []
+    for row, t in enumerate(kept_tracks):
+        same = np.all(after[row] == before[t], axis=1)
+        assert same.sum() >= 1  # the reference is untouched
+        ref = int(np.flatnonzero(same)[0])
+        other = 1 - ref
+        ray = intrinsics.pixel_rays(after[row, ref][None]) @ poses[ref][:3, :3].T
+        hit = surface.cast(poses[ref][None, :3, 3].copy(), ray)
+        point = poses[ref][:3, 3] + hit[0] * ray[0]
+        cam = _inv(poses[other])[:3, :3] @ point + _inv(poses[other])[:3, 3]
+        errors.append(np.linalg.norm(intrinsics.project(cam[None])[0] - after[row, other]))
+    errors = np.array(errors)
+    # Before: 0.71 px off (the 0.5, -0.5 shift) where view 1 is re-measured, 0.71 px
+    # from the target where view 0 is. Measured after: median 0.088 px, 75th
+    # percentile 0.22, but a tail (90th percentile 0.79 px, mostly where view 1 is
+    # re-measured) of alignments that settle on a wrong shift; the bundle adjustment's
+    # robust loss and outlier rounds are what keep those out. Patch half-sizes 3 to 8
+    # and 30 iterations give the same median; a 1 px blur first makes it worse (0.13).
+    assert np.median(errors) < 0.12 and np.percentile(errors, 75) < 0.3
