@@ -49,7 +49,8 @@ demo: setup
 	$(VENV)/bin/slf-reconstruct demo-session register
 	$(VENV)/bin/slf-reconstruct demo-session merge
 	$(VENV)/bin/slf-reconstruct demo-session basemesh
-	@echo "demo: photos in demo-session/capture/images/, contact sheet demo-session/capture/contact-sheet.png, meshes in demo-session/reconstruct/, manifest demo-session/session.json"
+	$(VENV)/bin/slf-estimate demo-session --geometry ground-truth --method pfa
+	@echo "demo: photos in demo-session/capture/images/, contact sheet demo-session/capture/contact-sheet.png, meshes in demo-session/reconstruct/, light field and report in demo-session/estimate/, manifest demo-session/session.json"
 
 clean:
 	rm -rf $(VENV) demo-session bench-results .pytest_cache
