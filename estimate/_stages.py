@@ -332,6 +332,7 @@ def run_estimate(
 
         # Median removal, reflection, the skip test, then the method.
         t0 = time.perf_counter()
+        step(2, 4, f"fitting ({method})")
         basis = LumisphereBasis.build(subdivision)
         medians, residual = median_and_reflect(data, grid.normals)
         counts = np.diff(data.offsets)
@@ -403,6 +404,7 @@ def run_estimate(
         )
 
         # The report: the stored field rendered at held-out poses.
+        step(3, 4, "report: rendering held-out views")
         t0 = time.perf_counter()
         base_of, corner_bary = finest_face_parameters(mesh)
         renderer = ViewRenderer(finest[0], finest[1], base_of, corner_bary, grid, occluders)
