@@ -48,6 +48,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--spacing-px", type=float, default=1.0, help="grid spacing in the photos")
     p.add_argument("--base-faces", type=int, default=1000, help="ground-truth geometry: K0 faces")
     p.add_argument("--levels", type=int, default=4, help="ground-truth geometry: levels r")
+    p.add_argument(
+        "--training-size",
+        type=int,
+        default=10000,
+        help="FQ / PFA / hybrid: grid points the codebook is trained on (default 10000)",
+    )
     p.add_argument("--force", action="store_true", help="rerun even if up to date")
     return p
 
@@ -73,6 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             spacing_px=args.spacing_px,
             base_faces=args.base_faces,
             levels=args.levels,
+            training_size=args.training_size,
             force=args.force,
             progress=ProgressPrinter("estimate"),
         )

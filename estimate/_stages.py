@@ -81,6 +81,8 @@ def run_name(method: str, settings: dict) -> str:
     # Non-default settings name their own folder, so runs never overwrite each other.
     if settings["spacing_px"] != 1.0:
         parts.append(f"px{settings['spacing_px']:g}")
+    if settings["training_size"] != 10000:
+        parts.append(f"t{settings['training_size']}")
     if settings["diffuse_rms"] != DEFAULT_DIFFUSE_RMS:
         parts.append(f"d{settings['diffuse_rms']:g}")
     if settings["geometry"] == "ground-truth":
