@@ -181,9 +181,8 @@ class SurfaceLightField:
         w = reflect(np.asarray(view_dirs, np.float64)[active], self.normals[idx].astype(np.float64))
         w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
         if self.method == "fair":
-            values = self.arrays["values"]
-            rows = np.arange(len(idx))
-            residual = evaluate_faired(values[idx].astype(np.float32), basis, rows, w)
+            # No (k, V, 3) copy of the looked-up lumispheres: index the stored array.
+            residual = evaluate_faired(self.arrays["values"], basis, idx, w)
             # The faired values keep the median subtracted (see the stage).
         else:
             ids, weights = basis.locate(w)

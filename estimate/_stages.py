@@ -18,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from scipy import ndimage
 
 from capture import (
     Session,
@@ -34,6 +35,7 @@ from rigs._ply import PlyError, read_ply
 from ._field import METHODS, SurfaceLightField
 from ._fit import (
     DataLumispheres,
+    _segment_sum,
     fair,
     hybrid,
     median_and_reflect,
@@ -159,11 +161,7 @@ def _concat(parts: list[DataLumispheres]) -> DataLumispheres:
 def _residual_rms(lumis: DataLumispheres) -> np.ndarray:
     """(n,) RMS over samples and channels of the median-removed colours (0: no samples)."""
     counts = np.diff(lumis.offsets)
-    sq = np.add.reduceat(
-        np.concatenate([np.sum(lumis.colors.astype(np.float64) ** 2, axis=1), [0.0]]),
-        np.minimum(lumis.offsets[:-1], len(lumis.colors)),
-    )[: len(counts)]
-    sq = np.where(counts > 0, sq, 0.0)
+    sq = _segment_sum(np.sum(lumis.colors.astype(np.float64) ** 2, axis=1), counts)
     return np.sqrt(sq / np.maximum(3 * counts, 1))
 
 
@@ -342,64 +340,53 @@ def run_estimate(
         diffuse = rms < diffuse_rms
         fitted = np.flatnonzero(~diffuse & (counts > 0))
         sub = residual.subset(fitted)
-        fit: dict = {}
         n = grid.num_points
         nv = len(basis.directions)
-        if len(fitted) == 0:  # every point diffuse or unseen: nothing to fit
-            fit = {
-                "fair": {"values": np.zeros((n, nv, 3), np.float32)},
-                "fq": {"codewords": np.zeros((1, nv, 3)), "indices": np.zeros(n, np.int64)},
-                "pfa": {
-                    "prototypes": np.zeros((dim + 1, nv, 3)),
-                    "coefficients": np.full((n, dim + 1), 1.0 / (dim + 1)),
-                },
-                "hybrid": {
-                    "prototypes": np.zeros((1, dim + 1, nv, 3)),
-                    "assignments": np.zeros(n, np.int64),
-                    "coefficients": np.full((n, dim + 1), 1.0 / (dim + 1)),
-                },
-            }[method]
-        elif method == "fair":
+        # Per-point arrays for every point; the fitted ones are overwritten below, the
+        # diffuse and unseen ones keep a zero residual (median only).
+        indices = np.zeros(n, np.int64)
+        coefficients = np.zeros((n, dim + 1), np.float32)
+        coefficients[:, 0] = 1.0
+        empty = len(fitted) == 0  # every point diffuse or unseen: nothing to fit
+        if method == "fair":
             values = np.zeros((n, nv, 3), np.float32)
-            if len(fitted):
+            if not empty:
                 values[fitted] = fair(sub, basis, lam=lam)
-            fit["values"] = values
+            fit = {"values": values}
         elif method == "fq":
-            book = quantize(
-                sub, basis, num_codewords=codewords, lam=lam, training_size=training_size
-            )
-            indices = np.zeros(n, np.int64)
-            if len(fitted):
+            codebook = np.zeros((1, nv, 3))
+            if not empty:
+                book = quantize(
+                    sub, basis, num_codewords=codewords, lam=lam, training_size=training_size
+                )
+                codebook = book.codewords
                 indices[fitted], _ = project_codebook(sub, book, basis, lam=lam)
-            fit.update(codewords=book.codewords, indices=indices)
+            fit = {"codewords": codebook, "indices": indices}
         elif method == "pfa":
-            protos = principal_functions(
-                sub, basis, dim=dim, lam=lam, mu=mu, training_size=training_size
-            )
-            coefficients = np.zeros((n, dim + 1), np.float32)
-            coefficients[:, 0] = 1.0
-            if len(fitted):
+            prototypes = np.zeros((dim + 1, nv, 3))
+            if not empty:
+                protos = principal_functions(
+                    sub, basis, dim=dim, lam=lam, mu=mu, training_size=training_size
+                )
+                prototypes = protos.prototypes
                 coefficients[fitted], _ = project_prototypes(sub, protos, basis, lam=lam)
-            fit.update(prototypes=protos.prototypes, coefficients=coefficients)
+            fit = {"prototypes": prototypes, "coefficients": coefficients}
         else:
-            book = hybrid(
-                sub,
-                basis,
-                num_subspaces=codewords,
-                dim=dim,
-                lam=lam,
-                mu=mu,
-                training_size=training_size,
-            )
-            assignments = np.zeros(n, np.int64)
-            coefficients = np.zeros((n, dim + 1), np.float32)
-            coefficients[:, 0] = 1.0
-            if len(fitted):
+            prototypes = np.zeros((1, dim + 1, nv, 3))
+            if not empty:
+                book = hybrid(
+                    sub,
+                    basis,
+                    num_subspaces=codewords,
+                    dim=dim,
+                    lam=lam,
+                    mu=mu,
+                    training_size=training_size,
+                )
+                prototypes = book.prototypes
                 a, c, _ = project_hybrid(sub, book, basis, lam=lam, mu=mu)
-                assignments[fitted], coefficients[fitted] = a, c
-            fit.update(
-                prototypes=book.prototypes, assignments=assignments, coefficients=coefficients
-            )
+                indices[fitted], coefficients[fitted] = a, c
+            fit = {"prototypes": prototypes, "assignments": indices, "coefficients": coefficients}
         timings["fit_s"] = round(time.perf_counter() - t0, 1)
         field = SurfaceLightField.from_fit(
             method, basis, grid.normals, medians, diffuse | (counts == 0), fit, settings
@@ -421,10 +408,7 @@ def run_estimate(
         for k in held_idx:
             intrinsics, world_from_cam = cameras[k]
             view = renderer.render(field, basis, intrinsics, world_from_cam)
-            photo8 = np.round(
-                np.clip(_linear_to_srgb01(load_photo(session.path(images[k]), intrinsics)), 0, 1)
-                * 255
-            ).astype(np.uint8)
+            photo8 = to_srgb8(load_photo(session.path(images[k]), intrinsics))
             rendered8 = to_srgb8(view.linear)
             mask = _interior(view.object_mask)
             psnr, rms8 = psnr_db(rendered8, photo8, mask)
@@ -507,25 +491,10 @@ def run_estimate(
     )
 
 
-def _linear_to_srgb01(linear: np.ndarray) -> np.ndarray:
-    from rigs._color import linear_to_srgb
-
-    return linear_to_srgb(linear)
-
-
 def _interior(mask: np.ndarray) -> np.ndarray:
     """Object pixels whose 8 neighbours are object pixels too: silhouette pixels of a
     photo mix object and background, a pixel-centre render cannot match them."""
-    inner = mask.copy()
-    inner[1:, :] &= mask[:-1, :]
-    inner[:-1, :] &= mask[1:, :]
-    inner[:, 1:] &= mask[:, :-1]
-    inner[:, :-1] &= mask[:, 1:]
-    inner[1:, 1:] &= mask[:-1, :-1]
-    inner[:-1, :-1] &= mask[1:, 1:]
-    inner[1:, :-1] &= mask[:-1, 1:]
-    inner[:-1, 1:] &= mask[1:, :-1]
-    return inner
+    return ndimage.binary_erosion(mask, structure=np.ones((3, 3), bool), border_value=1)
 
 
 def _truth_camera(session: Session):
