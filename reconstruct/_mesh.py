@@ -276,8 +276,12 @@ def _snap(scene, points, directions, edge_len):
 
 
 def _unflip(v_new: np.ndarray, v_flat: np.ndarray, faces: np.ndarray, first_new: int) -> None:
-    """Move new vertices of flipped or degenerate faces back to their edge midpoints."""
-    for _ in range(3):
+    """Move new vertices of flipped or degenerate faces back to their edge midpoints,
+    until no face is flipped: each pass puts at least one vertex back, and a face whose
+    new vertices are all at their midpoints lies in its parent's plane, so this ends.
+    (It stopped after three passes once, and a merged bunny whose registration differed
+    in the last bits left two flipped faces at level 4.)"""
+    for _ in range(len(v_new) - first_new + 1):
         n_snap = _face_normals(v_new, faces)
         n_flat = _face_normals(v_flat, faces)
         area = np.linalg.norm(n_snap, axis=1)
