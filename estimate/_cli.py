@@ -54,8 +54,42 @@ def _parser() -> argparse.ArgumentParser:
         default=10000,
         help="FQ / PFA / hybrid: grid points the codebook is trained on (default 10000)",
     )
+    p.add_argument(
+        "--diffuse-rms",
+        type=float,
+        default=None,
+        metavar="RMS",
+        help="points whose median-removed samples have a lower RMS (linear) store the "
+        "median only (default 0.004; 0 fits every point)",
+    )
+    p.add_argument(
+        "--heldout-shots",
+        type=_shot_list,
+        default=None,
+        metavar="I,J,...",
+        help="hold out these shots instead of every K-th photo",
+    )
+    p.add_argument(
+        "--exclude-within",
+        type=float,
+        default=0.0,
+        metavar="DEG",
+        help="also leave out photos within DEG of a held-out one (Fig. 4 test; default 0)",
+    )
     p.add_argument("--force", action="store_true", help="rerun even if up to date")
     return p
+
+
+def _shot_list(text: str) -> list[int]:
+    try:
+        shots = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected shot indices separated by commas, found {text!r}"
+        ) from None
+    if not shots:
+        raise argparse.ArgumentTypeError("expected at least one shot index")
+    return shots
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -80,6 +114,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             base_faces=args.base_faces,
             levels=args.levels,
             training_size=args.training_size,
+            heldout_shots=args.heldout_shots,
+            **({} if args.diffuse_rms is None else {"diffuse_rms": args.diffuse_rms}),
+            exclude_within_deg=args.exclude_within,
             force=args.force,
             progress=ProgressPrinter("estimate"),
         )

@@ -3,7 +3,7 @@
 What is stored is what is evaluated: every report figure and every render reads the
 quantised arrays below, never the float fit that produced them.
 
-Storage (schema 1; the README documents every array):
+Storage (schema 2; the README documents every array):
 
 - medians: per grid point, 8-bit sRGB of the per-channel median (the "diffuse" map,
   Wood et al. 2000, Sec. 4.4), 3 bytes a point.
@@ -15,7 +15,12 @@ Storage (schema 1; the README documents every array):
 - ``fair``: per point its faired lumisphere, float16 (n, V, 3): the uncompressed
   reference.
 - every method: a bit per point, ``diffuse``: the point stores its median only (its
-  median-removed samples were within the noise), and evaluates to the median.
+  median-removed samples were within the noise, or no photo saw it), and evaluates to
+  the median.
+
+The per-point arrays (indices, coefficients, assignments, faired values) hold one row
+per *active* point (not ``diffuse``), in point order: a median-only point costs 3 bytes
+and a bit, nothing else. (Schema 1 kept a row for every point.)
 """
 
 from __future__ import annotations
@@ -34,7 +39,9 @@ from ._lumisphere import EstimateError, LumisphereBasis
 __all__ = ["METHODS", "SurfaceLightField", "read_slf_npz", "reflect"]
 
 METHODS = ("fair", "fq", "pfa", "hybrid")
-SCHEMA = 1
+SCHEMA = 2
+# Per-point arrays of each method: one row per active point.
+_PER_POINT = {"values", "indices", "coefficients", "assignments"}
 
 
 def reflect(directions: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -83,6 +90,16 @@ class SurfaceLightField:
     def __post_init__(self):
         if self.method not in METHODS:
             raise EstimateError(f"method: expected one of {METHODS}, found {self.method!r}")
+        self.diffuse = np.asarray(self.diffuse, bool)
+        num_active = int(np.count_nonzero(~self.diffuse))
+        for name, array in self.arrays.items():
+            if name in _PER_POINT and len(array) != num_active:
+                raise EstimateError(
+                    f"{self.method} {name}: expected one row per active point "
+                    f"({num_active} of {len(self.diffuse)}), found {len(array)}"
+                )
+        # Row of each point in the per-point arrays (-1: median only).
+        self._row = np.where(self.diffuse, -1, np.cumsum(~self.diffuse) - 1)
 
     @property
     def num_points(self) -> int:
@@ -103,10 +120,14 @@ class SurfaceLightField:
 
         Parameters
         ----------
+        diffuse : (n,) bool
+            Points that store their median only.
         fit : dict
-            ``fair``: ``values`` (n, V, 3); ``fq``: ``codewords``, ``indices``; ``pfa``:
-            ``prototypes``, ``coefficients`` (n, q+1); ``hybrid``: ``prototypes`` (K, q+1,
-            V, 3), ``assignments``, ``coefficients``.
+            ``fair``: ``values`` (a, V, 3); ``fq``: ``codewords``, ``indices`` (a,);
+            ``pfa``: ``prototypes``, ``coefficients`` (a, q+1); ``hybrid``:
+            ``prototypes`` (K, q+1, V, 3), ``assignments`` (a,), ``coefficients``; the
+            per-point arrays have one row per active point (a = count of ~diffuse), in
+            point order.
         """
         arrays: dict = {}
         if method == "fair":
@@ -145,7 +166,7 @@ class SurfaceLightField:
     # -- evaluation --------------------------------------------------------------------
 
     def _coefficients(self) -> np.ndarray:
-        b = self.arrays["coefficients"].astype(np.float32)
+        b = self.arrays["coefficients"].astype(np.float32)  # (a, q+1)
         total = b.sum(axis=1, keepdims=True)
         # All-zero rows cannot come from rounding a barycentric vector (its largest
         # entry is >= 1/(q+1)); guard anyway.
@@ -178,28 +199,29 @@ class SurfaceLightField:
         if not np.any(active):
             return out
         idx = point_idx[active]
+        row = self._row[idx]  # the active points' rows in the per-point arrays
         w = reflect(np.asarray(view_dirs, np.float64)[active], self.normals[idx].astype(np.float64))
         w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
         if self.method == "fair":
             # No (k, V, 3) copy of the looked-up lumispheres: index the stored array.
-            residual = evaluate_faired(self.arrays["values"], basis, idx, w)
+            residual = evaluate_faired(self.arrays["values"], basis, row, w)
             # The faired values keep the median subtracted (see the stage).
         else:
             ids, weights = basis.locate(w)
             if self.method == "fq":
                 codewords = self.arrays["codewords"]
-                k = self.arrays["indices"][idx].astype(np.int64)
+                k = self.arrays["indices"][row].astype(np.int64)
                 corners = codewords[k[:, None], ids].astype(np.float32)  # (k, 3, 3)
                 residual = np.einsum("kt,ktc->kc", weights, corners)
             else:
-                b = self._coefficients()[idx]  # (k, q+1)
+                b = self._coefficients()[row]  # (k, q+1)
                 if self.method == "pfa":
                     protos = self.arrays["prototypes"].astype(np.float32)  # (q+1, V, 3)
                     at = protos[:, ids]  # (q+1, k, 3 corners, 3)
                     residual = np.einsum("kt,jktc,kj->kc", weights, at, b)
                 else:
                     protos = self.arrays["prototypes"].astype(np.float32)  # (K, q+1, V, 3)
-                    s = self.arrays["assignments"][idx].astype(np.int64)
+                    s = self.arrays["assignments"][row].astype(np.int64)
                     j = np.arange(b.shape[1])[None, :, None]
                     corners = protos[s[:, None, None], j, ids[:, None, :]]  # (k, q+1, 3, 3)
                     residual = np.einsum("kt,kjtc,kj->kc", weights, corners, b)
@@ -209,7 +231,7 @@ class SurfaceLightField:
     # -- files -------------------------------------------------------------------------
 
     def encode_npz(self, geometry: dict) -> bytes:
-        """``slf.npz`` bytes (schema 1): this field plus the geometry arrays given."""
+        """``slf.npz`` bytes (schema 2): this field plus the geometry arrays given."""
         buffer = io.BytesIO()
         payload = {
             "schema": np.array(SCHEMA),
@@ -244,7 +266,10 @@ def read_slf_npz(path: str | Path) -> tuple[SurfaceLightField, dict]:
             if key not in data:
                 raise EstimateError(f"{path}: expected an array {key!r}, found none")
         if int(data["schema"]) != SCHEMA:
-            raise EstimateError(f"{path}: schema: expected {SCHEMA}, found {int(data['schema'])}")
+            raise EstimateError(
+                f"{path}: schema: expected {SCHEMA}, found {int(data['schema'])} (written by "
+                "another version: rerun slf-estimate with --force)"
+            )
         n = int(data["num_points"])
         arrays = {k[6:]: data[k] for k in data.files if k.startswith("color_")}
         geometry = {k[9:]: data[k] for k in data.files if k.startswith("geometry_")}

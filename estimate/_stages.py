@@ -87,6 +87,10 @@ def run_name(method: str, settings: dict) -> str:
         parts.append(f"t{settings['training_size']}")
     if settings["diffuse_rms"] != DEFAULT_DIFFUSE_RMS:
         parts.append(f"d{settings['diffuse_rms']:g}")
+    if settings.get("heldout_shots"):
+        parts.append("h" + "_".join(str(k) for k in settings["heldout_shots"]))
+    if settings.get("exclude_within_deg"):
+        parts.append(f"x{settings['exclude_within_deg']:g}")
     if settings["geometry"] == "ground-truth":
         parts.append("gt")
     return "-".join(parts)
@@ -182,6 +186,8 @@ def run_estimate(
     diffuse_rms: float = DEFAULT_DIFFUSE_RMS,
     training_size: int = 10000,
     max_heldout_views: int = 8,
+    heldout_shots: list[int] | None = None,
+    exclude_within_deg: float = 0.0,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
@@ -213,6 +219,12 @@ def run_estimate(
         its median only.
     max_heldout_views : int
         The report renders at most this many held-out photos (evenly chosen).
+    heldout_shots : list of int or None
+        Shot indices to hold out instead of every ``holdout``-th photo.
+    exclude_within_deg : float
+        Photos whose direction from the object's centre is within this angle of a
+        held-out photo's are left out of the estimate too (the paper's Fig. 4 test of
+        missing data); 0 leaves none out.
     """
     if method not in METHODS:
         raise EstimateError(f"--method: expected one of {METHODS}, found {method!r}")
@@ -229,6 +241,17 @@ def run_estimate(
         raise EstimateError(f"--lambda: expected >= 0, found {lam}")
     if holdout < 0 or holdout == 1:
         raise EstimateError(f"--holdout: expected 0 or >= 2, found {holdout}")
+    if not diffuse_rms >= 0:
+        raise EstimateError(f"--diffuse-rms: expected >= 0 (linear RGB), found {diffuse_rms}")
+    if not 0 <= exclude_within_deg < 180:
+        raise EstimateError(
+            f"--exclude-within: expected an angle in [0, 180) degrees, found {exclude_within_deg}"
+        )
+    heldout_shots = sorted({int(k) for k in heldout_shots}) if heldout_shots else None
+    if exclude_within_deg and holdout == 0 and not heldout_shots:
+        raise EstimateError(
+            "--exclude-within: needs held-out photos (--holdout or --heldout-shots)"
+        )
     settings = {
         "method": method,
         "codewords": int(codewords),
@@ -243,6 +266,10 @@ def run_estimate(
         "training_size": int(training_size),
         "max_heldout_views": int(max_heldout_views),
     }
+    if heldout_shots:
+        settings["heldout_shots"] = heldout_shots
+    if exclude_within_deg:
+        settings["exclude_within_deg"] = float(exclude_within_deg)
     if geometry == "ground-truth":
         settings.update(base_faces=int(base_faces), levels=int(levels))
         inputs = [GT_CAMERAS, GT_MESH]
@@ -290,9 +317,16 @@ def run_estimate(
                 size = float(np.linalg.norm(np.ptp(mesh.vertices[-1], axis=0)))
                 occluders.append(_platform_disc(world_from_rig, 3.0 * size))
         timings["geometry_s"] = round(time.perf_counter() - t0, 1)
-        num = len(cameras)
-        held = np.zeros(num, bool) if holdout == 0 else (np.arange(num) % holdout == 0)
-        used = np.flatnonzero(~held)
+        held, excluded = _heldout_photos(
+            cameras,
+            shot_indices,
+            mesh.vertices[-1],
+            holdout,
+            heldout_shots,
+            exclude_within_deg,
+            session.path(cameras_rel),
+        )
+        used = np.flatnonzero(~held & ~excluded)
         if len(used) < 2:
             raise EstimateError(f"{session.path(cameras_rel)}: too few photos left ({len(used)})")
         used_cameras = [cameras[k] for k in used]
@@ -340,18 +374,17 @@ def run_estimate(
         diffuse = rms < diffuse_rms
         fitted = np.flatnonzero(~diffuse & (counts > 0))
         sub = residual.subset(fitted)
-        n = grid.num_points
         nv = len(basis.directions)
-        # Per-point arrays for every point; the fitted ones are overwritten below, the
-        # diffuse and unseen ones keep a zero residual (median only).
-        indices = np.zeros(n, np.int64)
-        coefficients = np.zeros((n, dim + 1), np.float32)
-        coefficients[:, 0] = 1.0
-        empty = len(fitted) == 0  # every point diffuse or unseen: nothing to fit
+        # Per-point arrays hold the fitted points only; diffuse and unseen points store
+        # their median and a bit.
+        num_fitted = len(fitted)
+        indices = np.zeros(num_fitted, np.int64)
+        coefficients = np.zeros((num_fitted, dim + 1), np.float32)
+        empty = num_fitted == 0  # every point diffuse or unseen: nothing to fit
         if method == "fair":
-            values = np.zeros((n, nv, 3), np.float32)
+            values = np.zeros((num_fitted, nv, 3), np.float32)
             if not empty:
-                values[fitted] = fair(sub, basis, lam=lam)
+                values[:] = fair(sub, basis, lam=lam)
             fit = {"values": values}
         elif method == "fq":
             codebook = np.zeros((1, nv, 3))
@@ -360,7 +393,7 @@ def run_estimate(
                     sub, basis, num_codewords=codewords, lam=lam, training_size=training_size
                 )
                 codebook = book.codewords
-                indices[fitted], _ = project_codebook(sub, book, basis, lam=lam)
+                indices[:], _ = project_codebook(sub, book, basis, lam=lam)
             fit = {"codewords": codebook, "indices": indices}
         elif method == "pfa":
             prototypes = np.zeros((dim + 1, nv, 3))
@@ -369,7 +402,7 @@ def run_estimate(
                     sub, basis, dim=dim, lam=lam, mu=mu, training_size=training_size
                 )
                 prototypes = protos.prototypes
-                coefficients[fitted], _ = project_prototypes(sub, protos, basis, lam=lam)
+                coefficients[:], _ = project_prototypes(sub, protos, basis, lam=lam)
             fit = {"prototypes": prototypes, "coefficients": coefficients}
         else:
             prototypes = np.zeros((1, dim + 1, nv, 3))
@@ -385,7 +418,7 @@ def run_estimate(
                 )
                 prototypes = book.prototypes
                 a, c, _ = project_hybrid(sub, book, basis, lam=lam, mu=mu)
-                indices[fitted], coefficients[fitted] = a, c
+                indices[:], coefficients[:] = a, c
             fit = {"prototypes": prototypes, "assignments": indices, "coefficients": coefficients}
         timings["fit_s"] = round(time.perf_counter() - t0, 1)
         field = SurfaceLightField.from_fit(
@@ -447,6 +480,7 @@ def run_estimate(
             "num_grid_points": int(grid.num_points),
             "num_photos_used": int(len(used)),
             "num_photos_heldout": int(held.sum()),
+            "num_photos_excluded": int(excluded.sum()),
             "num_heldout_rendered": len(per_view),
             "psnr_heldout_db": psnr_of(sq_photo / num_px) if num_px else None,
             "rms_heldout": round(float(np.sqrt(sq_photo / num_px)), 3) if num_px else None,
@@ -460,7 +494,8 @@ def run_estimate(
                 "diffuse_median_only": int(np.sum(diffuse & (counts > 0))),
                 "unseen": int(np.sum(counts == 0)),
                 # Median-only points skip the fit and the projection (the time saved
-                # shows in fit_s); they still hold a slot in the per-point arrays.
+                # shows in fit_s) and store 3 bytes and a bit (the bytes saved show in
+                # bytes_color).
             },
             "samples": int(data.offsets[-1]),
             "visibility": totals,
@@ -489,6 +524,39 @@ def run_estimate(
     return run_stage(
         session, f"estimate:{name}", settings, inputs, body, force=force, code_version=_code()
     )
+
+
+def _heldout_photos(
+    cameras, shot_indices, surface_points, holdout, heldout_shots, exclude_within_deg, path
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which photos are held out, and which are left out of the estimate for being
+    within ``exclude_within_deg`` of a held-out one (seen from the object's centre).
+
+    Returns
+    -------
+    held, excluded : (num_photos,) bool each, disjoint
+    """
+    num = len(cameras)
+    if heldout_shots:
+        index = {int(s): k for k, s in enumerate(shot_indices)}
+        missing = [s for s in heldout_shots if s not in index]
+        if missing:
+            raise EstimateError(
+                f"--heldout-shots: shots {missing} are not usable photos of {path} "
+                f"(usable shots: {min(index)}..{max(index)}, {len(index)} in all)"
+            )
+        held = np.zeros(num, bool)
+        held[[index[s] for s in heldout_shots]] = True
+    else:
+        held = np.zeros(num, bool) if holdout == 0 else (np.arange(num) % holdout == 0)
+    excluded = np.zeros(num, bool)
+    if exclude_within_deg > 0:
+        centre = 0.5 * (surface_points.min(axis=0) + surface_points.max(axis=0))
+        dirs = np.stack([w[:3, 3] for _, w in cameras]) - centre
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        cos_limit = np.cos(np.radians(exclude_within_deg))
+        excluded = np.any(dirs @ dirs[held].T > cos_limit, axis=1) & ~held
+    return held, excluded
 
 
 def _interior(mask: np.ndarray) -> np.ndarray:

@@ -97,6 +97,36 @@ def test_the_stored_field_renders_the_reported_psnr(session, pfa):
     )
 
 
+def test_median_only_points_store_no_per_point_rows(session, pfa):
+    """Schema 2: the coefficients are stored for the fitted points only, so the colour
+    bytes are 3 a point plus a bit, plus q+1 bytes per fitted point, plus prototypes."""
+    run = pfa.summary["run"]
+    field, _ = read_slf_npz(session.path(f"estimate/{run}/slf.npz"))
+    report = json.loads(session.path(f"estimate/{run}/report.json").read_text())
+    n, active = field.num_points, int(np.count_nonzero(~field.diffuse))
+    assert active == report["points"]["fitted"] < n
+    assert field.arrays["coefficients"].shape == (active, 3)
+    expected = 3 * n + (n + 7) // 8 + 3 * active + field.arrays["prototypes"].nbytes
+    assert report["bytes_color"] == expected
+
+
+def test_fig4_cone_of_photos_left_out_around_a_held_out_view(session):
+    """The paper's Fig. 4 set-up: one held-out view, the photos near it removed too."""
+    kept = _estimate(session, "pfa", heldout_shots=[12])
+    cone = _estimate(session, "pfa", heldout_shots=[12], exclude_within_deg=40.0)
+    assert kept.summary["heldout"] == cone.summary["heldout"] == 1
+    report = json.loads(session.path(f"estimate/{cone.summary['run']}/report.json").read_text())
+    assert report["settings"]["heldout_shots"] == [12]
+    assert [v["shot"] for v in report["views"]] == [12]
+    excluded = report["num_photos_excluded"]
+    assert excluded >= 1 and report["num_photos_used"] == 24 - 1 - excluded
+    assert kept.summary["photos_used"] == 23
+    # Fewer nearby photos: the held-out view is predicted worse.
+    assert cone.summary["psnr_truth_db"] < kept.summary["psnr_truth_db"]
+    with pytest.raises(EstimateError, match=r"--heldout-shots: shots \[99\] are not usable"):
+        _estimate(session, "pfa", heldout_shots=[99])
+
+
 def test_fq_beats_the_median_alone(session):
     fq = _estimate(session, "fq", codewords=16)
     # Every point forced onto the median-only path: the diffuse texture alone.
@@ -115,3 +145,12 @@ def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path):
         run_estimate(session, method="pfa")
     assert estimate_main([str(session.root), "--spacing-px", "0"]) == 2
     assert estimate_main([str(session.root), "--method", "pfa"]) == 1
+    with pytest.raises(SystemExit) as usage:
+        estimate_main([str(session.root), "--heldout-shots", "a,b"])
+    assert usage.value.code == 2
+    with pytest.raises(EstimateError, match="--diffuse-rms: expected >= 0"):
+        run_estimate(session, method="pfa", geometry="ground-truth", diffuse_rms=-1.0)
+    with pytest.raises(EstimateError, match="--exclude-within: needs held-out photos"):
+        run_estimate(
+            session, method="pfa", geometry="ground-truth", holdout=0, exclude_within_deg=10.0
+        )
