@@ -13,6 +13,8 @@ compared with it, and on simulated sessions with the exact radiance too.
 from __future__ import annotations
 
 import json
+import shutil
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -160,6 +162,104 @@ def _concat(parts: list[DataLumispheres]) -> DataLumispheres:
         np.concatenate([p.colors for p in parts]),
         np.concatenate([p.photo_ids for p in parts]),
     )
+
+
+class _Spill:
+    """A scratch folder for one run's per-chunk residual samples, removed on exit
+    (also on an error or Ctrl-C); beside the outputs, not in /tmp, which may be small."""
+
+    def __init__(self, parent: Path):
+        self.parent = parent
+
+    def __enter__(self) -> _Spill:
+        self.parent.mkdir(parents=True, exist_ok=True)
+        self.folder = Path(tempfile.mkdtemp(prefix=".spill-", dir=self.parent))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+    def put(self, chunk: int, lumis: DataLumispheres) -> None:
+        np.savez(
+            self.folder / f"{chunk:04d}.npz",
+            offsets=lumis.offsets,
+            directions=lumis.directions,
+            colors=lumis.colors,
+            photo_ids=lumis.photo_ids,
+        )
+
+    def get(self, chunk: int) -> DataLumispheres:
+        with np.load(self.folder / f"{chunk:04d}.npz") as z:
+            return DataLumispheres(z["offsets"], z["directions"], z["colors"], z["photo_ids"])
+
+    def scratch_array(self, name: str, shape: tuple, dtype) -> np.ndarray:
+        """A disk-backed array (a large output, such as the faired values). The mapping
+        outlives the removal of the folder (POSIX), so the field may be used after it."""
+        return np.lib.format.open_memmap(self.folder / f"{name}.npy", "w+", dtype, shape)
+
+
+def _fit_chunks(
+    spill: _Spill, sizes: list[int], basis, *, method, codewords, dim, lam, mu, training_size
+) -> dict:
+    """The method on the fitted points of every chunk in ``spill`` (``sizes[c]`` points
+    in chunk c): codebooks and prototypes from a random training set drawn over all
+    chunks, then every chunk projected in turn. Per-point arrays in chunk order.
+    """
+    total = int(sum(sizes))
+    nv = basis.num_vertices
+    bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    chunks = [c for c in range(len(sizes)) if sizes[c]]
+    if method == "fair":
+        values = spill.scratch_array("values", (total, nv, 3), np.float16)
+        for c in chunks:
+            values[bounds[c] : bounds[c + 1]] = fair(spill.get(c), basis, lam=lam)
+        return {"values": values}
+    empty = {
+        "fq": lambda: {"codewords": np.zeros((1, nv, 3)), "indices": np.zeros(0, np.int64)},
+        "pfa": lambda: {
+            "prototypes": np.zeros((dim + 1, nv, 3)),
+            "coefficients": np.zeros((0, dim + 1)),
+        },
+        "hybrid": lambda: {
+            "prototypes": np.zeros((1, dim + 1, nv, 3)),
+            "assignments": np.zeros(0, np.int64),
+            "coefficients": np.zeros((0, dim + 1)),
+        },
+    }
+    if total == 0:  # every point diffuse or unseen: nothing to fit
+        return empty[method]()
+    # The training set: a random subset of all fitted points, gathered chunk by chunk.
+    rng = np.random.default_rng(0)
+    pick = (
+        np.arange(total)
+        if total <= training_size
+        else np.sort(rng.choice(total, size=int(training_size), replace=False))
+    )
+    train = _concat(
+        [
+            spill.get(c).subset(pick[(pick >= bounds[c]) & (pick < bounds[c + 1])] - bounds[c])
+            for c in chunks
+        ]
+    )
+    if method == "fq":
+        model = quantize(train, basis, num_codewords=codewords, lam=lam, training_size=None)
+        project = lambda part: (project_codebook(part, model, basis, lam=lam)[0],)  # noqa: E731
+        names, arrays = ("indices",), {"codewords": model.codewords}
+    elif method == "pfa":
+        model = principal_functions(train, basis, dim=dim, lam=lam, mu=mu, training_size=None)
+        project = lambda part: (project_prototypes(part, model, basis, lam=lam)[0],)  # noqa: E731
+        names, arrays = ("coefficients",), {"prototypes": model.prototypes}
+    else:
+        model = hybrid(
+            train, basis, num_subspaces=codewords, dim=dim, lam=lam, mu=mu, training_size=None
+        )
+        project = lambda part: project_hybrid(part, model, basis, lam=lam, mu=mu)[:2]  # noqa: E731
+        names, arrays = ("assignments", "coefficients"), {"prototypes": model.prototypes}
+    del train
+    parts = [project(spill.get(c)) for c in chunks]
+    for k, name in enumerate(names):
+        arrays[name] = np.concatenate([p[k] for p in parts])
+    return arrays
 
 
 def _residual_rms(lumis: DataLumispheres) -> np.ndarray:
@@ -342,88 +442,61 @@ def run_estimate(
         timings["grid_s"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
         photos = [load_photo(session.path(images[k]), cameras[k][0]) for k in used]
+        basis = LumisphereBasis.build(subdivision)
+        n = grid.num_points
         m0 = len(mesh.faces[0])
         chunk_faces = max(1, int(np.ceil(m0 / 32)))
-        parts, totals = [], None
-        for first in range(0, m0, chunk_faces):
-            stop = min(m0, first + chunk_faces)
-            lumis, stats = gather(
-                grid,
-                used_cameras,
-                photos.__getitem__,
-                depths,
-                depth_tolerance_m=tolerance,
-                point_range=grid.point_range(first, stop),
-            )
-            parts.append(lumis)
-            s = stats.summary()
-            totals = s if totals is None else {k: totals[k] + s[k] for k in totals}
-            step(stop, m0, f"data lumispheres, base faces {stop}/{m0}")
-        del photos, depths
-        data = _concat(parts)
-        del parts
-        timings["gather_s"] = round(time.perf_counter() - t0, 1)
+        ranges = [
+            grid.point_range(first, min(m0, first + chunk_faces))
+            for first in range(0, m0, chunk_faces)
+        ]
+        with _Spill(session.path("estimate")) as spill:
+            # Data lumispheres chunk by chunk of base faces; median removal, reflection
+            # and the skip test per chunk; only the fitted points' residual samples are
+            # kept, on disk, so memory follows the chunk, not the grid.
+            medians = np.zeros((n, 3), np.float32)
+            diffuse = np.zeros(n, bool)
+            counts = np.zeros(n, np.int64)
+            fitted_parts, totals = [], None
+            for c, (p0, p1) in enumerate(ranges):
+                lumis, stats = gather(
+                    grid,
+                    used_cameras,
+                    photos.__getitem__,
+                    depths,
+                    depth_tolerance_m=tolerance,
+                    point_range=(p0, p1),
+                )
+                medians[p0:p1], residual = median_and_reflect(lumis, grid.normals[p0:p1])
+                counts[p0:p1] = lumis.counts
+                diffuse[p0:p1] = _residual_rms(residual) < diffuse_rms
+                local = np.flatnonzero(~diffuse[p0:p1] & (lumis.counts > 0))
+                spill.put(c, residual.subset(local))
+                fitted_parts.append(p0 + local)
+                s = stats.summary()
+                totals = s if totals is None else {k: totals[k] + s[k] for k in totals}
+                step(p1, n, f"data lumispheres, grid points {p1}/{n}")
+            del photos, depths, lumis, residual
+            fitted = np.concatenate(fitted_parts)
+            timings["gather_s"] = round(time.perf_counter() - t0, 1)
 
-        # Median removal, reflection, the skip test, then the method.
-        t0 = time.perf_counter()
-        step(2, 4, f"fitting ({method})")
-        basis = LumisphereBasis.build(subdivision)
-        medians, residual = median_and_reflect(data, grid.normals)
-        counts = np.diff(data.offsets)
-        rms = _residual_rms(residual)
-        diffuse = rms < diffuse_rms
-        fitted = np.flatnonzero(~diffuse & (counts > 0))
-        sub = residual.subset(fitted)
-        nv = len(basis.directions)
-        # Per-point arrays hold the fitted points only; diffuse and unseen points store
-        # their median and a bit.
-        num_fitted = len(fitted)
-        indices = np.zeros(num_fitted, np.int64)
-        coefficients = np.zeros((num_fitted, dim + 1), np.float32)
-        empty = num_fitted == 0  # every point diffuse or unseen: nothing to fit
-        if method == "fair":
-            values = np.zeros((num_fitted, nv, 3), np.float32)
-            if not empty:
-                values[:] = fair(sub, basis, lam=lam)
-            fit = {"values": values}
-        elif method == "fq":
-            codebook = np.zeros((1, nv, 3))
-            if not empty:
-                book = quantize(
-                    sub, basis, num_codewords=codewords, lam=lam, training_size=training_size
-                )
-                codebook = book.codewords
-                indices[:], _ = project_codebook(sub, book, basis, lam=lam)
-            fit = {"codewords": codebook, "indices": indices}
-        elif method == "pfa":
-            prototypes = np.zeros((dim + 1, nv, 3))
-            if not empty:
-                protos = principal_functions(
-                    sub, basis, dim=dim, lam=lam, mu=mu, training_size=training_size
-                )
-                prototypes = protos.prototypes
-                coefficients[:], _ = project_prototypes(sub, protos, basis, lam=lam)
-            fit = {"prototypes": prototypes, "coefficients": coefficients}
-        else:
-            prototypes = np.zeros((1, dim + 1, nv, 3))
-            if not empty:
-                book = hybrid(
-                    sub,
-                    basis,
-                    num_subspaces=codewords,
-                    dim=dim,
-                    lam=lam,
-                    mu=mu,
-                    training_size=training_size,
-                )
-                prototypes = book.prototypes
-                a, c, _ = project_hybrid(sub, book, basis, lam=lam, mu=mu)
-                indices[:], coefficients[:] = a, c
-            fit = {"prototypes": prototypes, "assignments": indices, "coefficients": coefficients}
-        timings["fit_s"] = round(time.perf_counter() - t0, 1)
-        field = SurfaceLightField.from_fit(
-            method, basis, grid.normals, medians, diffuse | (counts == 0), fit, settings
-        )
+            t0 = time.perf_counter()
+            step(2, 4, f"fitting ({method}, {len(fitted)} points)")
+            fit = _fit_chunks(
+                spill,
+                [len(f) for f in fitted_parts],
+                basis,
+                method=method,
+                codewords=codewords,
+                dim=dim,
+                lam=lam,
+                mu=mu,
+                training_size=training_size,
+            )
+            timings["fit_s"] = round(time.perf_counter() - t0, 1)
+            field = SurfaceLightField.from_fit(
+                method, basis, grid.normals, medians, diffuse | (counts == 0), fit, settings
+            )
 
         # The report: the stored field rendered at held-out poses.
         step(3, 4, "report: rendering held-out views")
@@ -497,7 +570,7 @@ def run_estimate(
                 # shows in fit_s) and store 3 bytes and a bit (the bytes saved show in
                 # bytes_color).
             },
-            "samples": int(data.offsets[-1]),
+            "samples": int(counts.sum()),
             "visibility": totals,
             "depth_tolerance_m": tolerance,
             "views": per_view,
