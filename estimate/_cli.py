@@ -35,7 +35,14 @@ def _parser() -> argparse.ArgumentParser:
         help="FQ codebook size (default 256); hybrid: number of subspaces (default 8)",
     )
     p.add_argument("--dim", type=int, default=2, help="PFA / hybrid dimension q (default 2)")
-    p.add_argument("--lambda", dest="lam", type=float, default=1e-3, help="thin-plate weight")
+    p.add_argument(
+        "--lambda",
+        dest="lam",
+        type=_lambda,
+        default=None,
+        help="thin-plate weight, or 'auto' to choose it by photos left out of the fit "
+        "(default per method, measured: fair 3, fq 1, pfa 0.3, hybrid 1)",
+    )
     p.add_argument("--mu", type=float, default=1e-3, help="PFA spring weight")
     p.add_argument("--subdivision", type=int, default=3, help="lumisphere s (3: 258 vertices)")
     p.add_argument("--holdout", type=int, default=8, help="every K-th photo kept out (0: none)")
@@ -78,6 +85,15 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--force", action="store_true", help="rerun even if up to date")
     return p
+
+
+def _lambda(text: str) -> float | str:
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'auto', found {text!r}") from None
 
 
 def _shot_list(text: str) -> list[int]:

@@ -38,6 +38,10 @@ from ._field import METHODS, SurfaceLightField
 from ._fit import (
     DataLumispheres,
     _segment_sum,
+    evaluate_faired,
+    evaluate_fq,
+    evaluate_hybrid,
+    evaluate_pfa,
     fair,
     hybrid,
     median_and_reflect,
@@ -46,6 +50,7 @@ from ._fit import (
     project_hybrid,
     project_prototypes,
     quantize,
+    select_lambda,
 )
 from ._gather import check_photos, default_depth_tolerance, depth_images, gather, load_photo
 from ._grid import finest_face_parameters, grid_points
@@ -59,6 +64,15 @@ Progress = Callable[[int, int, str], None]
 # Linear RGB: about 1.2 times the simulated camera's noise (1 level in 8-bit sRGB is
 # 0.0033 linear at mid grey).
 DEFAULT_DIFFUSE_RMS = 0.004
+
+# Default thin-plate weight per method, measured (tests/bench/bench_estimate.py and the
+# README): on the simulated gantry, the held-out samples' error against lambda. Pointwise
+# fairing needs a strong prior (each point has some 36 samples, the nearest 6-10 degrees
+# from a held-out direction: at 1e-3 it overshoots, 0.34 RMS linear against the median's
+# 0.051); codebooks chosen per point overfit at small lambda too (FQ 256: 0.065 at 1e-3,
+# 0.038 at 1); PFA's three prototypes are fitted to all points and need less (0.034 at
+# 0.3, 0.036 at 1e-3). ``--lambda auto`` measures it per session instead.
+DEFAULT_LAMBDA = {"fair": 3.0, "fq": 1.0, "pfa": 0.3, "hybrid": 1.0}
 
 GT_CAMERAS = "ground_truth/cameras.json"
 GT_MESH = "ground_truth/mesh.ply"
@@ -80,7 +94,8 @@ def run_name(method: str, settings: dict) -> str:
         parts.append(f"q{settings['dim']}")
     elif method == "hybrid":
         parts.append(f"k{settings['codewords']}-q{settings['dim']}")
-    parts.append(f"l{settings['lambda']:g}")
+    lam = settings["lambda"]
+    parts.append("lauto" if lam == "auto" else f"l{lam:g}")
     parts.append(f"s{settings['subdivision']}")
     # Non-default settings name their own folder, so runs never overwrite each other.
     if settings["spacing_px"] != 1.0:
@@ -198,68 +213,151 @@ class _Spill:
         return np.lib.format.open_memmap(self.folder / f"{name}.npy", "w+", dtype, shape)
 
 
+# Candidates of ``--lambda auto`` (half decades over the range where the measured optima
+# of the four methods lie).
+AUTO_LAMBDAS = (1e-3, 1e-2, 0.1, 0.3, 1.0, 3.0, 10.0)
+
+
 def _fit_chunks(
-    spill: _Spill, sizes: list[int], basis, *, method, codewords, dim, lam, mu, training_size
-) -> dict:
+    spill: _Spill,
+    sizes: list[int],
+    basis,
+    *,
+    method,
+    codewords,
+    dim,
+    lam,
+    mu,
+    training_size,
+) -> tuple[dict, float, list[dict] | None]:
     """The method on the fitted points of every chunk in ``spill`` (``sizes[c]`` points
     in chunk c): codebooks and prototypes from a random training set drawn over all
-    chunks, then every chunk projected in turn. Per-point arrays in chunk order.
+    chunks, then every chunk projected in turn.
+
+    Returns
+    -------
+    arrays : dict, the method's arrays; per-point arrays in chunk order
+    lam : float, the lambda used (chosen by :func:`select_lambda` when ``lam`` is "auto")
+    curve : the selection's validation curve, or None
     """
     total = int(sum(sizes))
     nv = basis.num_vertices
     bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     chunks = [c for c in range(len(sizes)) if sizes[c]]
+    if total == 0:  # every point diffuse or unseen: nothing to fit
+        lam = DEFAULT_LAMBDA[method] if lam == "auto" else lam
+        return _empty_fit(method, nv, dim), lam, None
+    train = None
+    if method != "fair" or lam == "auto":
+        # The training set: a random subset of all fitted points, gathered chunk by chunk.
+        rng = np.random.default_rng(0)
+        pick = (
+            np.arange(total)
+            if total <= training_size
+            else np.sort(rng.choice(total, size=int(training_size), replace=False))
+        )
+        train = _concat(
+            [
+                spill.get(c).subset(pick[(pick >= bounds[c]) & (pick < bounds[c + 1])] - bounds[c])
+                for c in chunks
+            ]
+        )
+    curve = None
+    if lam == "auto":
+        lam, curve = select_lambda(
+            train,
+            lambda part, value, idx, dirs: _fit_model(
+                method, part, basis, codewords, dim, value, mu
+            )[1](part, idx, dirs),
+            AUTO_LAMBDAS,
+        )
     if method == "fair":
         values = spill.scratch_array("values", (total, nv, 3), np.float16)
         for c in chunks:
             values[bounds[c] : bounds[c + 1]] = fair(spill.get(c), basis, lam=lam)
-        return {"values": values}
-    empty = {
-        "fq": lambda: {"codewords": np.zeros((1, nv, 3)), "indices": np.zeros(0, np.int64)},
-        "pfa": lambda: {
-            "prototypes": np.zeros((dim + 1, nv, 3)),
-            "coefficients": np.zeros((0, dim + 1)),
-        },
-        "hybrid": lambda: {
-            "prototypes": np.zeros((1, dim + 1, nv, 3)),
-            "assignments": np.zeros(0, np.int64),
-            "coefficients": np.zeros((0, dim + 1)),
-        },
-    }
-    if total == 0:  # every point diffuse or unseen: nothing to fit
-        return empty[method]()
-    # The training set: a random subset of all fitted points, gathered chunk by chunk.
-    rng = np.random.default_rng(0)
-    pick = (
-        np.arange(total)
-        if total <= training_size
-        else np.sort(rng.choice(total, size=int(training_size), replace=False))
-    )
-    train = _concat(
-        [
-            spill.get(c).subset(pick[(pick >= bounds[c]) & (pick < bounds[c + 1])] - bounds[c])
-            for c in chunks
-        ]
-    )
-    if method == "fq":
-        model = quantize(train, basis, num_codewords=codewords, lam=lam, training_size=None)
-        project = lambda part: (project_codebook(part, model, basis, lam=lam)[0],)  # noqa: E731
-        names, arrays = ("indices",), {"codewords": model.codewords}
-    elif method == "pfa":
-        model = principal_functions(train, basis, dim=dim, lam=lam, mu=mu, training_size=None)
-        project = lambda part: (project_prototypes(part, model, basis, lam=lam)[0],)  # noqa: E731
-        names, arrays = ("coefficients",), {"prototypes": model.prototypes}
-    else:
-        model = hybrid(
-            train, basis, num_subspaces=codewords, dim=dim, lam=lam, mu=mu, training_size=None
-        )
-        project = lambda part: project_hybrid(part, model, basis, lam=lam, mu=mu)[:2]  # noqa: E731
-        names, arrays = ("assignments", "coefficients"), {"prototypes": model.prototypes}
+        return {"values": values}, lam, curve
+    arrays, _, project = _fit_model(method, train, basis, codewords, dim, lam, mu)
     del train
     parts = [project(spill.get(c)) for c in chunks]
-    for k, name in enumerate(names):
-        arrays[name] = np.concatenate([p[k] for p in parts])
-    return arrays
+    for name in parts[0]:
+        arrays[name] = np.concatenate([p[name] for p in parts])
+    return arrays, lam, curve
+
+
+def _empty_fit(method: str, nv: int, dim: int) -> dict:
+    if method == "fair":
+        return {"values": np.zeros((0, nv, 3), np.float32)}
+    if method == "fq":
+        return {"codewords": np.zeros((1, nv, 3)), "indices": np.zeros(0, np.int64)}
+    if method == "pfa":
+        return {"prototypes": np.zeros((dim + 1, nv, 3)), "coefficients": np.zeros((0, dim + 1))}
+    return {
+        "prototypes": np.zeros((1, dim + 1, nv, 3)),
+        "assignments": np.zeros(0, np.int64),
+        "coefficients": np.zeros((0, dim + 1)),
+    }
+
+
+def _fit_model(method, train, basis, codewords, dim, lam, mu):
+    """Fit the method's shared model to ``train``.
+
+    Returns
+    -------
+    arrays : dict, the shared arrays (codewords or prototypes; empty for fair)
+    predict : (lumis, point_idx, directions) -> (k, 3), the residual at the points of
+        ``lumis`` after projecting them (fair: fitting them) onto the model
+    project : lumis -> dict of per-point arrays (not for fair)
+    """
+    zeros = lambda n: np.zeros((n, 3))  # noqa: E731  (residuals: no median added)
+    if method == "fair":
+
+        def predict(part, idx, dirs):
+            return evaluate_faired(fair(part, basis, lam=lam), basis, idx, dirs)
+
+        return {}, predict, None
+    if method == "fq":
+        model = quantize(train, basis, num_codewords=codewords, lam=lam, training_size=None)
+
+        def project(part):
+            return {"indices": project_codebook(part, model, basis, lam=lam)[0]}
+
+        def predict(part, idx, dirs):
+            k = project(part)["indices"]
+            return evaluate_fq(zeros(len(k)), model, k, basis, idx, dirs)
+
+        return {"codewords": model.codewords}, predict, project
+    if method == "pfa":
+        model = principal_functions(train, basis, dim=dim, lam=lam, mu=mu, training_size=None)
+
+        def project(part):
+            return {"coefficients": project_prototypes(part, model, basis, lam=lam)[0]}
+
+        def predict(part, idx, dirs):
+            b = project(part)["coefficients"]
+            return evaluate_pfa(zeros(len(b)), model, b, basis, idx, dirs)
+
+        return {"prototypes": model.prototypes}, predict, project
+    model = hybrid(
+        train, basis, num_subspaces=codewords, dim=dim, lam=lam, mu=mu, training_size=None
+    )
+
+    def project(part):
+        a, c, _ = project_hybrid(part, model, basis, lam=lam, mu=mu)
+        return {"assignments": a, "coefficients": c}
+
+    def predict(part, idx, dirs):
+        p = project(part)
+        return evaluate_hybrid(
+            zeros(len(p["assignments"])),
+            model,
+            p["assignments"],
+            p["coefficients"],
+            basis,
+            idx,
+            dirs,
+        )
+
+    return {"prototypes": model.prototypes}, predict, project
 
 
 def _residual_rms(lumis: DataLumispheres) -> np.ndarray:
@@ -275,7 +373,7 @@ def run_estimate(
     method: str = "pfa",
     codewords: int = 256,
     dim: int = 2,
-    lam: float = 1e-3,
+    lam: float | None = None,
     mu: float = 1e-3,
     subdivision: int = 3,
     holdout: int = 8,
@@ -300,8 +398,9 @@ def run_estimate(
         FQ codebook size; hybrid: number of subspaces.
     dim : int
         PFA / hybrid subspace dimension q.
-    lam : float
-        Weight of the thin-plate term (Wood et al. 2000, Sec. 4.2, lambda).
+    lam : float or None
+        Weight of the thin-plate term (Wood et al. 2000, Sec. 4.2, lambda); None: the
+        method's measured default, ``DEFAULT_LAMBDA``.
     mu : float
         PFA spring weight (Sec. 4.6).
     subdivision : int
@@ -337,8 +436,9 @@ def run_estimate(
             raise EstimateError(f"{name}: expected an integer >= {low}, found {value}")
     if not 0 <= subdivision <= 5:
         raise EstimateError(f"--subdivision: expected 0 to 5, found {subdivision}")
-    if not lam >= 0:
-        raise EstimateError(f"--lambda: expected >= 0, found {lam}")
+    lam = DEFAULT_LAMBDA[method] if lam is None else lam
+    if lam != "auto" and not (isinstance(lam, (int, float)) and lam > 0):
+        raise EstimateError(f"--lambda: expected a number > 0 or 'auto', found {lam!r}")
     if holdout < 0 or holdout == 1:
         raise EstimateError(f"--holdout: expected 0 or >= 2, found {holdout}")
     if not diffuse_rms >= 0:
@@ -356,7 +456,7 @@ def run_estimate(
         "method": method,
         "codewords": int(codewords),
         "dim": int(dim),
-        "lambda": float(lam),
+        "lambda": lam if lam == "auto" else float(lam),
         "mu": float(mu),
         "subdivision": int(subdivision),
         "holdout": int(holdout),
@@ -482,7 +582,7 @@ def run_estimate(
 
             t0 = time.perf_counter()
             step(2, 4, f"fitting ({method}, {len(fitted)} points)")
-            fit = _fit_chunks(
+            fit, lam_used, lam_curve = _fit_chunks(
                 spill,
                 [len(f) for f in fitted_parts],
                 basis,
@@ -550,6 +650,8 @@ def run_estimate(
             "schema": 1,
             "method": method,
             "settings": settings,
+            "lambda_used": lam_used,
+            "lambda_selection": lam_curve,
             "num_grid_points": int(grid.num_points),
             "num_photos_used": int(len(used)),
             "num_photos_heldout": int(held.sum()),

@@ -29,6 +29,7 @@ from estimate._fit import (
     project_hybrid,
     project_prototypes,
     quantize,
+    select_lambda,
     thin_energy,
 )
 from estimate._lumisphere import EstimateError, LumisphereBasis
@@ -433,3 +434,72 @@ def test_points_without_samples_are_handled(basis):
     empty = DataLumispheres(np.zeros(3, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
     with pytest.raises(EstimateError, match="at least one point"):
         quantize(empty, basis, num_codewords=2, lam=LAM)
+
+
+# --------------------------------------------------------------------------------------
+# Choosing lambda by set-aside photos
+
+
+def test_select_samples_keeps_points_and_order():
+    lumis = DataLumispheres(
+        offsets=[0, 2, 2, 5],
+        directions=np.tile([0.0, 0.0, 1.0], (5, 1)),
+        colors=np.arange(15, dtype=float).reshape(5, 3),
+        photo_ids=[0, 1, 0, 1, 2],
+    )
+    part = lumis.select_samples(np.array([False, True, True, False, True]))
+    assert part.num_points == 3 and list(part.counts) == [1, 0, 2]
+    np.testing.assert_array_equal(part.photo_ids, [1, 0, 2])
+    with pytest.raises(EstimateError, match=r"keep: expected a \(5,\) bool mask"):
+        lumis.select_samples(np.ones(4, bool))
+
+
+def test_select_lambda_sets_aside_every_fifth_photo_and_takes_the_least_error(basis):
+    rng = np.random.default_rng(3)
+    lumis = sample(
+        basis, np.stack([smooth_function(basis, rng) for _ in range(20)]), [30] * 20, rng
+    )
+    photo_ids = rng.integers(0, 12, lumis.num_samples).astype(np.int32)
+    lumis = DataLumispheres(lumis.offsets, lumis.directions, lumis.colors, photo_ids)
+    aside = np.isin(photo_ids, [0, 5, 10])
+    seen = []
+
+    def predict(fit_part, lam, idx, dirs):
+        # The fit never sees a set-aside photo; the queries are exactly those samples.
+        assert not np.isin(fit_part.photo_ids, [0, 5, 10]).any()
+        assert fit_part.num_points == lumis.num_points
+        assert len(idx) == aside.sum()
+        np.testing.assert_array_equal(dirs, lumis.directions[aside])
+        seen.append(lam)
+        # A predictor whose error is |log10(lam) + 1| times a unit offset.
+        return lumis.colors[aside] + abs(np.log10(lam) + 1.0)
+
+    best, curve = select_lambda(lumis, predict, [1e-3, 1e-2, 0.1, 1.0, 10.0])
+    assert best == 0.1 and seen == [1e-3, 1e-2, 0.1, 1.0, 10.0]
+    assert [c["validation_rms"] for c in curve] == pytest.approx([2, 1, 0, 1, 2], abs=1e-6)
+
+
+def test_select_lambda_with_fairing_avoids_overfitting_noise(basis):
+    """Noisy samples of smooth functions: the selection picks a lambda that predicts the
+    set-aside photos better than the smallest candidate (which interpolates the noise)."""
+    rng = np.random.default_rng(4)
+    truth = np.stack([smooth_function(basis, rng) for _ in range(40)])
+    lumis = sample(basis, truth, [25] * 40, rng, noise=0.2)
+    lumis = DataLumispheres(
+        lumis.offsets,
+        lumis.directions,
+        lumis.colors,
+        rng.integers(0, 10, lumis.num_samples).astype(np.int32),
+    )
+
+    def predict(part, lam, idx, dirs):
+        return evaluate_faired(fair(part, basis, lam=lam), basis, idx, dirs)
+
+    best, curve = select_lambda(lumis, predict, [1e-6, 1e-3, 1e-1, 10.0])
+    errors = {c["lambda"]: c["validation_rms"] for c in curve}
+    assert best > 1e-6 and errors[best] < 0.9 * errors[1e-6]
+    with pytest.raises(EstimateError, match="at least 2 photos"):
+        one_photo = DataLumispheres(
+            lumis.offsets, lumis.directions, lumis.colors, np.zeros(lumis.num_samples, np.int32)
+        )
+        select_lambda(one_photo, predict, [1.0])

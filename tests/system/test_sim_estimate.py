@@ -67,10 +67,10 @@ def test_report_has_the_issue_fields_and_they_add_up(session, pfa):
 
 
 def test_pfa_against_truth_and_held_out_photos(pfa):
-    # Measured: 24.58 dB held out, 24.58 dB against the exact radiance (the median
-    # alone: 23.22 and 23.26).
-    assert pfa.summary["psnr_heldout_db"] > 24.3
-    assert pfa.summary["psnr_truth_db"] > 24.3
+    # Measured: 25.33 dB held out, 25.33 dB against the exact radiance (the median
+    # alone: 23.22 and 23.26; at lambda 1e-3 instead of the default 0.3, 24.58).
+    assert pfa.summary["psnr_heldout_db"] > 25.0
+    assert pfa.summary["psnr_truth_db"] > 25.0
 
 
 def test_the_stored_field_renders_the_reported_psnr(session, pfa):
@@ -127,14 +127,19 @@ def test_fig4_cone_of_photos_left_out_around_a_held_out_view(session):
         _estimate(session, "pfa", heldout_shots=[99])
 
 
-def test_fq_beats_the_median_alone(session):
-    fq = _estimate(session, "fq", codewords=16)
+def test_fq_with_lambda_chosen_by_set_aside_photos_beats_the_median_alone(session):
+    fq = _estimate(session, "fq", codewords=16, lam="auto")
+    report = json.loads(session.path(f"estimate/{fq.summary['run']}/report.json").read_text())
+    curve = report["lambda_selection"]
+    assert report["settings"]["lambda"] == "auto" and len(curve) == 7
+    assert report["lambda_used"] == min(curve, key=lambda c: c["validation_rms"])["lambda"]
     # Every point forced onto the median-only path: the diffuse texture alone.
     median = _estimate(session, "fq", codewords=16, diffuse_rms=1e9)
     assert median.summary["diffuse_points"] > 0.8 * median.summary["grid_points"]
-    # Measured: FQ 26.06 dB, the median alone 23.26 dB against the truth.
+    # Measured: FQ 26.17 dB (lambda 0.01 chosen), the median alone 23.26 dB against the
+    # truth; with the fixed default lambda = 1, 24.90.
     assert fq.summary["psnr_truth_db"] > median.summary["psnr_truth_db"] + 2.0
-    skipped = _estimate(session, "fq", codewords=16)
+    skipped = _estimate(session, "fq", codewords=16, lam="auto")
     assert skipped.status == "skipped"  # same settings, inputs and code: not redone
 
 
@@ -148,6 +153,8 @@ def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path):
     with pytest.raises(SystemExit) as usage:
         estimate_main([str(session.root), "--heldout-shots", "a,b"])
     assert usage.value.code == 2
+    with pytest.raises(EstimateError, match="--lambda: expected a number > 0 or 'auto'"):
+        run_estimate(session, method="pfa", geometry="ground-truth", lam=0.0)
     with pytest.raises(EstimateError, match="--diffuse-rms: expected >= 0"):
         run_estimate(session, method="pfa", geometry="ground-truth", diffuse_rms=-1.0)
     with pytest.raises(EstimateError, match="--exclude-within: needs held-out photos"):
