@@ -13,7 +13,11 @@ import platform
 import sys
 from pathlib import Path
 
-BENCHMARKS = ["tests.bench.bench_render", "tests.bench.bench_register"]
+BENCHMARKS = [
+    "tests.bench.bench_render",
+    "tests.bench.bench_register",
+    "tests.bench.bench_estimate",
+]
 
 
 def machine() -> dict:
