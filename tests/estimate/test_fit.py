@@ -227,6 +227,78 @@ def test_fairing_methods_agree_and_are_optimal(basis):
         fair(lumis, basis, lam=LAM, method="magic")
 
 
+def test_reflection_is_an_involution():
+    from estimate._field import reflect
+
+    rng = np.random.default_rng(11)
+    w = random_directions(rng, 1000)
+    n = random_directions(rng, 1000)
+    once = reflect(w, n)
+    np.testing.assert_allclose(np.linalg.norm(once, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(reflect(once, n), w, atol=1e-12)
+    # The stage's path: median_and_reflect twice gives back the directions.
+    lumis = DataLumispheres([0, 600, 1000], w, rng.random((1000, 3)), np.zeros(1000, int))
+    normals = n[:2]
+    _, first = median_and_reflect(lumis, normals)
+    _, second = median_and_reflect(first, normals)
+    np.testing.assert_allclose(second.directions, w, atol=1e-6)
+
+
+@pytest.mark.parametrize("lam", [1e-9, 1e-3, 1e3])
+def test_fairing_degenerate_lumispheres_stays_finite_and_sensible(basis, lam):
+    """One sample, two samples, and many samples from a single direction."""
+    up, side = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
+    c_one, c_up, c_side = [0.2, 0.4, 0.6], [0.1, 0.1, 0.1], [0.9, 0.5, 0.1]
+    same = 0.5 + 0.1 * np.random.default_rng(5).normal(size=(20, 3))
+    lumis = DataLumispheres(
+        offsets=[0, 1, 3, 23],
+        directions=np.vstack([up, up, side, np.tile(side, (20, 1))]),
+        colors=np.vstack([c_one, c_up, c_side, same]),
+        photo_ids=np.arange(23),
+    )
+    faired = fair(lumis, basis, lam=lam).astype(np.float64)
+    assert np.all(np.isfinite(faired))
+    # One sample, or one direction: the constant through the (mean) value, everywhere
+    # (a constant fits the data best and has no thin-plate energy).
+    np.testing.assert_allclose(faired[0], np.tile(c_one, (basis.num_vertices, 1)), atol=1e-4)
+    np.testing.assert_allclose(
+        faired[2], np.tile(same.mean(axis=0), (basis.num_vertices, 1)), atol=1e-4
+    )
+    # Two directions: bounded by the data's range (no overshoot of a thin plate between
+    # two points), and it passes through them when lambda is small.
+    assert faired[1].min() >= 0.1 - 1e-4 and faired[1].max() <= 0.9 + 1e-4
+    if lam <= 1e-3:
+        ids, weights = basis.locate(np.stack([up, side]), dtype=np.float64)
+        got = basis.evaluate(faired[1:2], ids, weights, point_index=np.zeros(2, int))
+        np.testing.assert_allclose(got, [c_up, c_side], atol=2e-3)
+
+
+def test_float32_storage_agrees_with_the_float64_solution(basis):
+    """fair() returns float32 from a float64 solve: it matches an independent float64
+    dense solve to float32 precision; and evaluating from float16 storage (slf.npz)
+    agrees with float32 to the half-precision step."""
+    rng = np.random.default_rng(6)
+    truth = np.stack([smooth_function(basis, rng) for _ in range(3)])
+    lumis = sample(basis, truth, [50, 80, 200], rng, upper=True)
+    faired = fair(lumis, basis, lam=LAM)
+    thin = basis.thin_gram.toarray()
+    for i in range(3):
+        part = lumis.slice(i, i + 1)
+        ids, weights = basis.locate(part.directions, dtype=np.float64)
+        design = np.zeros((part.num_samples, basis.num_vertices))
+        np.put_along_axis(design, ids.astype(np.int64), weights, axis=1)
+        m = part.num_samples
+        exact = np.linalg.solve(
+            design.T @ design / m + LAM * thin, design.T @ part.colors.astype(np.float64) / m
+        )
+        np.testing.assert_allclose(faired[i], exact, atol=1e-5, rtol=1e-5)
+    w = random_directions(rng, 300, upper=True)
+    point = rng.integers(0, 3, 300)
+    full = evaluate_faired(faired, basis, point, w)
+    half = evaluate_faired(faired.astype(np.float16), basis, point, w)
+    assert np.max(np.abs(half - full)) < 2e-3 * max(1.0, np.abs(faired).max())
+
+
 def test_energy_definitions(basis):
     rng = np.random.default_rng(4)
     values = rng.normal(size=(3, basis.num_vertices, 3))
