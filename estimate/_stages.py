@@ -144,6 +144,22 @@ def _cameras(session: Session, rel: str):
     return cameras, images, indices, None if wfr is None else np.asarray(wfr, np.float64)
 
 
+def scene_occluders(session: Session, geometry: str, object_vertices: np.ndarray) -> list:
+    """What hides the object besides itself, as ((v, 3), (f, 3)) meshes: the simulator's
+    platform mesh with ``--geometry ground-truth``, otherwise a disc at the rig's
+    platform top when cameras.json gives ``world_from_rig`` (none otherwise). The
+    estimate's visibility and report, and the renderer, use the same."""
+    if geometry == "ground-truth":
+        if session.path(GT_PLATFORM).exists():
+            return [_read_mesh(session.path(GT_PLATFORM))]
+        return []
+    world_from_rig = _cameras(session, CAMERAS)[3]
+    if world_from_rig is None:
+        return []
+    size = float(np.linalg.norm(np.ptp(object_vertices, axis=0)))
+    return [_platform_disc(world_from_rig, 3.0 * size)]
+
+
 def _platform_disc(world_from_rig: np.ndarray, radius_m: float, segments: int = 64):
     """A disc at the rig frame's z = 0 (the platform's top): conservative occluder for
     sessions without the simulator's platform mesh."""
@@ -505,17 +521,12 @@ def run_estimate(
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         check_photos([session.path(p) for p in images], cameras)
-        occluders = []
         if geometry == "ground-truth":
             vertices, faces = _read_mesh(session.path(GT_MESH))
             mesh = build_base_mesh(vertices, faces, base_faces=base_faces, levels=levels)
-            if session.path(GT_PLATFORM).exists():
-                occluders.append(_read_mesh(session.path(GT_PLATFORM)))
         else:
             mesh = read_subdivision_npz(session.path(SUBDIV))
-            if world_from_rig is not None:
-                size = float(np.linalg.norm(np.ptp(mesh.vertices[-1], axis=0)))
-                occluders.append(_platform_disc(world_from_rig, 3.0 * size))
+        occluders = scene_occluders(session, geometry, mesh.vertices[-1])
         timings["geometry_s"] = round(time.perf_counter() - t0, 1)
         held, excluded = _heldout_photos(
             cameras,

@@ -1,0 +1,209 @@
+"""A stored surface light field made drawable: the subdivision mesh rebuilt from
+``slf.npz``, and the two-pass renderer (Wood et al. 2000, Sec. 5.1).
+
+Pass 1 is :func:`render._raster.rasterize` on the finest level. Pass 2 maps each pixel's
+finest face and barycentrics to its base face's parameter domain, takes the three grid
+points around it and their linear weights (``estimate.grid_weights``, as the estimate's
+report does), and evaluates the stored field at the view direction reflected about the
+stored normals. The estimate's report renders with a ray caster
+(``estimate.ViewRenderer``); both see the same surface point per pixel centre, so the
+report's PSNR can be reproduced here.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from estimate import EstimateError, LumisphereBasis, SurfaceLightField, grid_weights, read_slf_npz
+from estimate._grid import finest_face_parameters
+from rigs import CameraIntrinsics
+
+from ._raster import Fragments, camera_rays, rasterize
+
+__all__ = ["Frame", "RenderError", "SlfScene", "subdivision_faces"]
+
+
+class RenderError(EstimateError):
+    """Bad input to the renderer (a file, a field, an argument); the message names it."""
+
+
+@dataclass(frozen=True)
+class _GridLayout:
+    """What ``grid_weights`` needs of the grid: points per base face and their offsets."""
+
+    face_resolution: np.ndarray
+    face_offsets: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Levels:
+    faces: list
+
+
+def subdivision_faces(base_faces: np.ndarray, parents: list, path: Path | str = "slf.npz"):
+    """Rebuild every level's faces from the base faces and each level's parent edges.
+
+    Parameters
+    ----------
+    base_faces : (m0, 3) int
+    parents : list of (e_l, 2) int, per level 1..r, the edge end points of the vertices
+        born there, in the order they were numbered (sorted edges, as the subdivision
+        wrote them)
+
+    Returns
+    -------
+    list of (m_l, 3) int64 faces, ``m_l = 4**l m0``; children of face i of level l are
+    rows ``i + k m_l`` (k = 0..3: corner a, corner b, corner c, middle)
+
+    Raises
+    ------
+    RenderError
+        When a level's parents are not the edges of the level below.
+    """
+    faces = [np.asarray(base_faces, np.int64)]
+    first_new = int(faces[0].max()) + 1 if len(faces[0]) else 0
+    for level, edge_parents in enumerate(parents, start=1):
+        f = faces[-1]
+        key = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        unique, inverse = np.unique(key, axis=0, return_inverse=True)
+        if unique.shape != np.shape(edge_parents) or not np.array_equal(unique, edge_parents):
+            raise RenderError(
+                f"{path}: geometry_parents_{level}: expected the {len(unique)} edges of level "
+                f"{level - 1}, found {len(edge_parents)} rows that differ"
+            )
+        new = first_new + inverse.reshape(3, -1).T  # (m, 3): vertices on edges 01, 12, 20
+        a, b, c = f[:, 0], f[:, 1], f[:, 2]
+        e01, e12, e20 = new[:, 0], new[:, 1], new[:, 2]
+        faces.append(
+            np.concatenate(
+                [
+                    np.stack([a, e01, e20], 1),
+                    np.stack([e01, b, e12], 1),
+                    np.stack([e20, e12, c], 1),
+                    np.stack([e01, e12, e20], 1),
+                ]
+            )
+        )
+        first_new += len(unique)
+    return faces
+
+
+@dataclass
+class Frame:
+    """One rendered view.
+
+    Attributes
+    ----------
+    linear : (h, w, 3) float32, linear RGB, 0 off the object
+    object_mask : (h, w) bool
+    pass1_s, pass2_s : float, wall seconds of each pass
+    faces_drawn : int
+    """
+
+    linear: np.ndarray
+    object_mask: np.ndarray
+    pass1_s: float
+    pass2_s: float
+    faces_drawn: int
+
+
+class SlfScene:
+    """A stored field and its geometry, ready to draw.
+
+    Parameters
+    ----------
+    field : SurfaceLightField
+    geometry : dict, the ``geometry_*`` arrays of ``slf.npz`` (names without the prefix)
+    occluders : list of ((v, 3), (f, 3)), meshes drawn for depth only (the platform)
+    path : str, where it came from (for messages)
+    """
+
+    def __init__(self, field: SurfaceLightField, geometry: dict, occluders=(), path="slf.npz"):
+        self.field = field
+        self.path = str(path)
+        for key in ("base_vertices", "base_faces", "levels", "face_resolution"):
+            if key not in geometry:
+                raise RenderError(f"{path}: expected an array 'geometry_{key}', found none")
+        levels = int(geometry["levels"])
+        missing = [
+            f"geometry_{kind}_{k}"
+            for k in range(1, levels + 1)
+            for kind in ("vertices", "parents")
+            if f"{kind}_{k}" not in geometry
+        ]
+        if missing:
+            raise RenderError(f"{path}: expected arrays {', '.join(missing)}, found none")
+        vertices = np.asarray(geometry["base_vertices"], np.float64)
+        for k in range(1, levels + 1):
+            vertices = np.vstack([vertices, np.asarray(geometry[f"vertices_{k}"], np.float64)])
+        parents = [np.asarray(geometry[f"parents_{k}"], np.int64) for k in range(1, levels + 1)]
+        self.faces = subdivision_faces(geometry["base_faces"], parents, path)
+        self.vertices = vertices  # every level's vertices; level l uses a prefix
+        resolution = np.asarray(geometry["face_resolution"], np.int64)
+        if len(resolution) != len(self.faces[0]):
+            raise RenderError(
+                f"{path}: geometry_face_resolution: expected {len(self.faces[0])} base faces, "
+                f"found {len(resolution)}"
+            )
+        offsets = np.zeros(len(resolution) + 1, np.int64)
+        np.cumsum((resolution + 1) * (resolution + 2) // 2, out=offsets[1:])
+        if offsets[-1] != field.num_points:
+            raise RenderError(
+                f"{path}: the grid of geometry_face_resolution has {offsets[-1]} points, the "
+                f"field {field.num_points}"
+            )
+        self.layout = _GridLayout(resolution, offsets)
+        self.finest_base_face, self.corner_bary = finest_face_parameters(_Levels(self.faces))
+        self.basis = LumisphereBasis.build(field.subdivision)
+        self.occluders = list(occluders)
+
+    @classmethod
+    def load(cls, path: str | Path, occluders=()) -> SlfScene:
+        field, geometry = read_slf_npz(path)
+        return cls(field, geometry, occluders, path)
+
+    @property
+    def levels(self) -> int:
+        return len(self.faces) - 1
+
+    def centre_and_radius(self) -> tuple[np.ndarray, float]:
+        """The bounding box centre of the object and half its diagonal, metres."""
+        lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
+        return 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
+
+    def pass1(self, intrinsics: CameraIntrinsics, world_from_cam: np.ndarray) -> Fragments:
+        """Pass 1 on the finest level."""
+        return rasterize(
+            self.vertices, self.faces[-1], intrinsics, world_from_cam, occluders=self.occluders
+        )
+
+    def pass2(self, fragments: Fragments, intrinsics: CameraIntrinsics, world_from_cam):
+        """Pass 2: (h, w, 3) float32 linear RGB of the object pixels of ``fragments``."""
+        mask = fragments.object_mask
+        face = fragments.face[mask].astype(np.int64)
+        local = fragments.bary[mask].astype(np.float64)
+        bary = np.einsum("kc,kcj->kj", local, self.corner_bary[face])
+        ids, weights = grid_weights(self.layout, self.finest_base_face[face], bary)
+        rotation = np.asarray(world_from_cam, np.float64)[:3, :3]
+        view_dirs = -(camera_rays(intrinsics)[mask] @ rotation.T)
+        colour = np.zeros((len(ids), 3), np.float32)
+        for t in range(3):
+            colour += weights[:, t : t + 1].astype(np.float32) * self.field.evaluate(
+                self.basis, ids[:, t], view_dirs
+            )
+        linear = np.zeros((*mask.shape, 3), np.float32)
+        linear[mask] = colour
+        return linear
+
+    def render(self, intrinsics: CameraIntrinsics, world_from_cam: np.ndarray) -> Frame:
+        """Both passes, timed."""
+        t0 = time.perf_counter()
+        fragments = self.pass1(intrinsics, world_from_cam)
+        t1 = time.perf_counter()
+        linear = self.pass2(fragments, intrinsics, world_from_cam)
+        t2 = time.perf_counter()
+        return Frame(linear, fragments.object_mask, t1 - t0, t2 - t1, fragments.faces_drawn)
