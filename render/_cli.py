@@ -1,0 +1,107 @@
+"""``slf-render SESSION``: images, orbits and videos of an estimated surface light field
+(Wood et al. 2000, Sec. 5), and photo | render | difference sheets at photo poses."""
+
+from __future__ import annotations
+
+import os
+
+# Before numpy loads: one BLAS thread (see estimate/_cli.py).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+
+from capture import CaptureError, Session  # noqa: E402
+from capture._progress import ProgressPrinter  # noqa: E402
+from estimate import EstimateError  # noqa: E402
+from rigs import RigError  # noqa: E402
+
+from ._views import ViewSpec, render_session  # noqa: E402
+
+__all__ = ["main"]
+
+
+def _numbers(text: str, count: tuple[int, ...], what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}") from None
+    if len(values) not in count:
+        raise argparse.ArgumentTypeError(f"expected {what}, found {text!r}")
+    return values
+
+
+def _view(text: str) -> tuple[float, ...]:
+    return _numbers(text, (2, 3), "AZ,EL[,DIST] (degrees, degrees, metres)")
+
+
+def _size(text: str) -> tuple[int, int]:
+    parts = text.lower().split("x")
+    try:
+        width, height = (int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, found {text!r}") from None
+    if not (8 <= width <= 8192 and 8 <= height <= 8192):
+        raise argparse.ArgumentTypeError(f"expected 8..8192 pixels a side, found {text!r}")
+    return width, height
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="slf-render", description=__doc__.splitlines()[0])
+    p.add_argument("session", help="session folder")
+    p.add_argument("--slf", metavar="RUN", help="estimate/RUN/slf.npz (default: the newest)")
+    p.add_argument(
+        "--camera", type=int, action="append", default=[], metavar="SHOT",
+        help="a photo's pose (repeatable); writes the render and a photo|render|diff sheet",
+    )  # fmt: skip
+    p.add_argument("--heldout", action="store_true", help="every held-out view of the report")
+    p.add_argument("--view", type=_view, action="append", default=[], metavar="AZ,EL[,DIST]")
+    p.add_argument("--orbit", type=int, default=0, metavar="N", help="N frames around the object")
+    p.add_argument("--elevation", type=float, default=20.0, help="orbit elevation (degrees)")
+    p.add_argument("--size", type=_size, default=None, metavar="WxH", help="image size")
+    p.add_argument("--video", metavar="FILE.mp4", help="the orbit as a video (OpenCV, mp4v)")
+    p.add_argument("--fps", type=float, default=30.0, help="video frame rate")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (0 ok, 1 error, 2 usage)."""
+    args = _parser().parse_args(argv)
+    if args.orbit < 0:
+        print(f"slf-render: --orbit: expected N >= 0, found {args.orbit}", file=sys.stderr)
+        return 2
+    spec = ViewSpec(
+        cameras=tuple(args.camera),
+        heldout=args.heldout or not (args.camera or args.view or args.orbit),
+        views=tuple(args.view),
+        orbit=args.orbit,
+        elevation_deg=args.elevation,
+        size=args.size,
+        video=args.video,
+        fps=args.fps,
+    )
+    try:
+        session = Session.open(args.session)
+        summary = render_session(session, spec, run=args.slf, progress=ProgressPrinter("render"))
+    except (EstimateError, CaptureError, RigError) as exc:
+        print(f"slf-render: error: {exc}", file=sys.stderr)
+        return 1
+    frames = summary["images"]
+    p1 = sorted(e["pass1_ms"] for e in frames)[len(frames) // 2]
+    p2 = sorted(e["pass2_ms"] for e in frames)[len(frames) // 2]
+    print(
+        f"render: {len(frames)} images of {summary['run']} ({summary['method']}, "
+        f"{summary['faces']} faces, {summary['size'][0]}x{summary['size'][1]}) -> "
+        f"{session.path('render/' + summary['run'])}; median pass 1 {p1} ms, pass 2 {p2} ms"
+    )
+    for e in frames:
+        if "psnr_db" in e:
+            print(f"  shot {e['shot']}: {e['psnr_db']} dB against {e['photo']} -> {e['sheet']}")
+    if summary["video"]:
+        print(f"  video: {summary['video']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

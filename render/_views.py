@@ -1,0 +1,252 @@
+"""Where to look from: photo poses, orbits, azimuth/elevation views, and the images and
+video ``slf-render`` writes.
+
+Pure helpers (poses, image sizes, the comparison sheet) are separate from
+:func:`render_session`, the thin stage that reads a session and writes ``render/<run>/``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from capture import Session
+from capture._atomic import atomic_write_bytes, atomic_write_json
+from estimate import load_photo, psnr_db
+from estimate._stages import CAMERAS, GT_CAMERAS, _cameras, _interior, scene_occluders
+from estimate._views import to_srgb8
+from rigs import CameraIntrinsics
+
+from ._scene import RenderError, SlfScene
+
+__all__ = ["ViewSpec", "look_at", "orbit_poses", "render_session", "resized", "sheet"]
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """world_from_cam (4, 4) of an OpenCV camera (x right, y down, z forward) at ``eye``
+    looking at ``target`` with ``up`` pointing up in the image.
+
+    Raises
+    ------
+    RenderError
+        When the view direction is parallel to ``up``.
+    """
+    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        raise RenderError("view: looking straight along the up axis; choose |elevation| < 90")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
+    return pose
+
+
+def view_pose(centre, up, azimuth_deg: float, elevation_deg: float, distance_m: float):
+    """world_from_cam of a camera on a sphere around ``centre``: azimuth about ``up``
+    from the frame's x axis (projected), elevation above the plane normal to ``up``."""
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = ref - up * (ref @ up)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    direction = np.cos(el) * (np.cos(az) * e1 + np.sin(az) * e2) + np.sin(el) * up
+    return look_at(np.asarray(centre) + distance_m * direction, centre, up)
+
+
+def orbit_poses(centre, up, frames: int, elevation_deg: float, distance_m: float) -> list:
+    """``frames`` poses evenly around ``up`` at one elevation."""
+    return [
+        view_pose(centre, up, 360.0 * k / frames, elevation_deg, distance_m) for k in range(frames)
+    ]
+
+
+def resized(intrinsics: CameraIntrinsics, width: int, height: int) -> CameraIntrinsics:
+    """The same camera at another image size (pixel centres at integers kept aligned)."""
+    sx, sy = width / intrinsics.width, height / intrinsics.height
+    return replace(
+        intrinsics,
+        width=int(width),
+        height=int(height),
+        fx=intrinsics.fx * sx,
+        fy=intrinsics.fy * sy,
+        cx=(intrinsics.cx + 0.5) * sx - 0.5,
+        cy=(intrinsics.cy + 0.5) * sy - 0.5,
+    )
+
+
+def sheet(photo8: np.ndarray, render8: np.ndarray, mask: np.ndarray, gain: float = 4.0):
+    """photo | render | difference (``gain`` times |render - photo| over ``mask``), 8-bit."""
+    diff = np.abs(render8.astype(np.int16) - photo8.astype(np.int16)) * gain
+    diff = np.where(mask[..., None], np.clip(diff, 0, 255), 0).astype(np.uint8)
+    return np.concatenate([photo8, render8, diff], axis=1)
+
+
+def _png(rgb8: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(".png", cv2.cvtColor(rgb8, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RenderError("cannot encode a PNG")
+    return data.tobytes()
+
+
+@dataclass(frozen=True)
+class ViewSpec:
+    """What to render: photo shots, azimuth/elevation views, an orbit."""
+
+    cameras: tuple[int, ...] = ()
+    heldout: bool = False
+    views: tuple[tuple[float, ...], ...] = ()
+    orbit: int = 0
+    elevation_deg: float = 20.0
+    size: tuple[int, int] | None = None
+    video: str | None = None
+    fps: float = 30.0
+
+
+def find_slf(session: Session, run: str | None) -> tuple[str, Path]:
+    """The run folder name and its ``slf.npz``: ``run`` (a folder of ``estimate/``), or
+    the newest one."""
+    if run:
+        path = session.path(f"estimate/{run}/slf.npz")
+        if not path.is_file():
+            known = sorted(p.parent.name for p in session.path("estimate").glob("*/slf.npz"))
+            raise RenderError(f"{path}: not found (runs in this session: {known or 'none'})")
+        return run, path
+    found = sorted(session.path("estimate").glob("*/slf.npz"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise RenderError(
+            f"{session.path('estimate')}: no estimate/<run>/slf.npz (run slf-estimate first)"
+        )
+    return found[-1].parent.name, found[-1]
+
+
+def render_session(
+    session: Session,
+    spec: ViewSpec,
+    *,
+    run: str | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> dict:
+    """Render ``spec`` from an estimate of ``session`` into ``render/<run>/``.
+
+    Returns
+    -------
+    dict : the summary also written as ``render/<run>/render.json``: per image its file,
+        pose source, pass 1 and pass 2 milliseconds, faces drawn, and for photo poses the
+        PSNR against the photo over its interior object pixels (8-bit sRGB, as the
+        estimate's report)
+    """
+    name, slf_path = find_slf(session, run)
+    report_path = slf_path.parent / "report.json"
+    report = json.loads(report_path.read_text()) if report_path.is_file() else {}
+    geometry = report.get("settings", {}).get("geometry", "reconstruct")
+    scene = SlfScene.load(slf_path)
+    scene.occluders = scene_occluders(session, geometry, scene.vertices)
+    cameras_rel = GT_CAMERAS if geometry == "ground-truth" else CAMERAS
+    cameras, images, shots, world_from_rig = _cameras(session, cameras_rel)
+    out = f"render/{name}"
+    centre, radius = scene.centre_and_radius()
+    up = world_from_rig[:3, 2] if world_from_rig is not None else np.array([0.0, 0.0, 1.0])
+    distances = [np.linalg.norm(w[:3, 3] - centre) for _, w in cameras]
+    default_distance = float(np.median(distances)) if distances else 4.0 * radius
+    base_intrinsics = cameras[0][0] if cameras else None
+    if base_intrinsics is None:
+        raise RenderError(f"{session.path(cameras_rel)}: no usable camera to take intrinsics from")
+    size = spec.size or (base_intrinsics.width, base_intrinsics.height)
+    intrinsics = resized(base_intrinsics, *size)
+
+    jobs = []  # (file stem, intrinsics, world_from_cam, photo index or None)
+    shot_list = list(spec.cameras)
+    if spec.heldout:
+        shot_list += [v["shot"] for v in report.get("views", [])]
+    for shot in dict.fromkeys(shot_list):
+        if shot not in shots:
+            raise RenderError(
+                f"--camera: shot {shot} is not a usable photo of {session.path(cameras_rel)} "
+                f"(shots {min(shots)}..{max(shots)})"
+            )
+        k = shots.index(shot)
+        cam = cameras[k][0] if spec.size is None else resized(cameras[k][0], *size)
+        jobs.append((f"camera-{shot:04d}", cam, cameras[k][1], k if spec.size is None else None))
+    for view in spec.views:
+        az, el = view[0], view[1]
+        dist = view[2] if len(view) > 2 else default_distance
+        pose = view_pose(centre, up, az, el, dist)
+        jobs.append((f"view-az{az:g}-el{el:g}-d{dist:g}", intrinsics, pose, None))
+    orbit = orbit_poses(centre, up, spec.orbit, spec.elevation_deg, default_distance)
+    for k, pose in enumerate(orbit):
+        jobs.append((f"orbit-{k:04d}", intrinsics, pose, None))
+    if not jobs:
+        raise RenderError("nothing to render: give --camera, --heldout, --view or --orbit")
+
+    writer = None
+    if spec.video:
+        if not spec.orbit:
+            raise RenderError("--video: needs --orbit N (the frames of the video)")
+        video_path = Path(spec.video)
+        if video_path.suffix.lower() != ".mp4":
+            raise RenderError(f"--video: expected a .mp4 file, found {spec.video!r}")
+        video_path.parent.mkdir(parents=True, exist_ok=True)
+        writer = cv2.VideoWriter(
+            str(video_path), cv2.VideoWriter_fourcc(*"mp4v"), float(spec.fps), tuple(size)
+        )
+        if not writer.isOpened():
+            raise RenderError(f"{video_path}: OpenCV cannot open an mp4v video writer here")
+    entries = []
+    started = time.perf_counter()
+    try:
+        for n, (stem, cam, pose, photo_k) in enumerate(jobs):
+            frame = scene.render(cam, pose)
+            render8 = to_srgb8(frame.linear)
+            entry = {
+                "file": f"{out}/{stem}.png",
+                "pass1_ms": round(1000 * frame.pass1_s, 1),
+                "pass2_ms": round(1000 * frame.pass2_s, 1),
+                "faces_drawn": frame.faces_drawn,
+                "object_pixels": int(frame.object_mask.sum()),
+            }
+            image = render8
+            if photo_k is not None:
+                photo8 = to_srgb8(load_photo(session.path(images[photo_k]), cam))
+                mask = _interior(frame.object_mask)
+                psnr, rms = psnr_db(render8, photo8, mask)
+                entry.update(
+                    shot=shots[photo_k],
+                    photo=images[photo_k],
+                    psnr_db=round(psnr, 3),
+                    rms=round(rms, 3),
+                    pixels=int(mask.sum()),
+                    sheet=f"{out}/{stem}-sheet.png",
+                )
+                atomic_write_bytes(session.path(entry["sheet"]), _png(sheet(photo8, render8, mask)))
+            atomic_write_bytes(session.path(entry["file"]), _png(image))
+            if writer is not None and stem.startswith("orbit-"):
+                writer.write(cv2.cvtColor(render8, cv2.COLOR_RGB2BGR))
+            entries.append(entry)
+            if progress is not None:
+                progress(n + 1, len(jobs), f"render {stem}")
+    finally:
+        if writer is not None:
+            writer.release()
+    summary = {
+        "schema": 1,
+        "run": name,
+        "slf": str(slf_path.relative_to(session.root)),
+        "method": scene.field.method,
+        "faces": int(len(scene.faces[-1])),
+        "size": list(size),
+        "images": entries,
+        "video": spec.video,
+        "seconds": round(time.perf_counter() - started, 2),
+    }
+    atomic_write_json(session.path(f"{out}/render.json"), summary)
+    return summary

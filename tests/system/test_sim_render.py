@@ -1,0 +1,84 @@
+"""slf-render on a small simulated session: the renderer reproduces the estimate's
+report at held-out photos, and writes orbits and videos."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from capture import CaptureOptions, Session, run_capture
+from estimate import run_estimate
+from render._cli import main as render_main
+from rigs import load_rig
+from tests.conftest import SMALL, write_rig
+
+
+@pytest.fixture(scope="module")
+def estimated(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("sim-render")
+    rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="24")
+    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=False))
+    session = Session.open(folder / "session")
+    result = run_estimate(
+        session, method="pfa", geometry="ground-truth", base_faces=200, levels=3, spacing_px=2.0
+    )
+    return session, result.summary["run"]
+
+
+def test_held_out_renders_match_the_report_within_a_tenth_of_a_db(estimated, capsys):
+    session, run = estimated
+    assert render_main([str(session.root), "--slf", run, "--heldout"]) == 0
+    report = json.loads(session.path(f"estimate/{run}/report.json").read_text())
+    rendered = json.loads(session.path(f"render/{run}/render.json").read_text())
+    by_shot = {e["shot"]: e for e in rendered["images"]}
+    assert sorted(by_shot) == sorted(v["shot"] for v in report["views"])
+    sq, pixels = 0.0, 0
+    for view in report["views"]:
+        ours = by_shot[view["shot"]]
+        assert abs(ours["psnr_db"] - view["psnr_db"]) <= 0.1
+        assert abs(ours["pixels"] - view["pixels"]) <= 0.01 * view["pixels"]
+        sq += ours["rms"] ** 2 * ours["pixels"]
+        pixels += ours["pixels"]
+        assert session.path(ours["sheet"]).is_file() and session.path(ours["file"]).is_file()
+    pooled = 10 * np.log10(255.0**2 / (sq / pixels))
+    assert abs(pooled - report["psnr_heldout_db"]) <= 0.1
+    out = capsys.readouterr().out
+    assert f"shot {report['views'][0]['shot']}:" in out and "median pass 1" in out
+
+
+def test_orbit_video_and_views(estimated, tmp_path):
+    session, run = estimated
+    video = tmp_path / "orbit.mp4"
+    argv = [str(session.root), "--slf", run, "--orbit", "6", "--video", str(video),
+            "--size", "128x96", "--view", "30,40"]  # fmt: skip
+    assert render_main(argv) == 0
+    rendered = json.loads(session.path(f"render/{run}/render.json").read_text())
+    orbit = [e for e in rendered["images"] if "orbit-" in e["file"]]
+    assert len(orbit) == 6 and rendered["size"] == [128, 96]
+    # The object is in every frame, and the orbit turns it: the frames differ.
+    assert all(e["object_pixels"] > 300 for e in rendered["images"])
+    frames = [cv2.imread(str(session.path(e["file"]))) for e in orbit]
+    assert frames[0].shape == (96, 128, 3)
+    assert np.abs(frames[0].astype(int) - frames[3].astype(int)).mean() > 1.0
+    capture = cv2.VideoCapture(str(video))
+    count = 0
+    while capture.read()[0]:
+        count += 1
+    capture.release()
+    assert count == 6
+
+
+def test_bad_requests_are_named(estimated, tmp_path, capsys):
+    session, run = estimated
+    assert render_main([str(session.root), "--slf", "no-such-run"]) == 1
+    assert "no-such-run/slf.npz: not found (runs in this session: ['" in capsys.readouterr().err
+    assert render_main([str(session.root), "--slf", run, "--camera", "999"]) == 1
+    assert "--camera: shot 999 is not a usable photo" in capsys.readouterr().err
+    assert render_main([str(session.root), "--video", str(tmp_path / "v.mp4")]) == 1
+    assert "--video: needs --orbit N" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as usage:
+        render_main([str(session.root), "--size", "640by480"])
+    assert usage.value.code == 2
