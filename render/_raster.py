@@ -109,15 +109,19 @@ def rasterize(
     bary_buf = np.zeros((h, w, 3), np.float32)
     depth_buf = np.full((h, w), np.inf, np.float32)
     drawn = 0
+    # The object first, then the occluders only over the object's pixels: an occluder
+    # matters only where it hides the object (elsewhere the pixel is background anyway),
+    # and the platform's few large faces would otherwise cost more than the object.
     meshes = [(vertices_world, faces, 0, cull_backfaces)]
     meshes += [(v, f, OCCLUDER, False) for v, f in occluders]
+    clip = np.array([0, w - 1, 0, h - 1], np.int64)
     for vertices, tris, tag, cull in meshes:
         v = np.asarray(vertices, np.float64)
         vc = v @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
         front = vc[:, 2] > 1e-6
         uv = np.full((len(vc), 2), np.nan)
         uv[front] = intrinsics.project(vc[front])
-        drawn += _raster(
+        count, bbox = _raster(
             vc,
             uv,
             front,
@@ -128,15 +132,21 @@ def rasterize(
             depth_buf,
             tag,
             cull,
+            clip,
         )
+        if tag == 0:
+            drawn += count
+            clip = bbox  # the object's pixels lie in here
     return Fragments(face_buf, bary_buf, depth_buf, int(drawn))
 
 
 @numba.njit(cache=True, nogil=True)
-def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull):
-    """The per-face loop; ``tag`` 0 writes face ids, a negative tag writes the tag."""
-    h, w = face_buf.shape
+def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull, clip):
+    """The per-face loop over pixels inside ``clip`` (i0, i1, j0, j1). ``tag`` 0 writes
+    face ids; a negative tag (an occluder) is tested only at object pixels and writes
+    the tag. Returns the faces drawn and the bounding box of the pixels written."""
     drawn = 0
+    bi0, bi1, bj0, bj1 = clip[1] + 1, clip[0] - 1, clip[3] + 1, clip[2] - 1
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
         if not (front[a] and front[b] and front[c]):
@@ -154,17 +164,21 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
         umax = max(uv[a, 0], uv[b, 0], uv[c, 0])
         vmin = min(uv[a, 1], uv[b, 1], uv[c, 1])
         vmax = max(uv[a, 1], uv[b, 1], uv[c, 1])
-        # Pixel centres at integers; one pixel of margin for the edges' distortion.
-        i0 = max(int(np.floor(umin)) - 1, 0)
-        i1 = min(int(np.ceil(umax)) + 1, w - 1)
-        j0 = max(int(np.floor(vmin)) - 1, 0)
-        j1 = min(int(np.ceil(vmax)) + 1, h - 1)
+        # Pixel centres at integers. The projected corners bound the face up to the bend
+        # of its edges by the lens (far below 0.05 pixel over a face of the finest
+        # mesh): a margin of 0.05 pixel.
+        i0 = max(int(np.ceil(umin - 0.05)), clip[0])
+        i1 = min(int(np.floor(umax + 0.05)), clip[1])
+        j0 = max(int(np.ceil(vmin - 0.05)), clip[2])
+        j1 = min(int(np.floor(vmax + 0.05)), clip[3])
         if i0 > i1 or j0 > j1:
             continue
         drawn += 1
         ax, ay, az = vc[a, 0], vc[a, 1], vc[a, 2]
         for j in range(j0, j1 + 1):
             for i in range(i0, i1 + 1):
+                if tag != 0 and face_buf[j, i] < 0:
+                    continue
                 dx, dy, dz = rays[j, i, 0], rays[j, i, 1], rays[j, i, 2]
                 # Moller-Trumbore: origin 0, direction d.
                 px = dy * e2z - dz * e2y
@@ -193,6 +207,8 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
                     bary_buf[j, i, 0] = 1.0 - u - v
                     bary_buf[j, i, 1] = u
                     bary_buf[j, i, 2] = v
+                    bi0, bi1 = min(bi0, i), max(bi1, i)
+                    bj0, bj1 = min(bj0, j), max(bj1, j)
                 else:
                     face_buf[j, i] = tag
-    return drawn
+    return drawn, np.array([bi0, bi1, bj0, bj1], np.int64)

@@ -23,6 +23,7 @@ from estimate._grid import finest_face_parameters
 from rigs import CameraIntrinsics
 
 from ._raster import Fragments, camera_rays, rasterize
+from ._shade import Mixture, shade
 
 __all__ = ["Frame", "RenderError", "SlfScene", "subdivision_faces"]
 
@@ -160,6 +161,7 @@ class SlfScene:
         self.finest_base_face, self.corner_bary = finest_face_parameters(_Levels(self.faces))
         self.basis = LumisphereBasis.build(field.subdivision)
         self.occluders = list(occluders)
+        self._mixture = None
 
     @classmethod
     def load(cls, path: str | Path, occluders=()) -> SlfScene:
@@ -181,20 +183,47 @@ class SlfScene:
             self.vertices, self.faces[-1], intrinsics, world_from_cam, occluders=self.occluders
         )
 
-    def pass2(self, fragments: Fragments, intrinsics: CameraIntrinsics, world_from_cam):
-        """Pass 2: (h, w, 3) float32 linear RGB of the object pixels of ``fragments``."""
+    def pass2(
+        self,
+        fragments: Fragments,
+        intrinsics: CameraIntrinsics,
+        world_from_cam,
+        *,
+        engine: str = "numba",
+    ) -> np.ndarray:
+        """Pass 2: (h, w, 3) float32 linear RGB of the object pixels of ``fragments``.
+
+        ``engine``: "numba" (:func:`render._shade.shade`, one loop) or "numpy"
+        (``SurfaceLightField.evaluate``, the estimate report's arithmetic; a reference).
+        """
         mask = fragments.object_mask
         face = fragments.face[mask].astype(np.int64)
-        local = fragments.bary[mask].astype(np.float64)
-        bary = np.einsum("kc,kcj->kj", local, self.corner_bary[face])
-        ids, weights = grid_weights(self.layout, self.finest_base_face[face], bary)
+        local = fragments.bary[mask]
         rotation = np.asarray(world_from_cam, np.float64)[:3, :3]
         view_dirs = -(camera_rays(intrinsics)[mask] @ rotation.T)
-        colour = np.zeros((len(ids), 3), np.float32)
-        for t in range(3):
-            colour += weights[:, t : t + 1].astype(np.float32) * self.field.evaluate(
-                self.basis, ids[:, t], view_dirs
+        if engine == "numba":
+            if self._mixture is None:
+                self._mixture = Mixture(self.field, self.basis)
+            colour = shade(
+                self._mixture,
+                face,
+                local,
+                view_dirs,
+                self.finest_base_face,
+                self.corner_bary,
+                self.layout.face_resolution,
+                self.layout.face_offsets,
             )
+        elif engine == "numpy":
+            bary = np.einsum("kc,kcj->kj", local.astype(np.float64), self.corner_bary[face])
+            ids, weights = grid_weights(self.layout, self.finest_base_face[face], bary)
+            colour = np.zeros((len(ids), 3), np.float32)
+            for t in range(3):
+                colour += weights[:, t : t + 1].astype(np.float32) * self.field.evaluate(
+                    self.basis, ids[:, t], view_dirs
+                )
+        else:
+            raise RenderError(f"engine: expected 'numba' or 'numpy', found {engine!r}")
         linear = np.zeros((*mask.shape, 3), np.float32)
         linear[mask] = colour
         return linear
