@@ -23,6 +23,11 @@ from rigs._color import srgb_to_linear
 
 __all__ = ["Mixture", "shade", "srgb8_lut", "encode_srgb8"]
 
+# numba's default picks TBB first, and warns on every process that the TBB here is too
+# old; OpenMP (libgomp, which open3d needs anyway) is the next choice it would make.
+if numba.config.THREADING_LAYER == "default":
+    numba.config.THREADING_LAYER = "omp"
+
 
 class Mixture:
     """A stored field as flat arrays for :func:`shade`.
