@@ -83,6 +83,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="DEG",
         help="also leave out photos within DEG of a held-out one (Fig. 4 test; default 0)",
     )
+    p.add_argument(
+        "--no-fill",
+        action="store_true",
+        help="leave grid points no photo saw black (default: diffuse the median over the "
+        "surface, copy the nearest seen point's view-dependent part)",
+    )
     p.add_argument("--force", action="store_true", help="rerun even if up to date")
     return p
 
@@ -133,6 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             heldout_shots=args.heldout_shots,
             **({} if args.diffuse_rms is None else {"diffuse_rms": args.diffuse_rms}),
             exclude_within_deg=args.exclude_within,
+            fill_holes=not args.no_fill,
             force=args.force,
             progress=ProgressPrinter("estimate"),
         )

@@ -35,6 +35,7 @@ from rigs import CameraIntrinsics, load_rig
 from rigs._ply import PlyError, read_ply
 
 from ._field import METHODS, SurfaceLightField
+from ._fill import fill_unseen
 from ._fit import (
     DataLumispheres,
     _segment_sum,
@@ -108,6 +109,8 @@ def run_name(method: str, settings: dict) -> str:
         parts.append("h" + "_".join(str(k) for k in settings["heldout_shots"]))
     if settings.get("exclude_within_deg"):
         parts.append(f"x{settings['exclude_within_deg']:g}")
+    if settings.get("fill_holes") is False:
+        parts.append("nofill")
     if settings["geometry"] == "ground-truth":
         parts.append("gt")
     return "-".join(parts)
@@ -402,6 +405,7 @@ def run_estimate(
     max_heldout_views: int = 8,
     heldout_shots: list[int] | None = None,
     exclude_within_deg: float = 0.0,
+    fill_holes: bool = True,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
@@ -440,6 +444,9 @@ def run_estimate(
         Photos whose direction from the object's centre is within this angle of a
         held-out photo's are left out of the estimate too (the paper's Fig. 4 test of
         missing data); 0 leaves none out.
+    fill_holes : bool
+        Unseen grid points get a median diffused over the surface and the view-dependent
+        part of their nearest seen point (``estimate._fill``); False leaves them black.
     """
     if method not in METHODS:
         raise EstimateError(f"--method: expected one of {METHODS}, found {method!r}")
@@ -486,6 +493,8 @@ def run_estimate(
         settings["heldout_shots"] = heldout_shots
     if exclude_within_deg:
         settings["exclude_within_deg"] = float(exclude_within_deg)
+    if not fill_holes:
+        settings["fill_holes"] = False
     if geometry == "ground-truth":
         settings.update(base_faces=int(base_faces), levels=int(levels))
         inputs = [GT_CAMERAS, GT_MESH]
@@ -605,8 +614,20 @@ def run_estimate(
                 training_size=training_size,
             )
             timings["fit_s"] = round(time.perf_counter() - t0, 1)
+            filled = 0
+            median_only = diffuse | (counts == 0)
+            if fill_holes:
+                names = [
+                    k for k in ("values", "indices", "coefficients", "assignments") if k in fit
+                ]
+                holes = fill_unseen(
+                    grid.positions, counts > 0, medians, ~median_only,
+                    {k: fit[k] for k in names},
+                )  # fmt: skip
+                medians, median_only, filled = holes.medians, ~holes.active, holes.filled
+                fit.update(holes.per_point)
             field = SurfaceLightField.from_fit(
-                method, basis, grid.normals, medians, diffuse | (counts == 0), fit, settings
+                method, basis, grid.normals, medians, median_only, fit, settings
             )
 
         # The report: the stored field rendered at held-out poses.
@@ -679,6 +700,9 @@ def run_estimate(
                 "fitted": int(len(fitted)),
                 "diffuse_median_only": int(np.sum(diffuse & (counts > 0))),
                 "unseen": int(np.sum(counts == 0)),
+                # Unseen points given a diffused median and their nearest seen point's
+                # view-dependent part (0 with --no-fill).
+                "filled": int(filled),
                 # Median-only points skip the fit and the projection (the time saved
                 # shows in fit_s) and store 3 bytes and a bit (the bytes saved show in
                 # bytes_color).

@@ -82,3 +82,34 @@ def test_bad_requests_are_named(estimated, tmp_path, capsys):
     with pytest.raises(SystemExit) as usage:
         render_main([str(session.root), "--size", "640by480"])
     assert usage.value.code == 2
+
+
+def test_hole_filling_leaves_no_black_object_pixels(estimated):
+    """Grid points no photo saw render black without hole filling; with it (the default)
+    they take a diffused median, so object pixels are never black."""
+    session, run = estimated
+    unfilled = run_estimate(
+        session, method="pfa", geometry="ground-truth", base_faces=200, levels=3,
+        spacing_px=2.0, fill_holes=False,
+    ).summary["run"]  # fmt: skip
+    report = json.loads(session.path(f"estimate/{run}/report.json").read_text())
+    assert report["points"]["filled"] == report["points"]["unseen"] > 0
+    from estimate._stages import scene_occluders
+    from render import SlfScene
+    from render._views import orbit_poses
+
+    black = {}
+    for name in (run, unfilled):
+        scene = SlfScene.load(session.path(f"estimate/{name}/slf.npz"))
+        scene.occluders = scene_occluders(session, "ground-truth", scene.vertices)
+        centre, radius = scene.centre_and_radius()
+        intrinsics = load_rig(session.path("rig.toml")).intrinsics()
+        dark = total = 0
+        for pose in orbit_poses(centre, [0, 0, 1], 8, 5.0, 6 * radius):
+            frame = scene.render(intrinsics, pose)
+            dark += int(np.sum(np.all(frame.linear[frame.object_mask] <= 0, axis=1)))
+            total += int(frame.object_mask.sum())
+        black[name] = dark / total
+    # Measured: 7.6 % of the object pixels black without filling, 0 with it.
+    assert black[unfilled] > 0.02
+    assert black[run] == 0.0
