@@ -43,6 +43,13 @@ METHOD_RUNS = [
     ("hybrid 4 x q2", ["--method", "hybrid", "--codewords", "4", "--dim", "2"]),
     ("hybrid 8 x q2", ["--method", "hybrid", "--codewords", "8", "--dim", "2"]),
     ("hybrid 8 x q1", ["--method", "hybrid", "--codewords", "8", "--dim", "1"]),
+    # The lumisphere at s = 4 (1026 vertices) instead of the default 3 (258).
+    ("pfa q2 s4", ["--method", "pfa", "--dim", "2", "--subdivision", "4"]),
+    ("fq 64 s4", ["--method", "fq", "--codewords", "64", "--subdivision", "4"]),
+    (
+        "hybrid 8 x q1 s4",
+        ["--method", "hybrid", "--codewords", "8", "--dim", "1", "--subdivision", "4"],
+    ),  # fmt: skip
 ]
 FIG4_SHOT = 52  # a mid-elevation view of the default plan
 FIG4_CONES_DEG = [0, 10, 20]
