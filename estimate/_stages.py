@@ -703,6 +703,7 @@ def run_estimate(
                 # Unseen points given a diffused median and their nearest seen point's
                 # view-dependent part (0 with --no-fill).
                 "filled": int(filled),
+                "filled_view_dependent": int(np.count_nonzero(~median_only & (counts == 0))),
                 # Median-only points skip the fit and the projection (the time saved
                 # shows in fit_s) and store 3 bytes and a bit (the bytes saved show in
                 # bytes_color).

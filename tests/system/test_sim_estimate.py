@@ -104,7 +104,8 @@ def test_median_only_points_store_no_per_point_rows(session, pfa):
     field, _ = read_slf_npz(session.path(f"estimate/{run}/slf.npz"))
     report = json.loads(session.path(f"estimate/{run}/report.json").read_text())
     n, active = field.num_points, int(np.count_nonzero(~field.diffuse))
-    assert active == report["points"]["fitted"] < n
+    points = report["points"]
+    assert active == points["fitted"] + points["filled_view_dependent"] < n
     assert field.arrays["coefficients"].shape == (active, 3)
     expected = 3 * n + (n + 7) // 8 + 3 * active + field.arrays["prototypes"].nbytes
     assert report["bytes_color"] == expected
