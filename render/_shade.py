@@ -127,10 +127,19 @@ def shade(
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sin_half_pi(x):
+    """sin(pi/2 x) for x in [-1, 1]: an odd degree-9 least-squares polynomial on
+    Chebyshev nodes, within 3.4e-9 of the sine (float32 resolves 6e-8); measured 2.7 ns
+    against 11.5 ns for np.sin in a numba loop here."""
+    x2 = x * x
+    return x * (1.57079629 + x2 * (-0.645963358 + x2 * (0.0796884737 + x2 * (
+        -0.00467221857 + x2 * 0.000150816313))))  # fmt: skip
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _shade(face, local, view, base_of, corner, res, offs, row, normals, medians, sub, coef,
            protos, lattice, nlat, out):  # fmt: skip
-    half_pi = 0.5 * np.pi
     q_count = protos.shape[1]
     for k in numba.prange(face.shape[0]):
         f = face[k]
@@ -185,7 +194,7 @@ def _shade(face, local, view, base_of, corner, res, offs, row, normals, medians,
                 if norm > 0:
                     wx, wy, wz = wx / norm, wy / norm, wz / norm
                 # h: componentwise sine, onto the L1 octahedron.
-                sx, sy, sz = np.sin(half_pi * wx), np.sin(half_pi * wy), np.sin(half_pi * wz)
+                sx, sy, sz = _sin_half_pi(wx), _sin_half_pi(wy), _sin_half_pi(wz)
                 l1 = abs(sx) + abs(sy) + abs(sz)
                 px, py, pz = sx / l1, sy / l1, sz / l1
                 u = abs(px) * nlat
