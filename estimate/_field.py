@@ -18,6 +18,10 @@ Storage (schema 2; the README documents every array):
   median-removed samples were within the noise, or no photo saw it), and evaluates to
   the median.
 
+An optional ``environment_rotation`` (3, 3) float64, written by ``slf-render SESSION
+edit --rotate-environment``, rotates the environment (Wood et al. 2000, Sec. 6): the
+reflected direction w~ is looked up at R^T w~.
+
 The per-point arrays (indices, coefficients, assignments, faired values) hold one row
 per *active* point (not ``diffuse``), in point order: a median-only point costs 3 bytes
 and a bit, nothing else. (Schema 1 kept a row for every point.)
@@ -202,6 +206,8 @@ class SurfaceLightField:
         row = self._row[idx]  # the active points' rows in the per-point arrays
         w = reflect(np.asarray(view_dirs, np.float64)[active], self.normals[idx].astype(np.float64))
         w /= np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-12)
+        if "environment_rotation" in self.arrays:
+            w = w @ np.asarray(self.arrays["environment_rotation"], np.float64)  # rows R^T w
         if self.method == "fair":
             # No (k, V, 3) copy of the looked-up lumispheres: index the stored array.
             residual = evaluate_faired(self.arrays["values"], basis, row, w)

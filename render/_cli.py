@@ -65,8 +65,47 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _edit_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="slf-render SESSION edit",
+        description="Edit a light field into a new run (the original is never changed).",
+    )
+    p.add_argument("session", help="session folder")
+    p.add_argument("--slf", metavar="RUN", help="estimate/RUN/slf.npz (default: the newest)")
+    p.add_argument("--bias", type=float, metavar="B", help="Perlin bias, 0 < B < 1 (0.5: none)")
+    p.add_argument(
+        "--rotate-environment",
+        type=lambda text: _numbers(text, (3,), "AX,AY,AZ (degrees)"),
+        metavar="AX,AY,AZ",
+        help="rotate the environment about the world's x, y, z axes (degrees)",
+    )
+    return p
+
+
+def _edit(argv: list[str]) -> int:
+    from ._edit import edit_session
+
+    args = _edit_parser().parse_args(argv)
+    try:
+        session = Session.open(args.session)
+        new = edit_session(
+            session, run=args.slf, bias_b=args.bias, rotate_deg=args.rotate_environment
+        )
+    except (EstimateError, CaptureError, RigError) as exc:
+        print(f"slf-render: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"edit: wrote {session.path('estimate/' + new + '/slf.npz')}; render it with "
+          f"slf-render {args.session} --slf {new}")  # fmt: skip
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code (0 ok, 1 error, 2 usage)."""
+    """Entry point; returns the exit code (0 ok, 1 error, 2 usage).
+
+    ``slf-render SESSION edit ...`` edits instead of rendering."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if len(argv) >= 2 and argv[1] == "edit":
+        return _edit([argv[0], *argv[2:]])
     args = _parser().parse_args(argv)
     if args.orbit < 0:
         print(f"slf-render: --orbit: expected N >= 0, found {args.orbit}", file=sys.stderr)

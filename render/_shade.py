@@ -77,6 +77,9 @@ class Mixture:
             self.prototypes.reshape(-1, self.prototypes.shape[1], nv, 3)
         )
         self.lattice = np.ascontiguousarray(basis.lattice, np.int32)
+        self.environment = np.ascontiguousarray(
+            arrays.get("environment_rotation", np.eye(3)), np.float64
+        )
         self.subdivision = int(basis.subdivision)
 
 
@@ -122,6 +125,7 @@ def shade(
         mixture.prototypes,
         mixture.lattice,
         2**mixture.subdivision,
+        mixture.environment,
         out,
     )
     return out
@@ -139,7 +143,7 @@ def _sin_half_pi(x):
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _shade(face, local, view, base_of, corner, res, offs, row, normals, medians, sub, coef,
-           protos, lattice, nlat, out):  # fmt: skip
+           protos, lattice, nlat, env, out):  # fmt: skip
     q_count = protos.shape[1]
     for k in numba.prange(face.shape[0]):
         f = face[k]
@@ -193,6 +197,12 @@ def _shade(face, local, view, base_of, corner, res, offs, row, normals, medians,
                 norm = np.sqrt(wx * wx + wy * wy + wz * wz)
                 if norm > 0:
                     wx, wy, wz = wx / norm, wy / norm, wz / norm
+                # A rotated environment: look up R^T w~.
+                wx, wy, wz = (
+                    env[0, 0] * wx + env[1, 0] * wy + env[2, 0] * wz,
+                    env[0, 1] * wx + env[1, 1] * wy + env[2, 1] * wz,
+                    env[0, 2] * wx + env[1, 2] * wy + env[2, 2] * wz,
+                )
                 # h: componentwise sine, onto the L1 octahedron.
                 sx, sy, sz = _sin_half_pi(wx), _sin_half_pi(wy), _sin_half_pi(wz)
                 l1 = abs(sx) + abs(sy) + abs(sz)

@@ -129,6 +129,19 @@ def find_slf(session: Session, run: str | None) -> tuple[str, Path]:
     return found[-1].parent.name, found[-1]
 
 
+def _report_of(session: Session, slf_path: Path) -> dict:
+    """The run's report.json; an edited run (``edit.json``) has its source's."""
+    folder = slf_path.parent
+    if (folder / "report.json").is_file():
+        return json.loads((folder / "report.json").read_text())
+    if (folder / "edit.json").is_file():
+        source = json.loads((folder / "edit.json").read_text()).get("source")
+        path = session.path(f"estimate/{source}/report.json")
+        if source and path.is_file():
+            return json.loads(path.read_text())
+    return {}
+
+
 def render_session(
     session: Session,
     spec: ViewSpec,
@@ -146,8 +159,7 @@ def render_session(
         estimate's report)
     """
     name, slf_path = find_slf(session, run)
-    report_path = slf_path.parent / "report.json"
-    report = json.loads(report_path.read_text()) if report_path.is_file() else {}
+    report = _report_of(session, slf_path)
     geometry = report.get("settings", {}).get("geometry", "reconstruct")
     scene = SlfScene.load(slf_path)
     scene.occluders = scene_occluders(session, geometry, scene.vertices)

@@ -18,6 +18,7 @@ BENCHMARKS = [
     "tests.bench.bench_register",
     "tests.bench.bench_estimate",
     "tests.bench.bench_slf_render",
+    "tests.bench.bench_edit",
 ]
 
 

@@ -113,3 +113,26 @@ def test_hole_filling_leaves_no_black_object_pixels(estimated):
     # Measured: 7.6 % of the object pixels black without filling, 0 with it.
     assert black[unfilled] > 0.02
     assert black[run] == 0.0
+
+
+def test_edit_writes_a_new_run_and_never_touches_the_original(estimated, capsys):
+    import hashlib
+
+    session, run = estimated
+    original = session.path(f"estimate/{run}/slf.npz")
+    digest = hashlib.sha256(original.read_bytes()).hexdigest()
+    argv = [str(session.root), "edit", "--slf", run, "--rotate-environment", "0,0,30"]
+    assert render_main(argv) == 0
+    new = f"{run}-edit-rot0_0_30"
+    assert f"--slf {new}" in capsys.readouterr().out
+    assert render_main(argv) == 1  # a second edit of the same name would overwrite
+    assert "exists; an edit never overwrites a run" in capsys.readouterr().err
+    assert hashlib.sha256(original.read_bytes()).hexdigest() == digest
+    # The edited run renders, at the source report's held-out views.
+    assert render_main([str(session.root), "--slf", new, "--heldout"]) == 0
+    rendered = json.loads(session.path(f"render/{new}/render.json").read_text())
+    report = json.loads(session.path(f"estimate/{run}/report.json").read_text())
+    assert len(rendered["images"]) == len(report["views"])
+    assert render_main([str(session.root), "edit", "--slf", run, "--bias", "0.7"]) == 0
+    assert render_main([str(session.root), "edit", "--slf", run]) == 1
+    assert "nothing to do" in capsys.readouterr().err

@@ -1,0 +1,61 @@
+"""Editing: Perlin's bias and environment rotation (Wood et al. 2000, Sec. 6)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from render._edit import bias, biased, environment_rotation, rotated
+from render._scene import RenderError
+from render._shade import Mixture, shade
+from tests.render.test_shade import _case
+
+
+def test_bias_is_perlins_and_keeps_the_sign():
+    t = np.linspace(-1, 1, 201)
+    np.testing.assert_allclose(bias(t, 0.5), t, atol=1e-12)
+    # bias_b(0.5) = b, the defining property; odd, monotone, ends fixed.
+    for b in (0.2, 0.8):
+        assert bias(np.array([0.5]), b)[0] == pytest.approx(b)
+        np.testing.assert_allclose(bias(-t, b), -bias(t, b), atol=1e-12)
+        assert np.all(np.diff(bias(t, b)) >= 0)
+        np.testing.assert_allclose(bias(np.array([-1.0, 0.0, 1.0]), b), [-1, 0, 1])
+    assert np.all(np.abs(bias(t, 0.8)) >= np.abs(t) - 1e-12)  # stronger residuals
+    with pytest.raises(RenderError, match="--bias: expected 0 < B < 1"):
+        bias(t, 1.5)
+
+
+@pytest.mark.parametrize("method", ["fq", "pfa", "hybrid", "fair"])
+def test_rotating_the_environment_turns_the_lookup_and_the_inverse_undoes_it(method):
+    rng = np.random.default_rng(7)
+    basis, field, face, local, view, base_of, corner, res, offs = _case(method, rng)
+    args = (face, local, view, base_of, corner, res, offs)
+    before = shade(Mixture(field, basis), *args)
+    turn = environment_rotation([10.0, -20.0, 30.0])
+    edited = rotated(field, turn)
+    after = shade(Mixture(edited, basis), *args)
+    assert np.abs(after - before).max() > 1e-3  # the highlights moved
+    # numba and numpy agree on the rotated field too.
+    from estimate import grid_weights
+    from render._scene import _GridLayout
+
+    bary = np.einsum("kc,kcj->kj", local.astype(np.float64), corner[face])
+    ids, weights = grid_weights(_GridLayout(res, offs), base_of[face], bary)
+    expected = sum(
+        weights[:, t : t + 1] * edited.evaluate(basis, ids[:, t], view) for t in range(3)
+    )
+    np.testing.assert_allclose(after, expected, atol=2e-5)
+    back = shade(Mixture(rotated(edited, turn.T), basis), *args)
+    np.testing.assert_allclose(back, before, atol=2e-5)
+    assert "environment_rotation" not in field.arrays  # the original is untouched
+
+
+def test_bias_changes_only_the_shared_values_of_a_compressed_field():
+    rng = np.random.default_rng(8)
+    basis, field, *_ = _case("pfa", rng)
+    edited = biased(field, 0.8)
+    assert edited.arrays["prototypes"].dtype == field.arrays["prototypes"].dtype
+    assert edited.arrays["coefficients"] is field.arrays["coefficients"]
+    assert not np.array_equal(edited.arrays["prototypes"], field.arrays["prototypes"])
+    with pytest.raises(RenderError, match="--rotate-environment: expected AX,AY,AZ"):
+        environment_rotation([1.0, 2.0])
