@@ -79,6 +79,11 @@ def _edit_parser() -> argparse.ArgumentParser:
         metavar="AX,AY,AZ",
         help="rotate the environment about the world's x, y, z axes (degrees)",
     )
+    p.add_argument(
+        "--deform",
+        metavar="bend:K|twist:K",
+        help="bend or twist the geometry by K degrees over the object's height (z up)",
+    )
     return p
 
 
@@ -89,7 +94,11 @@ def _edit(argv: list[str]) -> int:
     try:
         session = Session.open(args.session)
         new = edit_session(
-            session, run=args.slf, bias_b=args.bias, rotate_deg=args.rotate_environment
+            session,
+            run=args.slf,
+            bias_b=args.bias,
+            rotate_deg=args.rotate_environment,
+            deform=args.deform,
         )
     except (EstimateError, CaptureError, RigError) as exc:
         print(f"slf-render: error: {exc}", file=sys.stderr)

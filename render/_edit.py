@@ -18,7 +18,15 @@ from estimate import SurfaceLightField, read_slf_npz
 from ._scene import RenderError
 from ._views import find_slf
 
-__all__ = ["bias", "biased", "edit_session", "environment_rotation", "rotated"]
+__all__ = [
+    "bias",
+    "biased",
+    "deform_points",
+    "deformed",
+    "edit_session",
+    "environment_rotation",
+    "rotated",
+]
 
 # The arrays that hold lumisphere values (median-removed, linear) per method.
 _VALUE_ARRAYS = {"fair": "values", "fq": "codewords", "pfa": "prototypes", "hybrid": "prototypes"}
@@ -67,12 +75,120 @@ def rotated(field: SurfaceLightField, rotation: np.ndarray) -> SurfaceLightField
     return out
 
 
+def parse_deformation(text: str) -> tuple[str, float]:
+    """``bend:K`` or ``twist:K`` (K degrees over the object's height) -> (kind, K)."""
+    kind, _, value = str(text).partition(":")
+    try:
+        amount = float(value)
+    except ValueError:
+        amount = float("nan")
+    if kind not in ("bend", "twist") or not np.isfinite(amount):
+        raise RenderError(f"--deform: expected bend:K or twist:K (K in degrees), found {text!r}")
+    return kind, amount
+
+
+def deform_points(points: np.ndarray, kind: str, degrees: float, box) -> np.ndarray:
+    """A volumetric deformation of world points, (n, 3) -> (n, 3).
+
+    ``box`` is (lo, hi), the object's bounding box; z is up. The angle grows linearly
+    from 0 at the box's bottom to ``degrees`` at its top. ``twist`` turns each height
+    about the vertical axis through the box's centre; ``bend`` turns it about the
+    horizontal y axis through the bottom centre, so the object leans over in x.
+    """
+    lo, hi = (np.asarray(b, np.float64) for b in box)
+    height = max(float(hi[2] - lo[2]), 1e-12)
+    p = np.asarray(points, np.float64)
+    angle = np.radians(degrees) * (p[:, 2] - lo[2]) / height
+    c, s = np.cos(angle), np.sin(angle)
+    centre = 0.5 * (lo + hi)
+    out = p.copy()
+    if kind == "twist":
+        x, y = p[:, 0] - centre[0], p[:, 1] - centre[1]
+        out[:, 0] = centre[0] + c * x - s * y
+        out[:, 1] = centre[1] + s * x + c * y
+    elif kind == "bend":
+        # Rotate (x, z) about (centre x, bottom z) by the height's angle.
+        x, z = p[:, 0] - centre[0], p[:, 2] - lo[2]
+        out[:, 0] = centre[0] + c * x + s * z
+        out[:, 2] = lo[2] - s * x + c * z
+    else:
+        raise RenderError(f"--deform: expected bend or twist, found {kind!r}")
+    return out
+
+
+def _deformed_normals(points, normals, kind, degrees, box, step_m=1e-5) -> np.ndarray:
+    """Normals carried by the deformation: J^-T n (J by central differences), unit."""
+    jac = np.empty((len(points), 3, 3))
+    for axis in range(3):
+        d = np.zeros(3)
+        d[axis] = step_m
+        jac[:, :, axis] = (
+            deform_points(points + d, kind, degrees, box)
+            - deform_points(points - d, kind, degrees, box)
+        ) / (2 * step_m)
+    carried = np.linalg.solve(
+        np.transpose(jac, (0, 2, 1)), np.asarray(normals, np.float64)[:, :, None]
+    )[:, :, 0]
+    return carried / np.linalg.norm(carried, axis=1, keepdims=True)
+
+
+def grid_positions(geometry: dict, faces: list) -> np.ndarray:
+    """(n, 3) world positions of the field's grid points, from the geometry arrays."""
+    from estimate._grid import _lattice, locate_finest
+
+    from ._scene import _Levels
+
+    vertices = _all_vertices(geometry)
+    resolution = np.asarray(geometry["face_resolution"], np.int64)
+    base = np.concatenate([np.full((n + 1) * (n + 2) // 2, f) for f, n in enumerate(resolution)])
+    bary = np.concatenate([_lattice(int(n)) for n in resolution])
+    face, local = locate_finest(_Levels(faces), base, bary)
+    return np.einsum("kt,ktc->kc", local, vertices[faces[-1][face]])
+
+
+def _all_vertices(geometry: dict) -> np.ndarray:
+    levels = int(geometry["levels"])
+    parts = [np.asarray(geometry["base_vertices"], np.float64)]
+    parts += [np.asarray(geometry[f"vertices_{k}"], np.float64) for k in range(1, levels + 1)]
+    return np.vstack(parts)
+
+
+def deformed(field: SurfaceLightField, geometry: dict, kind: str, degrees: float):
+    """The field on deformed geometry: every level's vertices moved, the grid normals
+    carried along (so the renderer's reflected lookups use the new surface).
+
+    Returns
+    -------
+    (SurfaceLightField, dict): the field and its new geometry arrays
+    """
+    from ._scene import subdivision_faces
+
+    levels = int(geometry["levels"])
+    parents = [np.asarray(geometry[f"parents_{k}"], np.int64) for k in range(1, levels + 1)]
+    faces = subdivision_faces(geometry["base_faces"], parents)
+    vertices = _all_vertices(geometry)
+    box = (vertices.min(axis=0), vertices.max(axis=0))
+    points = grid_positions(geometry, faces)
+    out = copy.copy(field)
+    out.normals = _deformed_normals(points, field.normals, kind, degrees, box).astype(np.float32)
+    moved = deform_points(vertices, kind, degrees, box).astype(np.float32)
+    new_geometry = dict(geometry)
+    start = len(geometry["base_vertices"])
+    new_geometry["base_vertices"] = moved[:start]
+    for k in range(1, levels + 1):
+        count = len(geometry[f"vertices_{k}"])
+        new_geometry[f"vertices_{k}"] = moved[start : start + count]
+        start += count
+    return out, new_geometry
+
+
 def edit_session(
     session: Session,
     *,
     run: str | None = None,
     bias_b: float | None = None,
     rotate_deg=None,
+    deform: str | None = None,
 ) -> str:
     """Apply the edits to ``estimate/RUN/slf.npz`` and write ``estimate/RUN-edit-.../``.
 
@@ -80,8 +196,11 @@ def edit_session(
     -------
     str, the new run's folder name (render it with ``slf-render SESSION --slf NAME``)
     """
-    if bias_b is None and rotate_deg is None:
-        raise RenderError("edit: nothing to do; give --bias B or --rotate-environment AX,AY,AZ")
+    if bias_b is None and rotate_deg is None and deform is None:
+        raise RenderError(
+            "edit: nothing to do; give --bias B, --rotate-environment AX,AY,AZ or --deform"
+        )
+    deformation = parse_deformation(deform) if deform is not None else None
     name, path = find_slf(session, run)
     field, geometry = read_slf_npz(path)
     parts = []
@@ -91,6 +210,9 @@ def edit_session(
     if rotate_deg is not None:
         field = rotated(field, environment_rotation(rotate_deg))
         parts.append("rot" + "_".join(f"{a:g}" for a in rotate_deg))
+    if deformation is not None:
+        field, geometry = deformed(field, geometry, *deformation)
+        parts.append(f"{deformation[0]}{deformation[1]:g}")
     new = f"{name}-edit-{'-'.join(parts)}"
     out_dir = session.path(f"estimate/{new}")
     if out_dir.exists():
@@ -104,6 +226,7 @@ def edit_session(
         out_dir / "edit.json",
         {"schema": 1, "source": name, "bias": bias_b,
          "rotate_environment_deg": None if rotate_deg is None else list(rotate_deg),
+         "deform": deform,
          "settings": settings},
     )  # fmt: skip
     return new

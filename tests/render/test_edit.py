@@ -59,3 +59,37 @@ def test_bias_changes_only_the_shared_values_of_a_compressed_field():
     assert not np.array_equal(edited.arrays["prototypes"], field.arrays["prototypes"])
     with pytest.raises(RenderError, match="--rotate-environment: expected AX,AY,AZ"):
         environment_rotation([1.0, 2.0])
+
+
+@pytest.mark.parametrize("kind", ["bend", "twist"])
+def test_deformed_normals_stay_normal_to_the_deformed_surface(kind):
+    """For any tangent t of the surface, J t is a tangent of the deformed surface and
+    J^-T n stays perpendicular to it: checked on a sphere's own tangents."""
+    from render._edit import _deformed_normals, deform_points
+
+    rng = np.random.default_rng(9)
+    n = rng.normal(size=(500, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    points = 0.05 * n + [0.0, 0.0, 0.06]
+    box = (points.min(axis=0), points.max(axis=0))
+    tangent = np.cross(n, rng.normal(size=(500, 3)))
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    h = 1e-4
+    moved_tangent = (deform_points(points + h * tangent, kind, 40.0, box)
+                     - deform_points(points - h * tangent, kind, 40.0, box)) / (2 * h)  # fmt: skip
+    carried = _deformed_normals(points, n, kind, 40.0, box)
+    cosine = np.abs(np.sum(carried * moved_tangent, axis=1)) / np.linalg.norm(moved_tangent, axis=1)
+    assert cosine.max() < 1e-5
+    assert np.abs(carried - n).max() > 0.1  # the normals did turn
+    # The bottom stays; the top turns by the full angle.
+    bottom = points[:, 2] == box[0][2]
+    np.testing.assert_allclose(deform_points(points[bottom], kind, 40.0, box), points[bottom])
+
+
+def test_deformation_arguments_are_checked():
+    from render._edit import parse_deformation
+
+    assert parse_deformation("twist:30") == ("twist", 30.0)
+    for bad in ("bend", "wave:3", "twist:x"):
+        with pytest.raises(RenderError, match="--deform: expected bend:K or twist:K"):
+            parse_deformation(bad)

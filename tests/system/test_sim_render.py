@@ -134,5 +134,15 @@ def test_edit_writes_a_new_run_and_never_touches_the_original(estimated, capsys)
     report = json.loads(session.path(f"estimate/{run}/report.json").read_text())
     assert len(rendered["images"]) == len(report["views"])
     assert render_main([str(session.root), "edit", "--slf", run, "--bias", "0.7"]) == 0
+    # A twisted copy: the geometry moves (its silhouette changes), and it still renders.
+    assert render_main([str(session.root), "edit", "--slf", run, "--deform", "twist:40"]) == 0
+    twisted = f"{run}-edit-twist40"
+    assert render_main([str(session.root), "--slf", twisted, "--view", "0,20"]) == 0
+    assert render_main([str(session.root), "--slf", run, "--view", "0,20"]) == 0
+    views = [json.loads(session.path(f"render/{r}/render.json").read_text())["images"][-1]
+             for r in (twisted, run)]  # fmt: skip
+    first, second = (cv2.imread(str(session.path(v["file"]))) for v in views)
+    assert first.shape == second.shape and views[0]["object_pixels"] > 300
+    assert np.any(np.all(first == 0, axis=2) != np.all(second == 0, axis=2))
     assert render_main([str(session.root), "edit", "--slf", run]) == 1
     assert "nothing to do" in capsys.readouterr().err
