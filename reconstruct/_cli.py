@@ -41,6 +41,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-mesh", action="store_true", help="cameras: photos-only bundle adjustment")
     p.add_argument("--features", type=int, default=4000, help="cameras: SIFT keypoints per photo")
     p.add_argument(
+        "--correspondences",
+        metavar="FILE.json",
+        help="cameras: manual mode, hand-picked 2D-3D pairs per photo solved by PnP",
+    )
+    p.add_argument(
         "--no-remeasure",
         action="store_true",
         help="cameras: keep the SIFT positions (skip the mesh-warped patch alignment)",
@@ -94,6 +99,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     no_mesh=args.no_mesh,
                     max_features=args.features,
                     remeasure=not args.no_remeasure,
+                    correspondences=args.correspondences,
                     force=args.force,
                     progress=progress,
                 )

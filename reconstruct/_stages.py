@@ -249,6 +249,108 @@ def _photo_inputs(session: Session) -> tuple[list[dict], list[str]]:
     return records, [SHOTS, INTRINSICS] + [r["image"] for r in records]
 
 
+def _run_manual(session, records, inputs, intrinsics, correspondences, mode, force) -> StageResult:
+    """``cameras --correspondences FILE``: hand-picked pairs. Rig mode (the default with
+    axis readings and a rig file) fits the kinematics to every photo's picks at once;
+    free mode solves each photo by PnP alone."""
+    from pathlib import Path
+
+    from rigs import load_rig
+    from rigs._kinematics import RigKinematics
+
+    from ._cameras import PoseModel
+    from ._cameras import _transform as _transform_rv
+    from ._manual import ManualPose, read_correspondences, solve_manual, solve_manual_rig
+
+    def _transform_of(params):
+        return _transform_rv(params[0:3], params[3:6])  # world_from_rig of rig-mode params
+
+    path = Path(correspondences)
+    path = path if path.is_absolute() else session.path(str(path))
+    if not path.exists():
+        raise ReconstructError(f"{path}: no correspondence file")
+    picks = read_correspondences(path)
+    known = {int(r["index"]) for r in records}
+    unknown = sorted(set(picks) - known)
+    if unknown:
+        raise ReconstructError(
+            f"{path}: shots {unknown[:5]} are not photos of {session.path(SHOTS)}"
+        )
+    # The stage's inputs live in the session: a file from elsewhere is recorded as
+    # reconstruct/correspondences.json (what this run used), which is then the input.
+    copy_rel = "reconstruct/correspondences.json"
+    try:
+        rel = str(path.resolve().relative_to(session.root.resolve()))
+    except ValueError:
+        atomic_write_bytes(session.path(copy_rel), path.read_bytes())
+        rel = copy_rel
+    has_axes = all(r.get("axes_deg") for r in records)
+    rig = load_rig(session.path("rig.toml")) if session.path("rig.toml").exists() else None
+    if mode is None:
+        mode = "rig" if has_axes and rig is not None else "free"
+    if mode == "rig" and (not has_axes or rig is None):
+        raise ReconstructError(
+            f"{session.path(SHOTS)}: rig mode needs every photo's axes_deg and the session's "
+            "rig.toml (use --mode free)"
+        )
+    config = {"mode": f"manual-{mode}", "correspondences": rel}
+
+    def body() -> StageOutput:
+        started = time.perf_counter()
+        per_photo = [picks.get(int(r["index"]), np.zeros((0, 5))) for r in records]
+        solved = [solve_manual(p, intrinsics) for p in per_photo]
+        world_from_rig = None
+        if mode == "rig":
+            names = list(rig.axis_names())
+            axes = np.array([[r["axes_deg"][a] for a in names] for r in records], dtype=float)
+            model = PoseModel("rig", RigKinematics.from_config(rig.rig.kind, rig.kinematics), axes)
+            priors = np.array([r["rig_from_cam_prior"] for r in records], dtype=float)
+            poses, rms, params = solve_manual_rig(per_photo, intrinsics, model, priors)
+            world_from_rig = _transform_of(params)
+            # Every photo's pose follows from the fitted rig, photos without picks too.
+            solved = [
+                ManualPose(poses[k], float(rms[k]), float("nan"), p.picks, "ok")
+                for k, p in enumerate(solved)
+            ]
+        shots = [
+            {
+                "index": int(r["index"]),
+                "image": r["image"],
+                "world_from_cam": None if p.world_from_cam is None else p.world_from_cam.tolist(),
+                "reprojection_rms_px": None if not np.isfinite(p.rms_px) else round(p.rms_px, 4),
+                "inliers": p.picks if p.status == "ok" else 0,
+                "status": p.status,
+            }
+            for r, p in zip(records, solved, strict=True)
+        ]
+        document = {
+            "schema": 1,
+            "mode": f"manual-{mode}",
+            "intrinsics": intrinsics.to_json(),
+            "world_from_rig": None if world_from_rig is None else world_from_rig.tolist(),
+            "shots": shots,
+        }
+        atomic_write_json(session.path(CAMERAS), document)
+        ok = [p for p in solved if p.status == "ok"]
+        summary = {
+            "photos": len(records),
+            "registered": len(ok),
+            "failed": [
+                f"{r['image']}: {p.status}"
+                for r, p in zip(records, solved, strict=True)
+                if p.status != "ok"
+            ],  # fmt: skip
+            "mode": f"manual-{mode}",
+            "median_rms_px": round(float(np.nanmedian([p.rms_px for p in ok])), 4) if ok else None,
+            "seconds": round(time.perf_counter() - started, 2),
+        }
+        return StageOutput(outputs=[CAMERAS], summary=summary)
+
+    return run_stage(
+        session, "cameras", config, inputs + [rel], body, force=force, code_version=_code()
+    )
+
+
 def run_cameras(
     session: Session,
     *,
@@ -258,6 +360,7 @@ def run_cameras(
     max_features: int = 4000,
     neighbours: int = 8,
     remeasure: bool = True,
+    correspondences: str | None = None,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
@@ -275,6 +378,9 @@ def run_cameras(
     remeasure : bool
         With a mesh: after a first refinement, re-measure the object's observations by
         aligning mesh-warped patches (:func:`remeasure_on_mesh`) and refine again.
+    correspondences : str, optional
+        Manual mode (the paper's): a JSON file of hand-picked 2D-3D pairs per photo
+        (``reconstruct._manual``), each photo solved by PnP; no features, no mesh.
     """
     import cv2
 
@@ -307,6 +413,8 @@ def run_cameras(
             "found per-view intrinsics (not supported yet)"
         )
     intrinsics = CameraIntrinsics.from_json(intrinsics_doc["intrinsics"])
+    if correspondences is not None:
+        return _run_manual(session, records, inputs, intrinsics, correspondences, mode, force)
     has_axes = all(r.get("axes_deg") for r in records)
     rig = load_rig(session.path("rig.toml")) if session.path("rig.toml").exists() else None
     if mode is None:
