@@ -20,6 +20,7 @@ BENCHMARKS = [
     "tests.bench.bench_slf_render",
     "tests.bench.bench_edit",
     "tests.bench.bench_manual",
+    "tests.bench.bench_photos_only",
 ]
 
 
