@@ -513,7 +513,7 @@ def run_estimate(
                 "simulated session)"
             )
             raise EstimateError(f"{session.path(rel)}: not found {hint}")
-    cameras, images, shot_indices, world_from_rig = _cameras(session, cameras_rel)
+    cameras, images, shot_indices, _ = _cameras(session, cameras_rel)
     inputs += sorted(set(images))
     name = run_name(method, settings)
     out_dir = f"estimate/{name}"

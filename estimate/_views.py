@@ -22,7 +22,7 @@ from ._field import SurfaceLightField
 from ._grid import GridPoints, grid_weights
 from ._lumisphere import LumisphereBasis
 
-__all__ = ["ViewRenderer", "psnr_db"]
+__all__ = ["ViewRenderer", "blend_grid_points", "psnr_db"]
 
 
 @dataclass
@@ -117,16 +117,34 @@ class ViewRenderer:
         """Both passes: the field seen from a camera (pixel centres, no antialiasing),
         interpolated linearly between the three grid points around each surface point."""
         mask, ids, weights, view_dirs = self.locate(intrinsics, world_from_cam)
-        colour = np.zeros((len(ids), 3), np.float32)
-        for t in range(3):
-            colour += weights[:, t : t + 1].astype(np.float32) * field.evaluate(
-                basis, ids[:, t], view_dirs
-            )
+        colour = blend_grid_points(field, basis, ids, weights, view_dirs)
         linear = np.zeros((*mask.shape, 3), np.float32)
         linear[mask] = colour
         point_idx = np.full(mask.shape, -1, np.int64)
         point_idx[mask] = ids[np.arange(len(ids)), np.argmax(weights, axis=1)]
         return View(linear, mask, point_idx)
+
+
+def blend_grid_points(field, basis, ids, weights, view_dirs) -> np.ndarray:
+    """The field at k surface points, each blended from its three grid points.
+
+    Parameters
+    ----------
+    field : SurfaceLightField
+    basis : LumisphereBasis
+    ids, weights : (k, 3) int and float, from ``grid_weights``
+    view_dirs : (k, 3) float, unit, from the surface towards the viewer
+
+    Returns
+    -------
+    (k, 3) float32, linear RGB
+    """
+    colour = np.zeros((len(ids), 3), np.float32)
+    for t in range(3):
+        colour += weights[:, t : t + 1].astype(np.float32) * field.evaluate(
+            basis, ids[:, t], view_dirs
+        )
+    return colour
 
 
 def to_srgb8(linear: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ import numpy as np
 
 from estimate import EstimateError, LumisphereBasis, SurfaceLightField, grid_weights, read_slf_npz
 from estimate._grid import finest_face_parameters
+from estimate._views import blend_grid_points
 from rigs import CameraIntrinsics
 
 from ._raster import Fragments, camera_rays, rasterize
@@ -217,11 +218,7 @@ class SlfScene:
         elif engine == "numpy":
             bary = np.einsum("kc,kcj->kj", local.astype(np.float64), self.corner_bary[face])
             ids, weights = grid_weights(self.layout, self.finest_base_face[face], bary)
-            colour = np.zeros((len(ids), 3), np.float32)
-            for t in range(3):
-                colour += weights[:, t : t + 1].astype(np.float32) * self.field.evaluate(
-                    self.basis, ids[:, t], view_dirs
-                )
+            colour = blend_grid_points(self.field, self.basis, ids, weights, view_dirs)
         else:
             raise RenderError(f"engine: expected 'numba' or 'numpy', found {engine!r}")
         linear = np.zeros((*mask.shape, 3), np.float32)

@@ -141,6 +141,18 @@ def _sin_half_pi(x):
         -0.00467221857 + x2 * 0.000150816313))))  # fmt: skip
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cell_triangle(i, j, fx, fy, n):
+    """The triangle of lattice cell (i, j) of a resolution-n triangle holding the point
+    with fractional parts (fx, fy): its corners (i, j) and raw linear weights. The
+    downward triangle exists only for i + j <= n - 2. The grid of a base face
+    (``estimate.grid_weights``) and a face of the octahedron (``LumisphereBasis.locate``)
+    are both such lattices; each caller clips the weights as its numpy twin does."""
+    if fx + fy > 1.0 and i + j <= n - 2:
+        return i + 1, j + 1, i, j + 1, i + 1, j, fx + fy - 1.0, 1.0 - fx, 1.0 - fy
+    return i, j, i + 1, j, i, j + 1, 1.0 - fx - fy, fx, fy
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _shade(face, local, view, base_of, corner, res, offs, row, normals, medians, sub, coef,
            protos, lattice, nlat, env, out):  # fmt: skip
@@ -166,12 +178,7 @@ def _shade(face, local, view, base_of, corner, res, offs, row, normals, medians,
         i = min(max(int(np.floor(x)), 0), n - 1 - j)
         fx = min(max(x - i, 0.0), 1.0)
         fy = min(max(y - j, 0.0), 1.0)
-        if fx + fy > 1.0 and i + j <= n - 2:
-            gi0, gj0, gi1, gj1, gi2, gj2 = i + 1, j + 1, i, j + 1, i + 1, j
-            w0, w1, w2 = fx + fy - 1.0, 1.0 - fx, 1.0 - fy
-        else:
-            gi0, gj0, gi1, gj1, gi2, gj2 = i, j, i + 1, j, i, j + 1
-            w0, w1, w2 = 1.0 - fx - fy, fx, fy
+        gi0, gj0, gi1, gj1, gi2, gj2, w0, w1, w2 = _cell_triangle(i, j, fx, fy, n)
         w0, w1, w2 = max(w0, 0.0), max(w1, 0.0), max(w2, 0.0)
         wsum = max(w0 + w1 + w2, 1e-300)
         base = offs[bf]
@@ -221,12 +228,7 @@ def _shade(face, local, view, base_of, corner, res, offs, row, normals, medians,
                         lj -= 1
                 fu = u - li
                 fv = v - lj
-                if fu + fv > 1.0 and li + lj <= nlat - 2:
-                    ai, aj, bi, bj, ci, cj = li + 1, lj + 1, li, lj + 1, li + 1, lj
-                    o0, o1, o2 = fu + fv - 1.0, 1.0 - fu, 1.0 - fv
-                else:
-                    ai, aj, bi, bj, ci, cj = li, lj, li + 1, lj, li, lj + 1
-                    o0, o1, o2 = 1.0 - fu - fv, fu, fv
+                ai, aj, bi, bj, ci, cj, o0, o1, o2 = _cell_triangle(li, lj, fu, fv, nlat)
                 o0, o1, o2 = min(max(o0, 0.0), 1.0), min(max(o1, 0.0), 1.0), min(max(o2, 0.0), 1.0)
                 osum = o0 + o1 + o2
                 o0, o1, o2 = o0 / osum, o1 / osum, o2 / osum

@@ -15,41 +15,15 @@ PICKS = 8
 
 
 def run(out: Path) -> dict:
-    import open3d as o3d
-
     from capture import Session
     from reconstruct._stages import run_cameras
-    from rigs import CameraIntrinsics, rotation_angle_deg
-    from rigs._ply import read_ply
+    from rigs import rotation_angle_deg
     from tests.bench.bench_estimate import _capture
+    from tests.reconstruct.test_manual import simulated_picks
 
     session = Session.open(_capture(out / "work" / "gantry"))
-    mesh = read_ply(session.path("ground_truth/mesh.ply"))
     truth = json.loads(session.path("ground_truth/cameras.json").read_text())
-    intrinsics = CameraIntrinsics.from_json(truth["intrinsics"])
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))  # fmt: skip
-    rng = np.random.default_rng(2)
-    shots = []
-    for shot in truth["shots"]:
-        pose = np.asarray(shot["world_from_cam"])
-        cam = (mesh.vertices - pose[:3, 3]) @ pose[:3, :3]
-        pixels = intrinsics.project(cam)
-        limit = [intrinsics.width - 6, intrinsics.height - 6]
-        inside = (cam[:, 2] > 0) & np.all((pixels > 5) & (pixels < limit), axis=1)
-        to_point = mesh.vertices - pose[:3, 3]
-        distance = np.linalg.norm(to_point, axis=1)
-        rays = np.hstack(
-            [np.broadcast_to(pose[:3, 3], to_point.shape), to_point / distance[:, None]]
-        )
-        hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
-        chosen = rng.choice(
-            np.flatnonzero(inside & (np.abs(hit - distance) < 1e-4)), PICKS, replace=False
-        )
-        noisy = pixels[chosen] + rng.normal(0, NOISE_PX, (PICKS, 2))
-        pairs = np.hstack([noisy, mesh.vertices[chosen]]).tolist()
-        shots.append({"index": shot["index"], "pairs": pairs})
+    shots = simulated_picks(session, np.random.default_rng(2), count=PICKS, noise_px=NOISE_PX)
     picks = (out / "work" / "manual-picks.json").resolve()
     picks.write_text(json.dumps({"schema": 1, "shots": shots}))
     rows = []

@@ -30,6 +30,7 @@ PAPER = {"uniform mesh": 0.59, "LOD": 0.31}
 
 
 def _run_name(args: list[str]) -> str:
+    """The run folder ``bench_estimate`` left for these arguments (to reuse it)."""
     from estimate._stages import DEFAULT_LAMBDA, run_name
 
     method = args[args.index("--method") + 1]
@@ -64,7 +65,7 @@ def run(out: Path) -> dict:
     for label, args in RUNS:
         name = _run_name(args)
         if not session.path(f"estimate/{name}/slf.npz").is_file():
-            _estimate(session_path, args)
+            name = _estimate(session_path, args)["run"]  # the stage names its run
         scene = SlfScene.load(session.path(f"estimate/{name}/slf.npz"))
         scene.occluders = scene_occluders(session, "ground-truth", scene.vertices)
         centre, _ = scene.centre_and_radius()

@@ -30,6 +30,37 @@ def _picks(rng, pose, count=8):
     return np.hstack([pixels, points])
 
 
+def simulated_picks(session: Session, rng, *, count: int, noise_px: float) -> list[dict]:
+    """A simulated session's correspondence file entries: per photo, ``count`` true-mesh
+    vertices visible in it (in the image, first hit of their ray) and their pixels plus
+    Gaussian click noise."""
+    mesh = read_ply(session.path("ground_truth/mesh.ply"))
+    truth = json.loads(session.path("ground_truth/cameras.json").read_text())
+    intrinsics = CameraIntrinsics.from_json(truth["intrinsics"])
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))  # fmt: skip
+    shots = []
+    for shot in truth["shots"]:
+        pose = np.asarray(shot["world_from_cam"])
+        cam = (mesh.vertices - pose[:3, 3]) @ pose[:3, :3]
+        pixels = intrinsics.project(cam)
+        limit = [intrinsics.width - 6, intrinsics.height - 6]
+        inside = (cam[:, 2] > 0) & np.all((pixels > 5) & (pixels < limit), axis=1)
+        to_point = mesh.vertices - pose[:3, 3]
+        distance = np.linalg.norm(to_point, axis=1)
+        rays = np.hstack(
+            [np.broadcast_to(pose[:3, 3], to_point.shape), to_point / distance[:, None]]
+        )
+        hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+        visible = np.flatnonzero(inside & (np.abs(hit - distance) < 1e-4))
+        chosen = rng.choice(visible, count, replace=False)
+        noisy = pixels[chosen] + rng.normal(0, noise_px, (count, 2))
+        shots.append({"index": shot["index"],
+                      "pairs": np.hstack([noisy, mesh.vertices[chosen]]).tolist()})  # fmt: skip
+    return shots
+
+
 def test_eight_picks_give_the_pose_within_a_fifth_of_a_degree():
     rng = np.random.default_rng(0)
     errors, centre_mm = [], []
@@ -73,31 +104,8 @@ def test_manual_mode_on_the_simulated_rig(tmp_path):
     rig = write_rig(tmp_path / "rigs", "sim.toml", **size, num_shots="40")
     run_capture(tmp_path / "s", load_rig(rig), CaptureOptions(scans=False))
     session = Session.open(tmp_path / "s")
-    mesh = read_ply(session.path("ground_truth/mesh.ply"))
     truth = json.loads(session.path("ground_truth/cameras.json").read_text())
-    intrinsics = CameraIntrinsics.from_json(truth["intrinsics"])
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))  # fmt: skip
-    rng = np.random.default_rng(2)
-    shots = []
-    for shot in truth["shots"]:
-        pose = np.asarray(shot["world_from_cam"])
-        cam = (mesh.vertices - pose[:3, 3]) @ pose[:3, :3]
-        pixels = intrinsics.project(cam)
-        limit = [intrinsics.width - 6, intrinsics.height - 6]
-        inside = (cam[:, 2] > 0) & np.all((pixels > 5) & (pixels < limit), axis=1)
-        to_point = mesh.vertices - pose[:3, 3]
-        distance = np.linalg.norm(to_point, axis=1)
-        rays = np.hstack(
-            [np.broadcast_to(pose[:3, 3], to_point.shape), to_point / distance[:, None]]
-        )
-        hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
-        visible = np.flatnonzero(inside & (np.abs(hit - distance) < 1e-4))
-        chosen = rng.choice(visible, 8, replace=False)
-        noisy = pixels[chosen] + rng.normal(0, PICK_NOISE_PX, (8, 2))
-        shots.append({"index": shot["index"],
-                      "pairs": np.hstack([noisy, mesh.vertices[chosen]]).tolist()})  # fmt: skip
+    shots = simulated_picks(session, np.random.default_rng(2), count=8, noise_px=PICK_NOISE_PX)
     shots[4]["pairs"] = shots[4]["pairs"][:3]  # one photo with too few picks
     (tmp_path / "picks.json").write_text(json.dumps({"schema": 1, "shots": shots}))
     argv = [str(session.root), "cameras", "--correspondences", str(tmp_path / "picks.json")]

@@ -37,13 +37,12 @@ def test_rotating_the_environment_turns_the_lookup_and_the_inverse_undoes_it(met
     assert np.abs(after - before).max() > 1e-3  # the highlights moved
     # numba and numpy agree on the rotated field too.
     from estimate import grid_weights
+    from estimate._views import blend_grid_points
     from render._scene import _GridLayout
 
     bary = np.einsum("kc,kcj->kj", local.astype(np.float64), corner[face])
     ids, weights = grid_weights(_GridLayout(res, offs), base_of[face], bary)
-    expected = sum(
-        weights[:, t : t + 1] * edited.evaluate(basis, ids[:, t], view) for t in range(3)
-    )
+    expected = blend_grid_points(edited, basis, ids, weights, view)
     np.testing.assert_allclose(after, expected, atol=2e-5)
     back = shade(Mixture(rotated(edited, turn.T), basis), *args)
     np.testing.assert_allclose(back, before, atol=2e-5)

@@ -35,7 +35,7 @@ def _ray_cast(vertices, faces, intrinsics, world_from_cam):
     face[~np.isfinite(cast["t_hit"].numpy())] = -1
     uv = cast["primitive_uvs"].numpy()
     bary = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
-    return face.reshape(h, w), bary.reshape(h, w, 3)
+    return face.reshape(h, w), bary.reshape(h, w, 3), cast["t_hit"].numpy().reshape(h, w)
 
 
 @pytest.mark.parametrize("eye", [(0.25, 0.0, 0.05), (0.1, -0.18, 0.12)])
@@ -43,7 +43,7 @@ def test_rasteriser_sees_what_the_ray_caster_sees(eye):
     vertices, faces = _sphere()
     pose = look_at(np.array(eye), np.array([0.01, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]))
     frags = rasterize(vertices, faces, CAMERA, pose)
-    face, bary = _ray_cast(vertices, faces, CAMERA, pose)
+    face, bary, t_hit = _ray_cast(vertices, faces, CAMERA, pose)
     ours, theirs = frags.face >= 0, face >= 0
     assert theirs.sum() > 5000
     # Coverage agrees but for pixel centres within rounding of the silhouette.
@@ -54,9 +54,8 @@ def test_rasteriser_sees_what_the_ray_caster_sees(eye):
     assert same.mean() > 0.995
     # open3d casts in float32: at grazing faces its barycentrics are off by ~5e-4.
     np.testing.assert_allclose(frags.bary[both][same], bary[both][same], atol=1e-3)
-    # The depth is the distance along the unit ray to the sphere (radius 5 cm).
-    centre_px = frags.depth[both]
-    assert np.all(np.abs(centre_px - np.median(centre_px)) < 0.06)
+    # The depth is the distance along the unit pixel ray, as the ray caster's t.
+    np.testing.assert_allclose(frags.depth[both][same], t_hit[both][same], atol=1e-5)
 
 
 def test_backface_culling_halves_the_faces_drawn_and_changes_no_pixel():

@@ -7,6 +7,7 @@ import pytest
 
 from estimate import LumisphereBasis, SurfaceLightField, grid_weights
 from estimate._grid import finest_face_parameters
+from estimate._views import blend_grid_points
 from render import subdivision_faces
 from render._scene import _GridLayout, _Levels
 from render._shade import Mixture, encode_srgb8, shade, srgb8_lut
@@ -59,7 +60,7 @@ def test_numba_pass2_matches_the_reports_numpy_arithmetic(method):
     got = shade(Mixture(field, basis), face, local, view, base_of, corner, res, offs)
     bary = np.einsum("kc,kcj->kj", local.astype(np.float64), corner[face])
     ids, weights = grid_weights(_GridLayout(res, offs), base_of[face], bary)
-    expected = sum(weights[:, t : t + 1] * field.evaluate(basis, ids[:, t], view) for t in range(3))
+    expected = blend_grid_points(field, basis, ids, weights, view)
     assert got.dtype == np.float32 and np.all(got >= 0)
     np.testing.assert_allclose(got, expected, atol=2e-5)
 
