@@ -62,6 +62,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=_size, default=None, metavar="WxH", help="image size")
     p.add_argument("--video", metavar="FILE.mp4", help="the orbit as a video (OpenCV, mp4v)")
     p.add_argument("--fps", type=float, default=30.0, help="video frame rate")
+    p.add_argument(
+        "--lod", action="store_true",
+        help="view-dependent level of detail (Sec. 5.2) instead of the uniform finest mesh",
+    )  # fmt: skip
+    p.add_argument(
+        "--lod-tolerance", type=float, default=0.5, metavar="PX",
+        help="LOD screen-space error tolerance, pixels (0.4 of it at the silhouette)",
+    )  # fmt: skip
     return p
 
 
@@ -128,6 +136,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         size=args.size,
         video=args.video,
         fps=args.fps,
+        lod=args.lod,
+        lod_tolerance_px=args.lod_tolerance,
     )
     try:
         session = Session.open(args.session)
@@ -138,10 +148,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     frames = summary["images"]
     p1 = sorted(e["pass1_ms"] for e in frames)[len(frames) // 2]
     p2 = sorted(e["pass2_ms"] for e in frames)[len(frames) // 2]
+    shown = sorted(e["faces_shown"] for e in frames)[len(frames) // 2]
+    lod = (
+        f", LOD {sorted(e['lod_ms'] for e in frames)[len(frames) // 2]} ms"
+        if summary["lod"]
+        else ""
+    )
     print(
         f"render: {len(frames)} images of {summary['run']} ({summary['method']}, "
         f"{summary['faces']} faces, {summary['size'][0]}x{summary['size'][1]}) -> "
         f"{session.path('render/' + summary['run'])}; median pass 1 {p1} ms, pass 2 {p2} ms"
+        f"{lod}, {shown} faces shown"
     )
     for e in frames:
         if "psnr_db" in e:

@@ -25,6 +25,8 @@ __all__ = ["Fragments", "camera_rays", "rasterize"]
 
 BACKGROUND = -1
 OCCLUDER = -2
+TILE = 8  # pixels per side of the occluder pass's depth tiles
+_NO_TILES = np.zeros((1, 1), np.float32)
 
 
 @dataclass
@@ -81,6 +83,7 @@ def rasterize(
     occluders=(),
     cull_backfaces: bool = True,
     rays: np.ndarray | None = None,
+    margin_px: float = 0.05,
 ) -> Fragments:
     """Rasterise a mesh (and occluders, depth only) into a view.
 
@@ -96,6 +99,10 @@ def rasterize(
         Skip faces turned away from the camera (the object is closed); occluders are
         never culled.
     rays : (h, w, 3) float64, optional, :func:`camera_rays` of ``intrinsics``
+    margin_px : float
+        How far past the straight lines between its projected corners a face may be
+        tested, on top of the bend of its edges by the lens (bounded per face from its
+        size and the distortion coefficients).
 
     Returns
     -------
@@ -115,12 +122,27 @@ def rasterize(
     meshes = [(vertices_world, faces, 0, cull_backfaces)]
     meshes += [(v, f, OCCLUDER, False) for v, f in occluders]
     clip = np.array([0, w - 1, 0, h - 1], np.int64)
+    tiles = None
+    k1, k2, p1, p2, k3 = (abs(float(x)) for x in intrinsics.dist)
+    corner_rays = rays[[0, 0, -1, -1], [0, -1, 0, -1]]
+    r_image = float(np.max(np.hypot(corner_rays[:, 0], corner_rays[:, 1]) / corner_rays[:, 2]))
+    border = np.concatenate([rays[0], rays[-1], rays[:, 0], rays[:, -1]])
+    xy = border[:, :2] / border[:, 2:]
+    pad = 2.0 / min(intrinsics.fx, intrinsics.fy)  # two pixels
+    lens = np.array(
+        [k1, k2, k3, p1 + p2, max(intrinsics.fx, intrinsics.fy), 1.25 * r_image,
+         xy[:, 0].min() - pad, xy[:, 0].max() + pad, xy[:, 1].min() - pad, xy[:, 1].max() + pad,
+         intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, *intrinsics.dist],
+        np.float64,
+    )  # fmt: skip
     for vertices, tris, tag, cull in meshes:
         v = np.asarray(vertices, np.float64)
         vc = v @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
         front = vc[:, 2] > 1e-6
         uv = np.full((len(vc), 2), np.nan)
         uv[front] = intrinsics.project(vc[front])
+        if tag != 0 and tiles is None:
+            tiles = _tile_max_depth(face_buf, depth_buf, TILE)
         count, bbox = _raster(
             vc,
             uv,
@@ -133,6 +155,9 @@ def rasterize(
             tag,
             cull,
             clip,
+            margin_px,
+            tiles if tag != 0 else _NO_TILES,
+            lens,
         )
         if tag == 0:
             drawn += count
@@ -141,15 +166,161 @@ def rasterize(
 
 
 @numba.njit(cache=True, nogil=True)
-def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull, clip):
+def _tile_max_depth(face_buf, depth_buf, tile):
+    """(ceil(h / tile), ceil(w / tile)) float32: the farthest object depth per tile,
+    -inf where a tile has no object pixel. An occluder face nearer nowhere than this
+    cannot hide anything in the tile."""
+    h, w = face_buf.shape
+    out = np.full(((h + tile - 1) // tile, (w + tile - 1) // tile), -np.inf, np.float32)
+    for j in range(h):
+        for i in range(w):
+            if face_buf[j, i] >= 0 and depth_buf[j, i] > out[j // tile, i // tile]:
+                out[j // tile, i // tile] = depth_buf[j, i]
+    return out
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _origin_to_triangle(ax, ay, az, bx, by, bz, cx, cy, cz):
+    """Distance from the origin (the camera) to the triangle abc (Ericson, Real-Time
+    Collision Detection, 5.1.5, with p = 0)."""
+    abx, aby, abz = bx - ax, by - ay, bz - az
+    acx, acy, acz = cx - ax, cy - ay, cz - az
+    apx, apy, apz = -ax, -ay, -az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0.0 and d2 <= 0.0:
+        return np.sqrt(ax * ax + ay * ay + az * az)
+    bpx, bpy, bpz = -bx, -by, -bz
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0.0 and d4 <= d3:
+        return np.sqrt(bx * bx + by * by + bz * bz)
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        t = d1 / (d1 - d3)
+        qx, qy, qz = ax + t * abx, ay + t * aby, az + t * abz
+        return np.sqrt(qx * qx + qy * qy + qz * qz)
+    cpx, cpy, cpz = -cx, -cy, -cz
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0.0 and d5 <= d6:
+        return np.sqrt(cx * cx + cy * cy + cz * cz)
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        t = d2 / (d2 - d6)
+        qx, qy, qz = ax + t * acx, ay + t * acy, az + t * acz
+        return np.sqrt(qx * qx + qy * qy + qz * qz)
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        qx, qy, qz = bx + t * (cx - bx), by + t * (cy - by), bz + t * (cz - bz)
+        return np.sqrt(qx * qx + qy * qy + qz * qz)
+    denom = 1.0 / (va + vb + vc)
+    v = vb * denom
+    w = vc * denom
+    qx = ax + abx * v + acx * w
+    qy = ay + aby * v + acy * w
+    qz = az + abz * v + acz * w
+    return np.sqrt(qx * qx + qy * qy + qz * qz)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _distort(x, y, lens):
+    """OpenCV's projection of a normalised image point to pixels (``cv2.projectPoints``)."""
+    fx, fy, cx, cy = lens[10], lens[11], lens[12], lens[13]
+    k1, k2, p1, p2, k3 = lens[14], lens[15], lens[16], lens[17], lens[18]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return fx * xd + cx, fy * yd + cy
+
+
+@numba.njit(cache=True, nogil=True)
+def _clip_to_image(vc, a, b, c, lens, poly):
+    """The part of triangle abc in front of the camera (z >= 1e-6, clipped in 3D), as a
+    polygon on the normalised image plane, clipped to the image's bounds there,
+    ``lens[6:10]`` (x0, x1, y0, y1); Sutherland-Hodgman. Writes the polygon to
+    ``poly[0]`` and returns its corner count (0: nothing in view)."""
+    near = 1e-6
+    n = 0
+    for k in range(3):
+        p, q = (a, b, c)[k], (b, c, a)[k]
+        zp, zq = vc[p, 2], vc[q, 2]
+        if zp >= near:
+            poly[0, n, 0], poly[0, n, 1] = vc[p, 0] / zp, vc[p, 1] / zp
+            n += 1
+        if (zp >= near) != (zq >= near):
+            t = (near - zp) / (zq - zp)
+            x = vc[p, 0] + t * (vc[q, 0] - vc[p, 0])
+            y = vc[p, 1] + t * (vc[q, 1] - vc[p, 1])
+            poly[0, n, 0], poly[0, n, 1] = x / near, y / near
+            n += 1
+    if n == 0:
+        return 0
+    src = 0
+    for side in range(4):
+        axis = side // 2
+        bound = lens[6 + side]
+        keep_above = side % 2 == 0  # x >= x0, x <= x1, y >= y0, y <= y1
+        dst = 1 - src
+        m = 0
+        for k in range(n):
+            px, py = poly[src, k, 0], poly[src, k, 1]
+            qx, qy = poly[src, (k + 1) % n, 0], poly[src, (k + 1) % n, 1]
+            pv = (px if axis == 0 else py) - bound
+            qv = (qx if axis == 0 else qy) - bound
+            if not keep_above:
+                pv, qv = -pv, -qv
+            if pv >= 0.0:
+                poly[dst, m, 0], poly[dst, m, 1] = px, py
+                m += 1
+            if (pv >= 0.0) != (qv >= 0.0):
+                t = pv / (pv - qv)
+                poly[dst, m, 0] = px + t * (qx - px)
+                poly[dst, m, 1] = py + t * (qy - py)
+                m += 1
+        n = m
+        src = dst
+        if n == 0:
+            return 0
+    if src == 1:
+        for k in range(n):
+            poly[0, k, 0], poly[0, k, 1] = poly[1, k, 0], poly[1, k, 1]
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull, clip,
+            margin0, tiles, lens):  # fmt: skip
     """The per-face loop over pixels inside ``clip`` (i0, i1, j0, j1). ``tag`` 0 writes
-    face ids; a negative tag (an occluder) is tested only at object pixels and writes
-    the tag. Returns the faces drawn and the bounding box of the pixels written."""
+    face ids; a negative tag (an occluder) is tested only at object pixels, only in
+    ``tiles`` (:func:`_tile_max_depth`) where the object lies beyond the face's nearest
+    point, and writes the tag. Returns the faces drawn and the bounding box of the
+    pixels written.
+
+    Per row, only the span of pixel centres inside the projected face grown by
+    a margin (its three edge lines moved outward) is tested; each such pixel's own ray
+    then decides exactly. The margin is ``margin0`` plus a bound on how far the lens
+    bends the face's edges: the image of a straight segment of length l (normalised
+    image plane) under the distortion map D leaves its chord by at most l**2 / 8 times
+    the largest second derivative of D on it, which for OpenCV's model within radius r
+    is at most 6 k1 r + 20 k2 r**3 + 42 k3 r**5 + 6 (p1 + p2) (absolute values); twice
+    that is used. A face with a corner well outside the image (radius ``lens[5]``),
+    where the distortion polynomial need not even be monotonic, is tested over all of
+    ``clip`` instead: its projection onto the normalised image plane (an exact triangle)
+    is clipped to the image's bounds there, and the clipped polygon's projected corners
+    bound it."""
+    k1, k2, k3, p12, focal, r_valid = lens[0], lens[1], lens[2], lens[3], lens[4], lens[5]
+    poly = np.empty((2, 10, 2))  # a triangle cut by 5 planes has at most 8 corners
     drawn = 0
+    tile = TILE
     bi0, bi1, bj0, bj1 = clip[1] + 1, clip[0] - 1, clip[3] + 1, clip[2] - 1
+    line = np.empty((3, 3))  # per edge: A, B, C of A x + B y + C >= 0 inside (grown)
     for f in range(faces.shape[0]):
         a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        if not (front[a] and front[b] and front[c]):
+        in_front = front[a] + front[b] + front[c]
+        if in_front == 0:
             continue
         e1x, e1y, e1z = vc[b, 0] - vc[a, 0], vc[b, 1] - vc[a, 1], vc[b, 2] - vc[a, 2]
         e2x, e2y, e2z = vc[c, 0] - vc[a, 0], vc[c, 1] - vc[a, 1], vc[c, 2] - vc[a, 2]
@@ -165,21 +336,95 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
         vmin = min(uv[a, 1], uv[b, 1], uv[c, 1])
         vmax = max(uv[a, 1], uv[b, 1], uv[c, 1])
         # Pixel centres at integers. The projected corners bound the face up to the bend
-        # of its edges by the lens (far below 0.05 pixel over a face of the finest
-        # mesh): a margin of 0.05 pixel.
-        i0 = max(int(np.ceil(umin - 0.05)), clip[0])
-        i1 = min(int(np.floor(umax + 0.05)), clip[1])
-        j0 = max(int(np.ceil(vmin - 0.05)), clip[2])
-        j1 = min(int(np.floor(vmax + 0.05)), clip[3])
+        # of its edges by the lens.
+        r2 = 0.0
+        edge2 = 0.0
+        for k in range(3):
+            if in_front < 3:
+                break
+            p, q = (a, b, c)[k], (b, c, a)[k]
+            xp, yp = vc[p, 0] / vc[p, 2], vc[p, 1] / vc[p, 2]
+            xq, yq = vc[q, 0] / vc[q, 2], vc[q, 1] / vc[q, 2]
+            r2 = max(r2, xp * xp + yp * yp)
+            edge2 = max(edge2, (xq - xp) ** 2 + (yq - yp) ** 2)
+        r = np.sqrt(r2)
+        # Partly behind the camera (a large occluder), or reaching well out of the image.
+        outside = in_front < 3 or r > r_valid
+        second = 6.0 * k1 * r + 20.0 * k2 * r * r2 + 42.0 * k3 * r * r2 * r2 + 6.0 * p12
+        margin = margin0 + 2.0 * focal * edge2 / 8.0 * second
+        if outside:
+            count = _clip_to_image(vc, a, b, c, lens, poly)
+            if count == 0:
+                continue
+            umin, umax, vmin, vmax = np.inf, -np.inf, np.inf, -np.inf
+            r2 = 0.0
+            edge2 = 0.0
+            for k in range(count):
+                x, y = poly[0, k, 0], poly[0, k, 1]
+                xn, yn = poly[0, (k + 1) % count, 0], poly[0, (k + 1) % count, 1]
+                r2 = max(r2, x * x + y * y)
+                edge2 = max(edge2, (xn - x) ** 2 + (yn - y) ** 2)
+                pu, pv = _distort(x, y, lens)
+                umin, umax = min(umin, pu), max(umax, pu)
+                vmin, vmax = min(vmin, pv), max(vmax, pv)
+            r = np.sqrt(r2)
+            second = 6.0 * k1 * r + 20.0 * k2 * r * r2 + 42.0 * k3 * r * r2 * r2 + 6.0 * p12
+            margin = margin0 + 2.0 * focal * edge2 / 8.0 * second
+            i0 = max(int(np.ceil(umin - margin)), clip[0])
+            i1 = min(int(np.floor(umax + margin)), clip[1])
+            j0 = max(int(np.ceil(vmin - margin)), clip[2])
+            j1 = min(int(np.floor(vmax + margin)), clip[3])
+        else:
+            i0 = max(int(np.ceil(umin - margin)), clip[0])
+            i1 = min(int(np.floor(umax + margin)), clip[1])
+            j0 = max(int(np.ceil(vmin - margin)), clip[2])
+            j1 = min(int(np.floor(vmax + margin)), clip[3])
         if i0 > i1 or j0 > j1:
             continue
         drawn += 1
+        area = (uv[b, 0] - uv[a, 0]) * (uv[c, 1] - uv[a, 1]) - (uv[c, 0] - uv[a, 0]) * (
+            uv[b, 1] - uv[a, 1]
+        )
+        spans = abs(area) > 1e-9 and not outside
+        if spans:
+            sign = -1.0 if area > 0.0 else 1.0
+            for k in range(3):
+                p, q = (a, b, c)[k], (b, c, a)[k]
+                ex, ey = uv[q, 0] - uv[p, 0], uv[q, 1] - uv[p, 1]
+                # E(x, y) = (x - xp) ey - (y - yp) ex is -area inside: sign it positive.
+                line[k, 0] = sign * ey
+                line[k, 1] = -sign * ex
+                grow = margin * np.sqrt(ex * ex + ey * ey)
+                line[k, 2] = sign * (uv[p, 1] * ex - uv[p, 0] * ey) + grow
+        dmin = 0.0
+        if tag != 0:
+            dmin = _origin_to_triangle(vc[a, 0], vc[a, 1], vc[a, 2], vc[b, 0], vc[b, 1],
+                                       vc[b, 2], vc[c, 0], vc[c, 1], vc[c, 2])  # fmt: skip
         ax, ay, az = vc[a, 0], vc[a, 1], vc[a, 2]
         for j in range(j0, j1 + 1):
-            for i in range(i0, i1 + 1):
-                if tag != 0 and face_buf[j, i] < 0:
-                    continue
+            lo, hi = float(i0), float(i1)
+            if spans:
+                for k in range(3):
+                    rest = line[k, 1] * j + line[k, 2]
+                    if line[k, 0] > 1e-12:
+                        lo = max(lo, -rest / line[k, 0])
+                    elif line[k, 0] < -1e-12:
+                        hi = min(hi, -rest / line[k, 0])
+                    elif rest < 0.0:
+                        hi = lo - 1.0
+            s0, s1 = int(np.ceil(lo)), int(np.floor(hi))
+            i = s0
+            while i <= s1:
+                if tag != 0:
+                    # Skip a whole tile the face cannot be in front of anywhere.
+                    if tiles[j // tile, i // tile] <= dmin:
+                        i = (i // tile + 1) * tile
+                        continue
+                    if face_buf[j, i] < 0:
+                        i += 1
+                        continue
                 dx, dy, dz = rays[j, i, 0], rays[j, i, 1], rays[j, i, 2]
+                i += 1
                 # Moller-Trumbore: origin 0, direction d.
                 px = dy * e2z - dz * e2y
                 py = dz * e2x - dx * e2z
@@ -199,16 +444,17 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
                 if v < -1e-7 or u + v > 1.0 + 1e-7:
                     continue
                 t = (e2x * qx + e2y * qy + e2z * qz) * inv
-                if t <= 0.0 or t >= depth_buf[j, i]:
+                col = i - 1
+                if t <= 0.0 or t >= depth_buf[j, col]:
                     continue
-                depth_buf[j, i] = t
+                depth_buf[j, col] = t
                 if tag == 0:
-                    face_buf[j, i] = f
-                    bary_buf[j, i, 0] = 1.0 - u - v
-                    bary_buf[j, i, 1] = u
-                    bary_buf[j, i, 2] = v
-                    bi0, bi1 = min(bi0, i), max(bi1, i)
+                    face_buf[j, col] = f
+                    bary_buf[j, col, 0] = 1.0 - u - v
+                    bary_buf[j, col, 1] = u
+                    bary_buf[j, col, 2] = v
+                    bi0, bi1 = min(bi0, col), max(bi1, col)
                     bj0, bj1 = min(bj0, j), max(bj1, j)
                 else:
-                    face_buf[j, i] = tag
+                    face_buf[j, col] = tag
     return drawn, np.array([bi0, bi1, bj0, bj1], np.int64)

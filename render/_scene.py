@@ -23,6 +23,7 @@ from estimate._grid import finest_face_parameters
 from estimate._views import blend_grid_points
 from rigs import CameraIntrinsics
 
+from ._lod import LodHierarchy, LodMesh, LodOptions, LodState
 from ._raster import Fragments, camera_rays, rasterize
 from ._shade import Mixture, shade
 
@@ -103,7 +104,9 @@ class Frame:
     linear : (h, w, 3) float32, linear RGB, 0 off the object
     object_mask : (h, w) bool
     pass1_s, pass2_s : float, wall seconds of each pass
-    faces_drawn : int
+    faces_drawn : int, faces that reached the rasteriser's per-pixel stage
+    faces_shown : int, faces of the mesh drawn (the finest level's, or the LOD mesh's)
+    lod_s : float, wall seconds choosing the level of detail (0 for the uniform mesh)
     """
 
     linear: np.ndarray
@@ -111,6 +114,8 @@ class Frame:
     pass1_s: float
     pass2_s: float
     faces_drawn: int
+    faces_shown: int = 0
+    lod_s: float = 0.0
 
 
 class SlfScene:
@@ -163,6 +168,7 @@ class SlfScene:
         self.basis = LumisphereBasis.build(field.subdivision)
         self.occluders = list(occluders)
         self._mixture = None
+        self._lod_hierarchy = None
 
     @classmethod
     def load(cls, path: str | Path, occluders=()) -> SlfScene:
@@ -178,10 +184,27 @@ class SlfScene:
         lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
         return 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
 
-    def pass1(self, intrinsics: CameraIntrinsics, world_from_cam: np.ndarray) -> Fragments:
-        """Pass 1 on the finest level."""
+    def lod_hierarchy(self) -> LodHierarchy:
+        """The level-of-detail bounds of this mesh (computed on first use, about a
+        second for 256k finest faces)."""
+        if self._lod_hierarchy is None:
+            self._lod_hierarchy = LodHierarchy(self.faces, self.vertices, self.corner_bary)
+        return self._lod_hierarchy
+
+    def lod_state(self, options: LodOptions | None = None) -> LodState:
+        """A fresh level-of-detail state (geomorph weights) for a sequence of frames."""
+        return LodState(self.lod_hierarchy(), options)
+
+    def pass1(
+        self, intrinsics: CameraIntrinsics, world_from_cam: np.ndarray, mesh: LodMesh | None = None
+    ) -> Fragments:
+        """Pass 1 on the finest level, or on a level-of-detail mesh."""
+        if mesh is None:
+            return rasterize(
+                self.vertices, self.faces[-1], intrinsics, world_from_cam, occluders=self.occluders
+            )
         return rasterize(
-            self.vertices, self.faces[-1], intrinsics, world_from_cam, occluders=self.occluders
+            mesh.vertices, mesh.faces, intrinsics, world_from_cam, occluders=self.occluders
         )
 
     def pass2(
@@ -191,12 +214,18 @@ class SlfScene:
         world_from_cam,
         *,
         engine: str = "numba",
+        mesh: LodMesh | None = None,
     ) -> np.ndarray:
         """Pass 2: (h, w, 3) float32 linear RGB of the object pixels of ``fragments``.
 
         ``engine``: "numba" (:func:`render._shade.shade`, one loop) or "numpy"
         (``SurfaceLightField.evaluate``, the estimate report's arithmetic; a reference).
+        ``mesh``: the LOD mesh pass 1 drew, whose faces' base-face parameters replace
+        the finest faces'.
         """
+        base_face, corner_bary = self.finest_base_face, self.corner_bary
+        if mesh is not None:
+            base_face, corner_bary = mesh.base_face, mesh.corner_bary
         mask = fragments.object_mask
         face = fragments.face[mask].astype(np.int64)
         local = fragments.bary[mask]
@@ -210,14 +239,14 @@ class SlfScene:
                 face,
                 local,
                 view_dirs,
-                self.finest_base_face,
-                self.corner_bary,
+                base_face,
+                corner_bary,
                 self.layout.face_resolution,
                 self.layout.face_offsets,
             )
         elif engine == "numpy":
-            bary = np.einsum("kc,kcj->kj", local.astype(np.float64), self.corner_bary[face])
-            ids, weights = grid_weights(self.layout, self.finest_base_face[face], bary)
+            bary = np.einsum("kc,kcj->kj", local.astype(np.float64), corner_bary[face])
+            ids, weights = grid_weights(self.layout, base_face[face], bary)
             colour = blend_grid_points(self.field, self.basis, ids, weights, view_dirs)
         else:
             raise RenderError(f"engine: expected 'numba' or 'numpy', found {engine!r}")
@@ -225,11 +254,25 @@ class SlfScene:
         linear[mask] = colour
         return linear
 
-    def render(self, intrinsics: CameraIntrinsics, world_from_cam: np.ndarray) -> Frame:
-        """Both passes, timed."""
+    def render(
+        self, intrinsics: CameraIntrinsics, world_from_cam: np.ndarray, lod: LodState | None = None
+    ) -> Frame:
+        """Both passes, timed; on the uniform finest mesh, or with ``lod`` (a
+        :meth:`lod_state`, updated for this view) on a view-dependent mesh."""
+        t_lod = time.perf_counter()
+        mesh = None if lod is None else lod.update(intrinsics, world_from_cam)
         t0 = time.perf_counter()
-        fragments = self.pass1(intrinsics, world_from_cam)
+        fragments = self.pass1(intrinsics, world_from_cam, mesh)
         t1 = time.perf_counter()
-        linear = self.pass2(fragments, intrinsics, world_from_cam)
+        linear = self.pass2(fragments, intrinsics, world_from_cam, mesh=mesh)
         t2 = time.perf_counter()
-        return Frame(linear, fragments.object_mask, t1 - t0, t2 - t1, fragments.faces_drawn)
+        shown = len(self.faces[-1]) if mesh is None else len(mesh.faces)
+        return Frame(
+            linear,
+            fragments.object_mask,
+            t1 - t0,
+            t2 - t1,
+            fragments.faces_drawn,
+            shown,
+            t0 - t_lod,
+        )

@@ -23,6 +23,7 @@ from estimate._stages import CAMERAS, GT_CAMERAS, _cameras, _interior, scene_occ
 from estimate._views import to_srgb8
 from rigs import CameraIntrinsics
 
+from ._lod import LodOptions
 from ._scene import RenderError, SlfScene
 
 __all__ = ["ViewSpec", "look_at", "orbit_poses", "render_session", "resized", "sheet"]
@@ -110,6 +111,8 @@ class ViewSpec:
     size: tuple[int, int] | None = None
     video: str | None = None
     fps: float = 30.0
+    lod: bool = False
+    lod_tolerance_px: float = 0.5
 
 
 def find_slf(session: Session, run: str | None) -> tuple[str, Path]:
@@ -154,7 +157,8 @@ def render_session(
     Returns
     -------
     dict : the summary also written as ``render/<run>/render.json``: per image its file,
-        pose source, pass 1 and pass 2 milliseconds, faces drawn, and for photo poses the
+        pose source, pass 1, pass 2 and level-of-detail milliseconds, faces shown and
+        drawn, and for photo poses the
         PSNR against the photo over its interior object pixels (8-bit sRGB, as the
         estimate's report)
     """
@@ -214,15 +218,38 @@ def render_session(
         if not writer.isOpened():
             raise RenderError(f"{video_path}: OpenCV cannot open an mp4v video writer here")
     entries = []
+    lod_options = None
+    if spec.lod:
+        if not spec.lod_tolerance_px > 0:
+            raise RenderError(
+                f"--lod-tolerance: expected > 0 pixels, found {spec.lod_tolerance_px}"
+            )
+        # The silhouette's tolerance is 0.4 of the interior's (measured: LOD against
+        # uniform at 0.5 px stays above 47 dB on the default object).
+        lod_options = LodOptions(spec.lod_tolerance_px, 0.4 * spec.lod_tolerance_px)
+    orbit_lod = None
     started = time.perf_counter()
     try:
         for n, (stem, cam, pose, photo_k) in enumerate(jobs):
-            frame = scene.render(cam, pose)
+            lod = None
+            if lod_options is not None and stem.startswith("orbit-"):
+                # One state over the orbit: splits and merges geomorph from frame to
+                # frame. It starts settled at the first frame's view.
+                if orbit_lod is None:
+                    orbit_lod = scene.lod_state(lod_options)
+                    for _ in range(lod_options.geomorph_frames):
+                        orbit_lod.update(cam, pose)
+                lod = orbit_lod
+            elif lod_options is not None:
+                lod = scene.lod_state(replace(lod_options, geomorph_frames=0))  # a still
+            frame = scene.render(cam, pose, lod)
             render8 = to_srgb8(frame.linear)
             entry = {
                 "file": f"{out}/{stem}.png",
                 "pass1_ms": round(1000 * frame.pass1_s, 1),
                 "pass2_ms": round(1000 * frame.pass2_s, 1),
+                "lod_ms": round(1000 * frame.lod_s, 1),
+                "faces_shown": frame.faces_shown,
                 "faces_drawn": frame.faces_drawn,
                 "object_pixels": int(frame.object_mask.sum()),
             }
@@ -255,6 +282,13 @@ def render_session(
         "slf": str(slf_path.relative_to(session.root)),
         "method": scene.field.method,
         "faces": int(len(scene.faces[-1])),
+        "lod": None
+        if lod_options is None
+        else {
+            "tolerance_px": lod_options.tolerance_px,
+            "silhouette_tolerance_px": lod_options.silhouette_tolerance_px,
+            "geomorph_frames": lod_options.geomorph_frames,
+        },
         "size": list(size),
         "images": entries,
         "video": spec.video,

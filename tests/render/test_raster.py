@@ -110,3 +110,41 @@ def test_subdivision_faces_rebuilds_the_levels_and_checks_the_parents():
     wrong = [mesh.parents[0], mesh.parents[1][:-1]]
     with pytest.raises(RenderError, match="geometry_parents_2: expected the"):
         subdivision_faces(mesh.faces[0], wrong)
+
+
+def test_large_faces_under_strong_distortion_match_the_ray_caster():
+    """Faces many pixels across (a level-of-detail mesh's): the lens bends their edges
+    by more than the fixed margin, and faces reach out of the image, where the row spans
+    and the clip to the image must still cover every pixel the ray caster sees."""
+    camera = CameraIntrinsics(320, 240, 260.0, 260.0, 159.5, 119.5, (-0.25, 0.08, 0.002, -0.001, 0))
+    vertices, faces = _sphere(resolution=6)
+    for eye in [(0.2, 0.0, 0.05), (0.075, -0.03, 0.02)]:
+        pose = look_at(np.array(eye), np.zeros(3), np.array([0.0, 0.0, 1.0]))
+        frags = rasterize(vertices, faces, camera, pose)
+        face, _, _ = _ray_cast(vertices, faces, camera, pose)
+        ours, theirs = frags.face >= 0, face >= 0
+        assert theirs.sum() > 5000
+        assert np.sum(ours != theirs) <= 0.002 * theirs.sum()
+        assert (frags.face[ours & theirs] == face[ours & theirs]).mean() > 0.995
+
+
+def test_an_occluder_reaching_far_out_of_the_view_hides_exactly_what_it_covers():
+    """A ground plane 4 m wide cutting through a sphere: its faces' corners lie
+    far outside the image (where the distortion polynomial folds back); the occluder
+    pass must agree with a ray cast of both."""
+    vertices, faces = _sphere()
+    ground = np.array([[-2, -2, -0.02], [2, -2, -0.02], [2, 2, -0.02], [-2, 2, -0.02]], float)
+    ground_faces = np.array([[0, 1, 2], [0, 2, 3]])
+    pose = look_at(np.array([0.3, 0.06, 0.1]), np.array([0.0, 0.0, -0.01]),
+                   np.array([0.0, 0.0, 1.0]))  # fmt: skip
+    frags = rasterize(vertices, faces, CAMERA, pose, occluders=[(ground, ground_faces)])
+    both_v = np.vstack([vertices, ground])
+    both_f = np.vstack([faces, ground_faces + len(vertices)])
+    face, _, _ = _ray_cast(both_v, both_f, CAMERA, pose)
+    plain = rasterize(vertices, faces, CAMERA, pose).face >= 0
+    hidden_truth = plain & (face >= len(faces))
+    assert hidden_truth.sum() > 200  # the ground hides the sphere's bottom
+    hidden = frags.face == OCCLUDER
+    assert np.sum(hidden != hidden_truth) <= 0.002 * plain.sum()
+    # The ground is drawn only where it hides the object.
+    assert not np.any(hidden & ~plain)

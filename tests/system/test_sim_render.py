@@ -146,3 +146,40 @@ def test_edit_writes_a_new_run_and_never_touches_the_original(estimated, capsys)
     assert np.any(np.all(first == 0, axis=2) != np.all(second == 0, axis=2))
     assert render_main([str(session.root), "edit", "--slf", run]) == 1
     assert "nothing to do" in capsys.readouterr().err
+
+
+def test_level_of_detail_matches_the_uniform_mesh_without_cracks(estimated):
+    """LOD renders (0.5 px tolerance) against the uniform finest mesh at the same views:
+    at least 40 dB, fewer faces, and no background pixel inside the silhouette."""
+    session, run = estimated
+    from estimate._stages import scene_occluders
+    from estimate._views import psnr_db, to_srgb8
+    from render import SlfScene
+    from render._lod import LodOptions
+    from render._views import view_pose
+
+    scene = SlfScene.load(session.path(f"estimate/{run}/slf.npz"))
+    scene.occluders = scene_occluders(session, "ground-truth", scene.vertices)
+    centre, radius = scene.centre_and_radius()
+    intrinsics = load_rig(session.path("rig.toml")).intrinsics()
+    for azimuth, distance in [(0, 6), (120, 6), (240, 2.5)]:
+        pose = view_pose(centre, [0, 0, 1], azimuth, 25.0, distance * radius)
+        uniform = scene.render(intrinsics, pose)
+        lod = scene.render(intrinsics, pose, scene.lod_state(LodOptions(0.5, 0.2, 0)))
+        everywhere = np.ones(uniform.object_mask.shape, bool)
+        psnr, _ = psnr_db(to_srgb8(lod.linear), to_srgb8(uniform.linear), everywhere)
+        assert psnr >= 40.0, (azimuth, distance, psnr)
+        assert lod.faces_shown < 0.7 * uniform.faces_shown
+        inner = cv2.erode(uniform.object_mask.astype(np.uint8), np.ones((3, 3), np.uint8))
+        assert not np.any(inner.astype(bool) & ~lod.object_mask)
+
+
+def test_lod_orbit_records_its_settings_and_faces(estimated):
+    session, run = estimated
+    argv = [str(session.root), "--slf", run, "--orbit", "4", "--size", "160x120", "--lod"]
+    assert render_main(argv) == 0
+    rendered = json.loads(session.path(f"render/{run}/render.json").read_text())
+    assert rendered["lod"] == {"tolerance_px": 0.5, "silhouette_tolerance_px": 0.2,
+                               "geomorph_frames": 4}  # fmt: skip
+    assert all(0 < e["faces_shown"] < rendered["faces"] for e in rendered["images"])
+    assert render_main([*argv, "--lod-tolerance", "0"]) == 1
