@@ -6,10 +6,13 @@ faces drawn plus the pixels they cover, so a smaller level-of-detail mesh draws 
 (Sec. 5.2); a ray caster's acceleration structure is built once over the finest mesh.
 
 Lens distortion bends straight edges, so coverage is not decided in the image. Each face
-is projected (with distortion) only to find the pixels it may cover (its bounding box,
-one pixel wider); each candidate pixel's own ray, through the undistorted pixel centre,
-is intersected with the face exactly (Moller-Trumbore in the camera frame). The result
-is the ray cast's answer per pixel centre, at a rasteriser's cost.
+is projected (with distortion) only to find the pixels it may cover: per row, the span
+of pixel centres inside its projected corners' triangle grown by a bound on the lens's
+bend of its edges. Each candidate pixel's own ray, through the undistorted pixel centre,
+is intersected with the face exactly (scalar triple products in the camera frame). The
+result is the ray cast's answer per pixel centre, at a rasteriser's cost. Faces that
+cross the camera's plane or reach far out of the image (a large occluder) are clipped,
+in 3D and then on the normalised image plane, to find their pixels.
 """
 
 from __future__ import annotations
@@ -142,7 +145,7 @@ def rasterize(
         uv = np.full((len(vc), 2), np.nan)
         uv[front] = intrinsics.project(vc[front])
         if tag != 0 and tiles is None:
-            tiles = _tile_max_depth(face_buf, depth_buf, TILE)
+            tiles = _tile_max_depth(face_buf, depth_buf, TILE, clip)
         count, bbox = _raster(
             vc,
             uv,
@@ -166,14 +169,14 @@ def rasterize(
 
 
 @numba.njit(cache=True, nogil=True)
-def _tile_max_depth(face_buf, depth_buf, tile):
+def _tile_max_depth(face_buf, depth_buf, tile, clip):
     """(ceil(h / tile), ceil(w / tile)) float32: the farthest object depth per tile,
-    -inf where a tile has no object pixel. An occluder face nearer nowhere than this
-    cannot hide anything in the tile."""
+    -inf where a tile has no object pixel (object pixels lie in ``clip``, i0, i1, j0,
+    j1). An occluder face nearer nowhere than this cannot hide anything in the tile."""
     h, w = face_buf.shape
     out = np.full(((h + tile - 1) // tile, (w + tile - 1) // tile), -np.inf, np.float32)
-    for j in range(h):
-        for i in range(w):
+    for j in range(max(clip[2], 0), min(clip[3], h - 1) + 1):
+        for i in range(max(clip[0], 0), min(clip[1], w - 1) + 1):
             if face_buf[j, i] >= 0 and depth_buf[j, i] > out[j // tile, i // tile]:
                 out[j // tile, i // tile] = depth_buf[j, i]
     return out
@@ -400,7 +403,22 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
         if tag != 0:
             dmin = _origin_to_triangle(vc[a, 0], vc[a, 1], vc[a, 2], vc[b, 0], vc[b, 1],
                                        vc[b, 2], vc[c, 0], vc[c, 1], vc[c, 2])  # fmt: skip
+        # Per pixel ray d: the scalar triple products d.(b x c), d.(c x a), d.(a x b)
+        # (camera at the origin) are the barycentrics times n.d; inside where all three
+        # have the sign of det = a.(b x c), at distance det / (n.d) along d.
         ax, ay, az = vc[a, 0], vc[a, 1], vc[a, 2]
+        bx, by, bz = vc[b, 0], vc[b, 1], vc[b, 2]
+        cx, cy, cz = vc[c, 0], vc[c, 1], vc[c, 2]
+        nax, nay, naz = by * cz - bz * cy, bz * cx - bx * cz, bx * cy - by * cx
+        nbx, nby, nbz = cy * az - cz * ay, cz * ax - cx * az, cx * ay - cy * ax
+        ncx, ncy, ncz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+        det = ax * nax + ay * nay + az * naz
+        if det == 0.0:
+            continue  # the face's plane passes through the camera: seen edge on
+        if det < 0.0:  # seen from behind (occluders are not culled): flip the signs
+            det = -det
+            nax, nay, naz, nbx, nby, nbz = -nax, -nay, -naz, -nbx, -nby, -nbz
+            ncx, ncy, ncz = -ncx, -ncy, -ncz
         for j in range(j0, j1 + 1):
             lo, hi = float(i0), float(i1)
             if spans:
@@ -425,25 +443,18 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
                         continue
                 dx, dy, dz = rays[j, i, 0], rays[j, i, 1], rays[j, i, 2]
                 i += 1
-                # Moller-Trumbore: origin 0, direction d.
-                px = dy * e2z - dz * e2y
-                py = dz * e2x - dx * e2z
-                pz = dx * e2y - dy * e2x
-                det = e1x * px + e1y * py + e1z * pz
-                if abs(det) < 1e-18:
+                wa = dx * nax + dy * nay + dz * naz
+                wb = dx * nbx + dy * nby + dz * nbz
+                wc = dx * ncx + dy * ncy + dz * ncz
+                total = wa + wb + wc
+                if total <= 0.0:
                     continue
-                inv = 1.0 / det
-                tx, ty, tz = -ax, -ay, -az
-                u = (tx * px + ty * py + tz * pz) * inv
-                if u < -1e-7 or u > 1.0 + 1e-7:
+                slack = -1e-7 * total  # shared edges: both faces may claim a pixel centre
+                if wa < slack or wb < slack or wc < slack:
                     continue
-                qx = ty * e1z - tz * e1y
-                qy = tz * e1x - tx * e1z
-                qz = tx * e1y - ty * e1x
-                v = (dx * qx + dy * qy + dz * qz) * inv
-                if v < -1e-7 or u + v > 1.0 + 1e-7:
-                    continue
-                t = (e2x * qx + e2y * qy + e2z * qz) * inv
+                t = det / total
+                inv = 1.0 / total
+                u, v = wb * inv, wc * inv
                 col = i - 1
                 if t <= 0.0 or t >= depth_buf[j, col]:
                     continue
