@@ -5,20 +5,31 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 # Debian libraries the open3d wheel loads at import time.
 DEBS   := libusb-1.0-0 libgl1 libegl1 libgomp1
+# Debian packages only the tests need: headless Chromium for the slf-view browser test
+# (WebGL2 through its bundled SwiftShader, no GPU).
+TEST_DEBS := chromium
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test bench lint setup system-deps clean
+.PHONY: demo test bench lint setup system-deps test-deps clean
 
 setup: system-deps $(STAMP)
 
-system-deps:
-	@missing=""; for p in $(DEBS); do \
+# Install the Debian packages of $(1) that are missing (apt only when one is).
+define apt_install_missing
+	@missing=""; for p in $(1); do \
 	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
 	done; \
 	if [ -n "$$missing" ]; then \
 	  echo "installing Debian packages:$$missing"; \
 	  $(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $$missing; \
 	fi
+endef
+
+system-deps:
+	$(call apt_install_missing,$(DEBS))
+
+test-deps:
+	$(call apt_install_missing,$(TEST_DEBS))
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,7 +49,7 @@ lint: setup
 # anything else was running (measured: FQ training 88 s against 11 s).
 export OPENBLAS_NUM_THREADS ?= 1
 
-test: setup lint
+test: setup test-deps lint
 	$(PY) -m pytest -q tests --ignore=tests/bench
 
 bench: setup

@@ -66,3 +66,23 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data folder {SHARED_DATA} not present")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def small_pfa_estimate(tmp_path_factory):
+    """(Session, run): a small simulated gantry session (160x120, 24 photos, no scans)
+    with a PFA estimate on its true geometry (200 base faces, 3 levels), made once for
+    the render and viewer tests (about 10 s). Tests add runs and renders to it but never
+    change this run; pass ``--slf run`` rather than relying on the newest run."""
+    from capture import CaptureOptions, Session, run_capture
+    from estimate import run_estimate
+    from rigs import load_rig
+
+    folder = tmp_path_factory.mktemp("small-pfa")
+    rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="24")
+    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=False))
+    session = Session.open(folder / "session")
+    result = run_estimate(
+        session, method="pfa", geometry="ground-truth", base_faces=200, levels=3, spacing_px=2.0
+    )
+    return session, result.summary["run"]

@@ -9,23 +9,15 @@ import cv2
 import numpy as np
 import pytest
 
-from capture import CaptureOptions, Session, run_capture
 from estimate import run_estimate
 from render._cli import main as render_main
 from rigs import load_rig
-from tests.conftest import SMALL, write_rig
 
 
 @pytest.fixture(scope="module")
-def estimated(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("sim-render")
-    rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="24")
-    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=False))
-    session = Session.open(folder / "session")
-    result = run_estimate(
-        session, method="pfa", geometry="ground-truth", base_faces=200, levels=3, spacing_px=2.0
-    )
-    return session, result.summary["run"]
+def estimated(small_pfa_estimate):
+    """The shared small PFA session of tests/conftest.py (the viewer tests use it too)."""
+    return small_pfa_estimate
 
 
 def test_held_out_renders_match_the_report_within_a_tenth_of_a_db(estimated, capsys):
