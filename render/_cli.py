@@ -64,7 +64,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=30.0, help="video frame rate")
     p.add_argument(
         "--lod", action="store_true",
-        help="view-dependent level of detail (Sec. 5.2) instead of the uniform finest mesh",
+        help="view-dependent level of detail (Sec. 5.2) for --view and --orbit (photo poses "
+        "stay on the uniform finest mesh, so their PSNR is the report's)",
     )  # fmt: skip
     p.add_argument(
         "--lod-tolerance", type=float, default=0.5, metavar="PX",

@@ -240,8 +240,10 @@ def render_session(
                     for _ in range(lod_options.geomorph_frames):
                         orbit_lod.update(cam, pose)
                 lod = orbit_lod
-            elif lod_options is not None:
-                lod = scene.lod_state(replace(lod_options, geomorph_frames=0))  # a still
+            elif lod_options is not None and photo_k is None and stem.startswith("view-"):
+                # A still: settled at once. Photo poses stay on the uniform mesh, so
+                # their PSNR is the report's.
+                lod = scene.lod_state(replace(lod_options, geomorph_frames=0))
             frame = scene.render(cam, pose, lod)
             render8 = to_srgb8(frame.linear)
             entry = {

@@ -1,8 +1,16 @@
 """Editing against ground truth: ``slf-render SESSION edit --rotate-environment 0,0,30``
 against the simulated world photographed with its lights rotated by 30 degrees about
-the vertical through the object's centre (the issue's target: 28 dB or more).
+the vertical through the object's centre (the issue's target: 28 dB or more, on a
+glossy material with distant lights).
 
-Uses the gantry estimates of ``bench_estimate`` (run first when missing). At each
+Two worlds: the default gantry (gold paint, lights about 1.5 m away: the estimates of
+``bench_estimate``) and the issue's case, ``glossy``: the same rig with a dark glossy
+material (albedo 0.1, specular 1.5, roughness 0.2) and the lights 15 times farther
+(and 225 times stronger, the same irradiance), so that the lighting is nearly a
+function of direction only, which is what rotating the environment assumes; and
+``glossy-black``, the same with albedo 0.01, to show how much of the gap is the diffuse
+shading (which lives in the median and does not turn). Missing
+captures and estimates are run first. At each
 held-out pose of the run's report: the exact radiance of the rotated world (pixel
 centres, no noise) against the edited field's render, over the object's interior
 pixels, 8-bit sRGB, pooled; beside it the unedited field against the rotated world
@@ -18,10 +26,59 @@ from pathlib import Path
 
 import numpy as np
 
-RUNS = [
-    ("pfa q2", "pfa-q2-l0.3-s3-gt", ["--method", "pfa", "--dim", "2"]),
-    ("pfa q2 s4", "pfa-q2-l0.3-s4-gt", ["--method", "pfa", "--dim", "2", "--subdivision", "4"]),
+PFA_S3 = ("pfa-q2-l0.3-s3-gt", ["--method", "pfa", "--dim", "2"])
+PFA_S4 = ("pfa-q2-l0.3-s4-gt", ["--method", "pfa", "--dim", "2", "--subdivision", "4"])
+RUNS = [  # (label, world, run, arguments)
+    ("gold paint, near lights, pfa q2", "gantry", *PFA_S3),
+    ("gold paint, near lights, pfa q2 s4", "gantry", *PFA_S4),
+    ("glossy, distant lights, pfa q2", "glossy", *PFA_S3),
+    ("glossy, distant lights, pfa q2 s4", "glossy", *PFA_S4),
+    ("black glossy, distant lights, pfa q2 s4", "glossy-black", *PFA_S4),
 ]
+ALBEDO = {"glossy": "[0.10, 0.09, 0.08]", "glossy-black": "[0.01, 0.01, 0.01]"}
+GLOSSY_MATERIAL = "[sim.material]\nalbedo = {albedo}\nspecular = 1.5\nroughness = 0.2\n\n"
+GLOSSY_LIGHTS = (
+    "[[sim.lights]]\nposition_m = [12.0, -7.5, 18.0]\ncolor = [540.0, 517.5, 472.5]\n\n"
+    "[[sim.lights]]\nposition_m = [-13.5, 9.0, 9.0]\ncolor = [180.0, 202.5, 247.5]\n\n"
+)
+
+
+def glossy_rig_text(albedo: str = ALBEDO["glossy"]) -> str:
+    """``rigs/sim.toml`` with the glossy material (diffuse ``albedo``, a TOML triple) and
+    the default lights 15 times farther away (``rigs/sim.toml``'s lights at 1.2-1.6 m,
+    here at 18-24 m)."""
+    import re
+
+    from tests.conftest import RIGS
+
+    text = (RIGS / "sim.toml").read_text()
+    material = GLOSSY_MATERIAL.format(albedo=albedo)
+    text, count = re.subn(r"\[sim.material\]\n(?:[^\[\n].*\n)+", material, text)
+    first, errors = text.find("\n[[sim.lights]]") + 1, text.find("\n[sim.errors]\n") + 1
+    if count != 1 or not 0 < first < errors:
+        raise RuntimeError("rigs/sim.toml: cannot find [sim.material] and its [[sim.lights]]")
+    return text[:first] + GLOSSY_LIGHTS + text[errors:]
+
+
+def _session(out: Path, world: str) -> Path:
+    from tests.bench.bench_estimate import _capture
+
+    if world == "gantry":
+        return _capture(out / "work" / "gantry")
+    from capture import CaptureOptions, run_capture
+    from rigs import load_rig
+
+    folder = out / "work" / world
+    session = folder / "session"
+    if not (session / "ground_truth" / "cameras.json").is_file():
+        (folder / "rigs").mkdir(parents=True, exist_ok=True)
+        rig = folder / "rigs" / f"sim-{world}.toml"
+        rig.write_text(glossy_rig_text(ALBEDO[world]))
+        print(f"capturing {session} ...", flush=True)
+        run_capture(session, load_rig(rig), CaptureOptions(scans=False))
+    return session
+
+
 ANGLES_DEG = (0.0, 0.0, 30.0)
 
 
@@ -40,23 +97,23 @@ def run(out: Path) -> dict:
     from render._edit import environment_rotation, rotated
     from rigs import load_rig
     from rigs.sim import SimCamera, build_world
-    from tests.bench.bench_estimate import _capture, _estimate
+    from tests.bench.bench_estimate import _estimate
 
-    session_path = _capture(out / "work" / "gantry")
-    session = Session.open(session_path)
-    rig = load_rig(session.path("rig.toml"))
-    world, _ = build_world(rig)
-    exposure = float(rig.camera.exposure)
-    truth_poses = {
-        int(s["index"]): np.asarray(s["world_from_cam"], np.float64)
-        for s in json.loads(session.path(GT_CAMERAS).read_text())["shots"]
-    }
-    cameras, _, shots, _ = _cameras(session, GT_CAMERAS)
     turn = environment_rotation(ANGLES_DEG)
     rows = []
     print(f"\nedit --rotate-environment {ANGLES_DEG} against the world with rotated lights")
     print("run | edited vs rotated | unedited vs rotated | unedited vs original")
-    for label, name, args in RUNS:
+    for label, world_name, name, args in RUNS:
+        session_path = _session(out, world_name)
+        session = Session.open(session_path)
+        rig = load_rig(session.path("rig.toml"))
+        world, _ = build_world(rig)
+        exposure = float(rig.camera.exposure)
+        truth_poses = {
+            int(s["index"]): np.asarray(s["world_from_cam"], np.float64)
+            for s in json.loads(session.path(GT_CAMERAS).read_text())["shots"]
+        }
+        cameras, _, shots, _ = _cameras(session, GT_CAMERAS)
         if not session.path(f"estimate/{name}/slf.npz").is_file():
             _estimate(session_path, args)
         field, geometry = read_slf_npz(session.path(f"estimate/{name}/slf.npz"))
@@ -72,11 +129,11 @@ def run(out: Path) -> dict:
         for view in report["views"]:
             intrinsics, pose = cameras[shots.index(view["shot"])]
 
-            def truth(w, intrinsics=intrinsics, shot=view["shot"]):
+            def truth(w, intrinsics=intrinsics, pose=truth_poses[view["shot"]], gain=exposure):
                 r = SimCamera(w, intrinsics, samples_per_pixel=1, noise_sigma=0.0).render_linear(
-                    truth_poses[shot], pixel_centres=True
+                    pose, pixel_centres=True
                 )
-                return to_srgb8(r.radiance * exposure), r.object_coverage > 0.5
+                return to_srgb8(r.radiance * gain), r.object_coverage > 0.5
 
             rotated_truth, m1 = truth(turned)
             original_truth, m2 = truth(world)
@@ -89,7 +146,8 @@ def run(out: Path) -> dict:
             ):
                 d = to_srgb8(frame.linear)[mask].astype(np.float64) - target[mask]
                 acc[key].append((float(np.sum(d**2)) / 3.0, int(mask.sum())))
-        row = {"label": label, "run": name, **{k: _pooled(v) for k, v in acc.items()}}
+        row = {"label": label, "world": world_name, "run": name,
+               **{k: _pooled(v) for k, v in acc.items()}}  # fmt: skip
         rows.append(row)
         print(f"{label} | {row['edited_vs_rotated_db']} | {row['unedited_vs_rotated_db']} | "
               f"{row['unedited_vs_original_db']}", flush=True)  # fmt: skip

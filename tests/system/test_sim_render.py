@@ -168,10 +168,14 @@ def test_level_of_detail_matches_the_uniform_mesh_without_cracks(estimated):
 
 def test_lod_orbit_records_its_settings_and_faces(estimated):
     session, run = estimated
-    argv = [str(session.root), "--slf", run, "--orbit", "4", "--size", "160x120", "--lod"]
-    assert render_main(argv) == 0
+    argv = [str(session.root), "--slf", run, "--orbit", "4", "--view", "30,20", "--lod"]
+    assert render_main([*argv, "--heldout"]) == 0
     rendered = json.loads(session.path(f"render/{run}/render.json").read_text())
     assert rendered["lod"] == {"tolerance_px": 0.5, "silhouette_tolerance_px": 0.2,
                                "geomorph_frames": 4}  # fmt: skip
-    assert all(0 < e["faces_shown"] < rendered["faces"] for e in rendered["images"])
+    lod = [e for e in rendered["images"] if "orbit-" in e["file"] or "view-" in e["file"]]
+    assert len(lod) == 5 and all(0 < e["faces_shown"] < rendered["faces"] for e in lod)
+    # Photo poses stay on the uniform mesh: their PSNR is the report's.
+    photos = [e for e in rendered["images"] if "psnr_db" in e]
+    assert photos and all(e["faces_shown"] == rendered["faces"] for e in photos)
     assert render_main([*argv, "--lod-tolerance", "0"]) == 1
