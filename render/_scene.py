@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from estimate import EstimateError, LumisphereBasis, SurfaceLightField, grid_weights, read_slf_npz
@@ -116,6 +117,36 @@ class Frame:
     faces_drawn: int
     faces_shown: int = 0
     lod_s: float = 0.0
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _gather(pixels, face_buf, bary_buf, rays, rotation):
+    """Per object pixel (flat index): its face, barycentrics and the unit view direction
+    in the world frame, from the surface towards the camera (-R d). One parallel loop
+    instead of numpy's boolean gathers (a few milliseconds at 640 x 480)."""
+    k = len(pixels)
+    face = np.empty(k, np.int64)
+    local = np.empty((k, 3), np.float32)
+    view = np.empty((k, 3), np.float32)
+    for n in numba.prange(k):
+        p = pixels[n]
+        face[n] = face_buf[p]
+        for c in range(3):
+            local[n, c] = bary_buf[p, c]
+        for r in range(3):
+            view[n, r] = -(
+                rotation[r, 0] * rays[p, 0]
+                + rotation[r, 1] * rays[p, 1]
+                + rotation[r, 2] * rays[p, 2]
+            )
+    return face, local, view
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _scatter(pixels, colour, out):
+    for n in numba.prange(len(pixels)):
+        for c in range(3):
+            out[pixels[n], c] = colour[n, c]
 
 
 class SlfScene:
@@ -227,10 +258,16 @@ class SlfScene:
         if mesh is not None:
             base_face, corner_bary = mesh.base_face, mesh.corner_bary
         mask = fragments.object_mask
-        face = fragments.face[mask].astype(np.int64)
-        local = fragments.bary[mask]
-        rotation = np.asarray(world_from_cam, np.float64)[:3, :3]
-        view_dirs = -(camera_rays(intrinsics)[mask] @ rotation.T)
+        h, w = mask.shape
+        pixels = np.flatnonzero(mask.ravel())
+        rotation = np.ascontiguousarray(np.asarray(world_from_cam, np.float64)[:3, :3])
+        face, local, view_dirs = _gather(
+            pixels,
+            fragments.face.reshape(-1),
+            fragments.bary.reshape(-1, 3),
+            camera_rays(intrinsics).reshape(-1, 3),
+            rotation,
+        )
         if engine == "numba":
             if self._mixture is None:
                 self._mixture = Mixture(self.field, self.basis)
@@ -250,9 +287,9 @@ class SlfScene:
             colour = blend_grid_points(self.field, self.basis, ids, weights, view_dirs)
         else:
             raise RenderError(f"engine: expected 'numba' or 'numpy', found {engine!r}")
-        linear = np.zeros((*mask.shape, 3), np.float32)
-        linear[mask] = colour
-        return linear
+        linear = np.zeros((h * w, 3), np.float32)
+        _scatter(pixels, colour, linear)
+        return linear.reshape(h, w, 3)
 
     def render(
         self, intrinsics: CameraIntrinsics, world_from_cam: np.ndarray, lod: LodState | None = None
