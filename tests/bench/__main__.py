@@ -21,6 +21,7 @@ BENCHMARKS = [
     "tests.bench.bench_edit",
     "tests.bench.bench_manual",
     "tests.bench.bench_photos_only",
+    "tests.bench.bench_scaleout",
 ]
 
 
@@ -60,6 +61,9 @@ def main() -> int:
         result = module.run(out)
         result["machine"] = info
         (out / f"{name.rsplit('.', 1)[-1]}.json").write_text(json.dumps(result, indent=2) + "\n")
+    from tests.bench._report import build
+
+    print(f"report: {build(out)}")
     return 0
 
 
