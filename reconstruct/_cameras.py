@@ -17,7 +17,8 @@ placement ``world_from_rig`` is unknown and the kinematics are slightly off.
    errors that the data can tell apart (elevation offset, hand-eye 6-DoF: the arm length
    trades off against the hand-eye's z, the azimuth offset against the placement's yaw,
    the centre height against its z, so those stay nominal); in ``free`` mode every pose.
-   With no mesh (``photos-only``), weak priors on every pose fix the gauge instead.
+   With no mesh (``photos-only``): a joint bundle adjustment of every pose and point
+   against weak priors on every pose (``_bundle.py``).
 4. Photos whose inliers are too few or whose reprojection RMS is too large are reported
    as failed and left out downstream.
 """
@@ -346,7 +347,7 @@ class RefineOptions:
     rounds : int
         Rig mode: outer rounds (solve, drop outliers).
     max_alternations : int
-        Free and photos-only modes: rounds of points-then-poses at most.
+        Free mode: rounds of points-then-poses at most.
     converged : float
         Stop when no parameter moved more than this (radians or metres) in a round.
     loss_scale_px : float
@@ -361,8 +362,6 @@ class RefineOptions:
         Distance off the mesh's tangent plane that costs as much as one pixel of
         reprojection error (the mesh is accurate to a few hundredths of a millimetre on
         the simulated rig; one pixel is about 0.4 mm on the object there).
-    prior_rotation_deg, prior_translation_m : float
-        Photos-only mode: standard deviations of the pose priors.
     min_inliers : int
         A photo with fewer inlier observations fails.
     max_rms_px : float
@@ -374,8 +373,6 @@ class RefineOptions:
     outlier_px: float = 2.0
     on_mesh_m: float | None = None
     mesh_sigma_m: float = 1e-4
-    prior_rotation_deg: float = 1.0
-    prior_translation_m: float = 0.01
     min_inliers: int = 20
     max_rms_px: float = 2.0
     max_alternations: int = 30
@@ -566,8 +563,7 @@ def refine_poses(
     params0: np.ndarray,
     *,
     num_photos: int,
-    surface: MeshSurface | None = None,
-    priors: np.ndarray | None = None,
+    surface: MeshSurface,
     options: RefineOptions = RefineOptions(),
     progress: Progress | None = None,
 ) -> RefineResult:
@@ -581,10 +577,9 @@ def refine_poses(
     params0 : (p,)
         Start (from :meth:`PoseModel.initial`).
     num_photos : int
-    surface : MeshSurface, optional
-        Track points near it are held on it; without it, ``priors`` fix the gauge.
-    priors : (n, 4, 4), optional
-        Photos-only mode: prior ``world_from_cam`` of each photo.
+    surface : MeshSurface
+        Track points near it are held on it (photos without a mesh:
+        :func:`reconstruct._bundle.bundle_adjust`).
 
     Notes
     -----
@@ -592,19 +587,20 @@ def refine_poses(
     re-triangulates the tracks with the candidate poses, the object's points held on the
     mesh's tangent planes (fixed per round, re-linearised between rounds), and the
     reprojection error plus the distances off the planes is minimised over the 13
-    parameters alone (variable projection). Free and photos-only modes alternate: points from the
+    parameters alone (variable projection). Free mode alternates: points from the
     current poses, then every pose against them (one block-diagonal least-squares
     problem for all photos), until the poses stop moving.
     """
-    if surface is None and (priors is None or model.mode != "free"):
-        raise ReconstructError("refine_poses: without a mesh, free mode with pose priors is needed")
+    if surface is None:
+        raise ReconstructError(
+            "refine_poses: a mesh is needed (photos only: reconstruct._bundle.bundle_adjust)"
+        )
     params = np.asarray(params0, float).copy()
-    size = surface.size_m if surface is not None else 1.0
+    size = surface.size_m
     near = options.on_mesh_m or 0.01 * size
     sigma = options.mesh_sigma_m
     active = np.ones(len(tracks.photo), bool)
     history = []
-    prior_inv = _inv(priors) if priors is not None else None
     rounds = options.rounds if model.mode == "rig" else options.max_alternations
     previous = None  # last round's on-mesh points (track ids are kept by _subset)
     for round_ in range(rounds):
@@ -642,7 +638,7 @@ def refine_poses(
             pts = _track_points(sub, cfw0, intrinsics, plan, sigma)
             use = use & np.isfinite(pts[sub.track]).all(axis=1)
             photo, pixel, X = sub.photo[use], sub.pixel[use], pts[sub.track[use]]
-            problem = _Resection(intrinsics, num_photos, photo, pixel, X, prior_inv, options)
+            problem = _Resection(intrinsics, num_photos, photo, pixel, X)
             fit = least_squares(
                 problem.residuals,
                 params,
@@ -710,20 +706,12 @@ class _Resection:
     photo: np.ndarray
     pixel: np.ndarray
     points: np.ndarray
-    prior_inv: np.ndarray | None
-    options: RefineOptions
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         p = x.reshape(self.n_photos, 6)
         wfc = _transform(p[:, :3], p[:, 3:])
         uv, _ = _project(self.intrinsics, _inv(wfc), self.photo, self.points)
-        parts = [(uv - self.pixel).ravel()]
-        if self.prior_inv is not None:
-            delta = self.prior_inv @ wfc
-            rot = _rotvec(delta) / np.radians(self.options.prior_rotation_deg)
-            trans = delta[:, :3, 3] / self.options.prior_translation_m
-            parts.append(np.concatenate([rot, trans], 1).ravel())
-        return np.concatenate(parts)
+        return (uv - self.pixel).ravel()
 
     def sparsity(self):
         from scipy.sparse import coo_matrix
@@ -731,17 +719,7 @@ class _Resection:
         k = len(self.photo)
         rows = np.repeat(np.arange(2 * k), 6)
         cols = (6 * np.repeat(self.photo, 2)[:, None] + np.arange(6)).ravel()
-        if self.prior_inv is not None:
-            prior_rows = 2 * k + np.repeat(np.arange(6 * self.n_photos), 6)
-            prior_cols = (
-                6 * np.repeat(np.arange(self.n_photos), 6)[:, None] + np.arange(6)
-            ).ravel()
-            rows = np.concatenate([rows, prior_rows])
-            cols = np.concatenate([cols, prior_cols])
-        shape = (
-            2 * k + (6 * self.n_photos if self.prior_inv is not None else 0),
-            6 * self.n_photos,
-        )
+        shape = (2 * k, 6 * self.n_photos)
         return coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=shape).tocsr()
 
 
@@ -750,6 +728,13 @@ def _subset(tracks: Tracks, keep: np.ndarray) -> Tracks:
 
 
 # -- observations re-measured on the mesh ----------------------------------------------------
+
+
+def _blurred(images: np.ndarray, sigma_px: float) -> np.ndarray:
+    """A Gaussian blur of every photo, (n, h, w) float32."""
+    import cv2
+
+    return np.stack([cv2.GaussianBlur(image, (0, 0), sigma_px) for image in images])
 
 
 def _bilinear_with_gradient(images: np.ndarray, index: np.ndarray, u: np.ndarray, v: np.ndarray):
@@ -788,6 +773,7 @@ def remeasure_on_mesh(
     iterations: int = 10,
     min_ncc: float = 0.8,
     max_shift_px: float = 2.0,
+    blur_px: tuple[float, ...] = (1.2, 0.0),
 ) -> tuple[Tracks, dict]:
     """Re-measure the observations of on-mesh tracks by aligning patches warped
     through the mesh's tangent plane; the reference (most frontal) view keeps its
@@ -802,6 +788,17 @@ def remeasure_on_mesh(
     fitted (Gauss-Newton) so that the two photos agree on them: the foreshortening is
     in the warp, not in the measurement.
 
+    The fit runs coarse to fine (``blur_px``): first on photos blurred by a Gaussian of
+    1.2 px, then on the photos themselves from where that ended. On the sharp photos
+    alone the fit settles in a local minimum near wherever it starts (the texture has
+    detail near the pixel pitch, and the photos' noise): on the simulated gantry with
+    the true poses, fits started 0.3 px either side of the true position ended 0.10 px
+    apart on average, and started at the SIFT keypoints they kept two thirds of the
+    keypoints' bias (0.14 of 0.26 px towards the object's inside), which put every
+    camera 0.6 mm too far from the object. After the blurred fit they end 0.01 px apart,
+    and the sharp fit (the photos' own resolution, which a blur would spread
+    differently on the surface in each view) only polishes.
+
     Parameters
     ----------
     images : (n_photos, h, w) float32
@@ -809,6 +806,9 @@ def remeasure_on_mesh(
     points, on_mesh : (t, 3), (t,) bool
         The tracks' current points and which are held on the mesh (from
         :func:`refine_poses`).
+    blur_px : tuple of float
+        Gaussian blur (standard deviation, pixels) of each pass of the fit, coarse to
+        fine; 0 is the photos themselves.
 
     Returns
     -------
@@ -820,9 +820,12 @@ def remeasure_on_mesh(
         Counts and the median change, pixels.
     """
     world_from_cam = _inv(cam_from_world)
-    # No blur first: blurring each photo in its own image space is a different blur on
-    # the surface in each view, the very bias this removes (a 1 px Gaussian raised the
-    # test's error from 0.09 to 0.13 px).
+    # The last pass is on the photos themselves: blurring each photo in its own image
+    # space is a different blur on the surface in each view, the very bias this removes
+    # (fitting on photos blurred by 1 px alone raised the unit test's error from 0.09 to
+    # 0.13 px). The blurred pass before it only finds the right basin.
+    if not blur_px:
+        raise ValueError("remeasure_on_mesh: blur_px needs at least one pass")
     use = on_mesh & np.isfinite(points).all(axis=1)
     closest, normals, _ = surface.closest(np.nan_to_num(points))
     obs = np.flatnonzero(use[tracks.track])
@@ -867,7 +870,6 @@ def remeasure_on_mesh(
         return intrinsics.project(cam)
 
     ref_idx = np.broadcast_to(r_photo[:, None], ref_uv.shape[:2])
-    ref_val, _, _ = _bilinear_with_gradient(images, ref_idx, ref_uv[..., 0], ref_uv[..., 1])
     o_photo = photo[others]
     pred = project(o_photo, patch)  # (k, s, 2)
     centre = project(o_photo, anchor[:, None, :])[:, 0]
@@ -876,18 +878,21 @@ def remeasure_on_mesh(
     gain = np.ones(len(others))
     offset = np.zeros(len(others))
     idx = np.broadcast_to(o_photo[:, None], pred.shape[:2])
-    for _ in range(iterations):
-        uv = pred + shift[:, None, :]
-        val, du, dv = _bilinear_with_gradient(images, idx, uv[..., 0], uv[..., 1])
-        r = val - (gain[:, None] * ref_val + offset[:, None])
-        J = np.stack([du, dv, -ref_val, -np.ones_like(ref_val)], axis=2)  # (k, s, 4)
-        H = np.einsum("ksi,ksj->kij", J, J) + 1e-9 * np.eye(4)
-        delta = -np.linalg.solve(H, np.einsum("ksi,ks->ki", J, r)[:, :, None])[:, :, 0]
-        shift += delta[:, :2]
-        gain += delta[:, 2]
-        offset += delta[:, 3]
-    uv = pred + shift[:, None, :]
-    val, _, _ = _bilinear_with_gradient(images, idx, uv[..., 0], uv[..., 1])
+    for sigma in blur_px:
+        level = images if sigma <= 0 else _blurred(images, sigma)
+        ref_val, _, _ = _bilinear_with_gradient(level, ref_idx, ref_uv[..., 0], ref_uv[..., 1])
+        for _ in range(iterations):
+            uv = pred + shift[:, None, :]
+            val, du, dv = _bilinear_with_gradient(level, idx, uv[..., 0], uv[..., 1])
+            r = val - (gain[:, None] * ref_val + offset[:, None])
+            J = np.stack([du, dv, -ref_val, -np.ones_like(ref_val)], axis=2)  # (k, s, 4)
+            H = np.einsum("ksi,ksj->kij", J, J) + 1e-9 * np.eye(4)
+            delta = -np.linalg.solve(H, np.einsum("ksi,ks->ki", J, r)[:, :, None])[:, :, 0]
+            shift += delta[:, :2]
+            gain += delta[:, 2]
+            offset += delta[:, 3]
+    uv = pred + shift[:, None, :]  # the correlation on the last pass's photos
+    val, _, _ = _bilinear_with_gradient(level, idx, uv[..., 0], uv[..., 1])
     x = val - val.mean(axis=1, keepdims=True)
     y = ref_val - ref_val.mean(axis=1, keepdims=True)
     ncc = np.sum(x * y, axis=1) / np.maximum(

@@ -2,7 +2,8 @@
 the published calibration perturbed by 1 degree and 10 mm per view (all but the first),
 imported, refined, then similarity-aligned (Umeyama on the camera centres) to the
 published poses; rotation errors per view. Writes ``photos_only.csv``.
-Issue 5 asks for a median of 0.2 degrees over 90 % of the views."""
+Issue 5 asks for a median of 0.2 degrees over 90 % of the views, and every view more
+than 1 degree off reported (``over_1_deg`` counts the registered views that are not)."""
 
 from __future__ import annotations
 
@@ -26,6 +27,18 @@ def _umeyama_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return vt.T @ d @ u.T
 
 
+def _published_turns(views) -> dict[str, int]:
+    """Quarter turns of each stored templeRing file relative to the *published*
+    calibration (``detect_image_turns``: epipolar residuals of matched features)."""
+    import cv2
+
+    from capture._import import detect_image_turns
+
+    images = [cv2.imread(str(TEMPLE / v.name), cv2.IMREAD_GRAYSCALE) for v in views]
+    found = detect_image_turns(views, images)
+    return {v.name: int(k) for v, k in zip(views, found.turns, strict=True)}
+
+
 def run(out: Path) -> dict:
     if not (TEMPLE / "templeR_par.txt").is_file():
         print(f"\nbench_photos_only: skipped, {TEMPLE} not present")
@@ -43,9 +56,12 @@ def run(out: Path) -> dict:
         par.write_text(write_middlebury_par(
             [dataclasses.replace(v, world_from_cam=p) for v, p in zip(views, priors, strict=True)]
         ))  # fmt: skip
-        # The perturbed calibration defeats the epipolar orientation check: the files
-        # are as calibrated, so no turns.
-        import_photos_middlebury(Path(tmp) / "s", par, images_dir=TEMPLE, image_turns=0)
+        # The stored files are turned relative to their calibration (a quarter turn one
+        # way for the first 31 views, the other way for the rest). The perturbed
+        # calibration defeats the epipolar orientation check, so the turns are measured
+        # once from the published one and given.
+        turns = _published_turns(views)
+        import_photos_middlebury(Path(tmp) / "s", par, images_dir=TEMPLE, image_turns=turns)
         session = Session.open(Path(tmp) / "s")
         t0 = time.perf_counter()
         result = run_cameras(session, no_mesh=True, force=True)
@@ -70,6 +86,9 @@ def run(out: Path) -> dict:
         "over_1_deg": int(np.sum(np.array(errors) > 1.0)),
         "prior_median_deg": round(float(np.median(prior_errors)), 3),
         "median_rms_px": result.summary.get("median_rms_px"),
+        "features_s": result.summary.get("features_s"),
+        "matching_s": result.summary.get("matching_s"),
+        "refine_s": result.summary.get("refine_s"),
         "seconds": round(seconds, 1),
     }
     print("\nphotos-only, templeRing, priors 1 deg / 10 mm off:")
