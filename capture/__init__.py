@@ -1,8 +1,10 @@
 """Sessions: the session folder and its manifest, pose planning, the capture run engine."""
 
 from ._atomic import (
+    WriteError,
     append_jsonl,
     atomic_write_bytes,
+    atomic_write_files,
     atomic_write_json,
     atomic_write_text,
     read_jsonl,
@@ -65,8 +67,10 @@ __all__ = [
     "StageResult",
     "StanfordConf",
     "StanfordScan",
+    "WriteError",
     "append_jsonl",
     "atomic_write_bytes",
+    "atomic_write_files",
     "atomic_write_json",
     "atomic_write_text",
     "board_pose",

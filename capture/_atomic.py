@@ -11,18 +11,23 @@ POSIX only: durability relies on ``os.fsync`` of directories and ``os.link``.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
 import secrets
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeAlias
 
+from ._errors import CaptureError
+
 __all__ = [
     "TMP_PREFIX",
+    "WriteError",
     "append_jsonl",
     "atomic_write_bytes",
+    "atomic_write_files",
     "atomic_write_json",
     "atomic_write_text",
     "plain_json",
@@ -41,6 +46,35 @@ TMP_PREFIX = ".tmp-"
 _BLOCK = 1 << 20  # 1 MiB: large enough to stream fast, small enough to never matter for memory
 _O_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
 _MAX_TMP_STEM = 200  # keeps ".tmp-<name>.<hex>" under the usual 255-byte NAME_MAX
+
+
+class WriteError(OSError, CaptureError):
+    """A session file could not be written (disk full, read-only, permissions...).
+
+    An `OSError` (``errno``, ``filename`` as the failed call set them) and a
+    `CaptureError`, so every command reports it as an error naming the file rather than
+    with a traceback. The target keeps its previous content (or stays absent).
+    """
+
+    def __init__(self, target: Path, exc: OSError, kept: str) -> None:
+        code = exc.errno
+        name = errno.errorcode.get(code, "") if code is not None else ""
+        why = exc.strerror or str(exc) or type(exc).__name__
+        self.message = f"{target}: cannot write: {why}" + (f" ({name})" if name else "")
+        self.message += f"; {kept}"
+        super().__init__(code, self.message, str(target))
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def _write_error(target: Path, exc: OSError, others: int = 0) -> WriteError:
+    kept = "its previous content is kept" if os.path.lexists(target) else "nothing was written"
+    if others == 1:
+        kept += ", and the file written with it was not replaced either"
+    elif others:
+        kept += f", and none of the {others} files written with it was replaced"
+    return WriteError(target, exc, kept)
 
 
 # --------------------------------------------------------------------------------------------
@@ -174,20 +208,61 @@ def atomic_write_bytes(path: StrPath, data: bytes) -> None:
     data : bytes
         New content.
 
+    Raises
+    ------
+    WriteError
+        If the data cannot be written (a full disk, say): names the file; the target keeps
+        its previous content.
+
     Notes
     -----
     On any exception (including KeyboardInterrupt) the temporary file is removed and the
     target keeps its previous content.
     """
-    target = Path(path)
-    _makedirs(target.parent)
-    tmp = _write_temp(target.parent, target.name, data)
+    atomic_write_files([(path, data)])
+
+
+def atomic_write_files(items: Sequence[tuple[StrPath, bytes]]) -> None:
+    """Replace several files together: all of them, or (on an error) none.
+
+    Every file's data is written and synced to a temporary file first; only when all of
+    them are on disk are they renamed onto their targets. A stage whose outputs belong
+    together (a mesh and its subdivision, a light field and its report) so never leaves a
+    new one beside an old one when the disk fills or the process is stopped while writing.
+    (A crash between two of the renames, which need no space, can still leave a mix.)
+
+    Parameters
+    ----------
+    items : sequence of (path, bytes)
+        Targets (distinct) and their new content; parents are created as needed.
+
+    Raises
+    ------
+    WriteError
+        Naming the file that could not be written; no target has been replaced.
+    """
+    targets = [Path(path) for path, _ in items]
+    if len(set(targets)) != len(targets):
+        raise ValueError(f"atomic_write_files: the same target twice in {targets}")
+    temps: list[Path] = []
     try:
-        os.replace(tmp, target)
+        for target, (_, data) in zip(targets, items, strict=True):
+            try:
+                _makedirs(target.parent)
+                temps.append(_write_temp(target.parent, target.name, data))
+            except OSError as exc:
+                raise _write_error(target, exc, len(items) - 1) from exc
+        for target, tmp in zip(targets, temps, strict=True):
+            try:
+                os.replace(tmp, target)
+            except OSError as exc:
+                raise _write_error(target, exc, len(items) - 1) from exc
     except BaseException:
-        _remove_quietly(tmp)
+        for tmp in temps:
+            _remove_quietly(tmp)
         raise
-    _fsync_dir(target.parent)
+    for directory in dict.fromkeys(target.parent for target in targets):
+        _fsync_dir(directory)
 
 
 def atomic_write_text(path: StrPath, text: str) -> None:
@@ -236,18 +311,24 @@ def write_new_bytes(path: StrPath, data: bytes) -> None:
     ------
     FileExistsError
         If `path` already exists (checked before writing and again, race-free, by the link).
-    OSError
-        If the file system does not support hard links (e.g. FAT/exFAT).
+    WriteError
+        If the data cannot be written (a full disk), or the file system does not support
+        hard links (e.g. FAT/exFAT); nothing is left at `path`.
     """
     target = Path(path)
     if os.path.lexists(target):
         raise FileExistsError(_exists_message(target))
-    _makedirs(target.parent)
-    tmp = _write_temp(target.parent, target.name, data)
+    try:
+        _makedirs(target.parent)
+        tmp = _write_temp(target.parent, target.name, data)
+    except OSError as exc:
+        raise _write_error(target, exc) from exc
     try:
         os.link(tmp, target)
     except FileExistsError:
         raise FileExistsError(_exists_message(target)) from None
+    except OSError as exc:
+        raise _write_error(target, exc) from exc
     finally:
         _remove_quietly(tmp)
     _fsync_dir(target.parent)
@@ -319,6 +400,8 @@ def append_jsonl(path: StrPath, obj: Mapping[str, Any]) -> None:
         If `obj` is not a mapping or is not JSON-able.
     ValueError
         If `obj` contains NaN or an infinity.
+    WriteError
+        If the line cannot be written (names the file; earlier records are kept).
 
     Notes
     -----
@@ -330,15 +413,22 @@ def append_jsonl(path: StrPath, obj: Mapping[str, Any]) -> None:
         raise TypeError(f"{path}: expected a mapping to append, found {type(obj).__name__}")
     line = (_dumps_compact(dict(obj)) + "\n").encode("utf-8")
     target = Path(path)
-    _makedirs(target.parent)
     created = not os.path.lexists(target)
-    fd = os.open(target, os.O_RDWR | os.O_APPEND | os.O_CREAT | _O_CLOEXEC, 0o666)
     try:
-        _repair_torn_tail(fd)
-        _write_all(fd, line)
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+        _makedirs(target.parent)
+        fd = os.open(target, os.O_RDWR | os.O_APPEND | os.O_CREAT | _O_CLOEXEC, 0o666)
+        try:
+            _repair_torn_tail(fd)
+            _write_all(fd, line)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        # A part of the line may be on disk: a torn last line, which read_jsonl ignores
+        # and the next append cuts off.
+        raise WriteError(
+            target, exc, "the records before this one are kept (a torn last line is ignored)"
+        ) from exc
     if created:
         _fsync_dir(target.parent)
 

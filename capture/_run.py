@@ -22,7 +22,7 @@ import numpy as np
 
 from rigs import RigConfig, RigError
 from rigs._devices import RigDevices, open_rig
-from rigs._ply import encode_ply
+from rigs._ply import PlyError, encode_ply
 
 from ._atomic import (
     append_jsonl,
@@ -127,12 +127,21 @@ def _check_health(devices: RigDevices, safety) -> None:
             )
 
 
+def _read_records(path: Path) -> list[dict]:
+    """The records of a JSONL file; a damaged line inside it is a CaptureError naming the
+    file and line (a torn last line, a crash's leftover, is ignored)."""
+    try:
+        return read_jsonl(path)[0]
+    except ValueError as exc:  # a damaged line with records after it
+        raise CaptureError(f"{exc}; restore the file from a backup") from None
+
+
 def _verified_records(session: Session, jsonl: str, key: str) -> dict[int, dict]:
     """Records already in a JSONL file whose files exist with the recorded hash."""
     path = session.path(jsonl)
     if not path.exists():
         return {}
-    records, _torn = read_jsonl(path)
+    records = _read_records(path)
     done: dict[int, dict] = {}
     for record in records:
         index = int(record["index"])
@@ -235,12 +244,19 @@ def _take_scans(
             raise CaptureStopped(f"stopped after {len(records)} of {scanner.num_views} scans")
         scan = scanner.scan(index)
         rel = f"capture/scans/{index:03d}.ply"
-        data = encode_ply(
-            scan.points_scan,
-            grid_index=scan.grid_index,
-            grid_shape=scan.grid_shape,
-            comment="slf range scan, scanner frame (looks down +z), metres",
-        )
+        try:
+            data = encode_ply(
+                scan.points_scan,
+                grid_index=scan.grid_index,
+                grid_shape=scan.grid_shape,
+                comment="slf range scan, scanner frame (looks down +z), metres",
+            )
+        except PlyError as exc:
+            # A scanner marks what it did not see with -1 in its grid, never with NaN.
+            raise CaptureError(
+                f"{session.path(rel)}: scan {index} from the scanner: {exc}; nothing was "
+                "written for it (the scans before it are kept)"
+            ) from None
         write_new_bytes(session.path(rel), data)
         record = {
             "index": index,
@@ -427,14 +443,14 @@ def run_capture(
         shots_path = session.path(SHOTS)
         for jsonl in (SHOTS, SCANS):
             if session.path(jsonl).exists():
-                records, _ = read_jsonl(session.path(jsonl))
+                records = _read_records(session.path(jsonl))
                 if any("source" in r or "source_name" in r for r in records):
                     raise CaptureError(
                         f"{session.path(jsonl)}: holds imported data; a capture cannot be "
                         "added to an import session: use a new session folder"
                     )
         if shots_path.exists() and not options.resume:
-            records, _ = read_jsonl(shots_path)
+            records = _read_records(shots_path)
             raise CaptureError(
                 f"{session.root}: holds a partial capture ({len(records)} shots recorded in "
                 f"{SHOTS}); continue it with --resume, or use --force to start over (the "

@@ -89,6 +89,21 @@ def _parser() -> argparse.ArgumentParser:
         help="leave grid points no photo saw black (default: diffuse the median over the "
         "surface, copy the nearest seen point's view-dependent part)",
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="local worker processes for the per-chunk work (default: one per core; "
+        "1: in-process, no pool)",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run the per-chunk work on a Dask distributed cluster (tcp://host:8786); its "
+        "workers must see the session folder at the same path",
+    )
     p.add_argument("--force", action="store_true", help="rerun even if up to date")
     return p
 
@@ -120,6 +135,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.spacing_px <= 0:
         print(f"slf-estimate: --spacing-px: expected > 0, found {args.spacing_px}", file=sys.stderr)
         return 2
+    if args.workers is not None and args.workers < 1:
+        print(f"slf-estimate: --workers: expected >= 1, found {args.workers}", file=sys.stderr)
+        return 2
+    if args.workers is not None and args.scheduler is not None:
+        print("slf-estimate: --workers: not with --scheduler", file=sys.stderr)
+        return 2
     try:
         session = Session.open(args.session)
         result = run_estimate(
@@ -142,6 +163,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             fill_holes=not args.no_fill,
             force=args.force,
             progress=ProgressPrinter("estimate"),
+            workers=args.workers,
+            scheduler=args.scheduler,
         )
     except (EstimateError, CaptureError, RigError) as exc:
         print(f"slf-estimate: error: {exc}", file=sys.stderr)

@@ -63,6 +63,35 @@ def _encode_unit(values: np.ndarray) -> np.ndarray:
     return np.round(np.clip(values, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+_FLOAT16_MAX = 65504.0
+
+
+def _check_storable(method: str, fit: dict, settings: dict) -> None:
+    """Every float array of a fit finite, and those stored as float16 within its range.
+
+    A fit that extrapolates far from its samples (a tiny lambda and clustered samples:
+    ``tests/stress/test_lumispheres.py``) would otherwise be stored as infinities.
+    """
+    half = {"values", "codewords", "prototypes"}
+    for name in ("values", "codewords", "prototypes", "coefficients"):
+        if name not in fit:
+            continue
+        given = np.asarray(fit[name], np.float64)
+        if not np.all(np.isfinite(given)):
+            raise EstimateError(
+                f"{method} {name}: expected finite values, found "
+                f"{int(np.count_nonzero(~np.isfinite(given)))} NaN or infinite"
+            )
+        beyond = np.abs(given) > _FLOAT16_MAX
+        if name in half and np.any(beyond):
+            raise EstimateError(
+                f"{method} {name}: expected values that float16 can store (|v| <= 65504), "
+                f"found {int(beyond.sum())} beyond (largest {np.abs(given).max():.3g}): the "
+                f"fit extrapolates far from its samples at lambda "
+                f"{settings.get('lambda', '?')}; rerun with a larger --lambda"
+            )
+
+
 @dataclass
 class SurfaceLightField:
     """A surface light field on grid points, in its stored (quantised) form.
@@ -133,6 +162,9 @@ class SurfaceLightField:
             per-point arrays have one row per active point (a = count of ~diffuse), in
             point order.
         """
+        _check_storable(method, fit, settings)
+        if not np.all(np.isfinite(np.asarray(medians_linear, np.float64))):
+            raise EstimateError("medians: expected finite linear colours, found NaN or inf")
         arrays: dict = {}
         if method == "fair":
             arrays["values"] = np.asarray(fit["values"], np.float16)

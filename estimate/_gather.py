@@ -149,7 +149,10 @@ def load_photo(path: str | Path, intrinsics: CameraIntrinsics | None = None) -> 
         raise PhotoError(f"{path}: photo missing")
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
-        raise PhotoError(f"{path}: cannot read as an image")
+        raise PhotoError(
+            f"{path}: cannot read as an image: expected a decodable PNG or JPEG, found "
+            f"{path.stat().st_size} bytes that do not decode (truncated or corrupted?)"
+        )
     if image.ndim != 3 or image.shape[2] not in (3, 4):
         raise PhotoError(f"{path}: expected an RGB photo, found shape {image.shape}")
     if intrinsics is not None and image.shape[:2] != (intrinsics.height, intrinsics.width):
@@ -167,13 +170,52 @@ def load_photo(path: str | Path, intrinsics: CameraIntrinsics | None = None) -> 
     raise PhotoError(f"{path}: expected 8- or 16-bit samples, found {rgb.dtype}")
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
 def _png_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG's IHDR chunk, or None if not a PNG."""
-    with open(path, "rb") as stream:
-        head = stream.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+    """(width, height) from a PNG's IHDR chunk, or None if not a PNG.
+
+    The chunks are walked and their CRCs checked on the way (no decoding, some
+    milliseconds a photo), so that a truncated or damaged PNG is refused here, before
+    any work, rather than when a chunk of grid points first needs it.
+
+    Raises
+    ------
+    PhotoError
+        A PNG whose chunks are cut short, fail their CRC, or do not end in IEND.
+    """
+    import zlib
+
+    raw = path.read_bytes()
+    if len(raw) < 24 or raw[:8] != _PNG_SIGNATURE or raw[12:16] != b"IHDR":
         return None
-    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    offset = 8
+    while True:
+        if offset + 12 > len(raw):
+            raise PhotoError(
+                f"{path}: expected a complete PNG, found it cut short at byte {len(raw)} "
+                "(no IEND chunk): truncated"
+            )
+        length = int.from_bytes(raw[offset : offset + 4], "big")
+        kind = raw[offset + 4 : offset + 8]
+        end = offset + 8 + length
+        if end + 4 > len(raw):
+            raise PhotoError(
+                f"{path}: expected a complete PNG, found chunk {kind!r} at byte {offset} "
+                f"cut short ({length} data bytes announced, {len(raw) - offset - 8} "
+                "present): truncated"
+            )
+        crc = int.from_bytes(raw[end : end + 4], "big")
+        if zlib.crc32(raw[offset + 4 : end]) != crc:
+            raise PhotoError(
+                f"{path}: expected a PNG whose chunks pass their CRC, found chunk {kind!r} "
+                f"at byte {offset} damaged: corrupted"
+            )
+        if kind == b"IEND":
+            break
+        offset = end + 4
+    return int.from_bytes(raw[16:20], "big"), int.from_bytes(raw[20:24], "big")
 
 
 def check_photos(
@@ -183,7 +225,8 @@ def check_photos(
 
     :func:`gather` reads a photo only when a point of its chunk is visible in it, so
     a bad photo would otherwise surface late and in one chunk only. PNG sizes are read
-    from the header (cheap); other formats are decoded.
+    from the header and their chunks' CRCs checked (cheap: truncated and damaged files
+    are caught here); other formats are decoded.
 
     Raises
     ------

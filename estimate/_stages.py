@@ -12,9 +12,13 @@ compared with it, and on simulated sessions with the exact radiance too.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import pickle
 import shutil
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,14 +30,14 @@ from capture import (
     Session,
     StageOutput,
     StageResult,
-    atomic_write_bytes,
-    atomic_write_json,
+    atomic_write_files,
     run_stage,
 )
 from capture import code_version as _code_version
 from rigs import CameraIntrinsics, load_rig
 from rigs._ply import PlyError, read_ply
 
+from ._executor import ChunkExecutor, open_executor
 from ._field import METHODS, SurfaceLightField
 from ._fill import fill_unseen
 from ._fit import (
@@ -74,6 +78,12 @@ DEFAULT_DIFFUSE_RMS = 0.004
 # 0.038 at 1); PFA's three prototypes are fitted to all points and need less (0.034 at
 # 0.3, 0.036 at 1e-3). ``--lambda auto`` measures it per session instead.
 DEFAULT_LAMBDA = {"fair": 3.0, "fq": 1.0, "pfa": 0.3, "hybrid": 1.0}
+
+# The default executor (no --workers): a process pool with one worker per core from this
+# many grid points, in-process below. Spawning the workers costs 1-4 s (imports, on a
+# loaded 2-core machine); two workers save about 0.05 ms a grid point (measured on the
+# gantry, README), so the pool pays from some 60,000 points.
+POOL_MIN_POINTS = 100_000
 
 GT_CAMERAS = "ground_truth/cameras.json"
 GT_MESH = "ground_truth/mesh.ply"
@@ -133,10 +143,10 @@ def _cameras(session: Session, rel: str):
         if shot.get("status", "ok") != "ok" or shot.get("world_from_cam") is None:
             continue
         world_from_cam = np.asarray(shot["world_from_cam"], np.float64)
-        if world_from_cam.shape != (4, 4):
+        if world_from_cam.shape != (4, 4) or not np.all(np.isfinite(world_from_cam)):
             raise EstimateError(
-                f"{path}: shot {shot.get('index')}: world_from_cam: expected 4x4, found "
-                f"{world_from_cam.shape}"
+                f"{path}: shot {shot.get('index')}: world_from_cam: expected a finite 4x4 "
+                f"matrix, found {np.round(world_from_cam, 6).tolist()}"
             )
         cameras.append((intrinsics, world_from_cam))
         images.append(shot["image"])
@@ -214,22 +224,169 @@ class _Spill:
         shutil.rmtree(self.folder, ignore_errors=True)
 
     def put(self, chunk: int, lumis: DataLumispheres) -> None:
-        np.savez(
-            self.folder / f"{chunk:04d}.npz",
-            offsets=lumis.offsets,
-            directions=lumis.directions,
-            colors=lumis.colors,
-            photo_ids=lumis.photo_ids,
-        )
+        _spill_put(self.folder, chunk, lumis)
 
     def get(self, chunk: int) -> DataLumispheres:
-        with np.load(self.folder / f"{chunk:04d}.npz") as z:
-            return DataLumispheres(z["offsets"], z["directions"], z["colors"], z["photo_ids"])
+        return _spill_get(self.folder, chunk)
 
     def scratch_array(self, name: str, shape: tuple, dtype) -> np.ndarray:
         """A disk-backed array (a large output, such as the faired values). The mapping
         outlives the removal of the folder (POSIX), so the field may be used after it."""
         return np.lib.format.open_memmap(self.folder / f"{name}.npy", "w+", dtype, shape)
+
+
+def _spill_put(folder, chunk: int, lumis: DataLumispheres) -> None:
+    np.savez(
+        Path(folder) / f"{chunk:04d}.npz",
+        offsets=lumis.offsets,
+        directions=lumis.directions,
+        colors=lumis.colors,
+        photo_ids=lumis.photo_ids,
+    )
+
+
+def _spill_get(folder, chunk: int) -> DataLumispheres:
+    with np.load(Path(folder) / f"{chunk:04d}.npz") as z:
+        return DataLumispheres(z["offsets"], z["directions"], z["colors"], z["photo_ids"])
+
+
+# -- chunk tasks (estimate._executor runs them in-process, in a pool or on Dask) ----------
+
+
+class _GridRows:
+    """The grid points' positions and normals (all :func:`gather` reads of the grid)."""
+
+    def __init__(self, positions: np.ndarray, normals: np.ndarray):
+        self.positions, self.normals = positions, normals
+
+    @property
+    def num_points(self) -> int:
+        return len(self.positions)
+
+
+class _ChunkContext:
+    """What every chunk task reads: the spill folder, the grid rows, the estimate's
+    cameras, photos (linear) and depth images, the depth tolerance, the skip threshold
+    and the lumisphere basis. In-process it holds the arrays; for worker processes
+    :meth:`write` puts them in ``<spill>/context/`` (``.npy`` files the workers map,
+    shared through the page cache) and the tasks get the folder's path."""
+
+    def __init__(self, folder, grid, cameras, photo, depths, tolerance, diffuse_rms, basis):
+        self.folder = str(folder)
+        self.grid, self.cameras, self.photo, self.depths = grid, cameras, photo, depths
+        self.tolerance, self.diffuse_rms, self.basis = tolerance, diffuse_rms, basis
+
+    @staticmethod
+    def write(folder, grid, cameras, photo_paths, depths, tolerance, diffuse_rms, basis) -> str:
+        """Write the context for workers (photos decoded one at a time); its reference."""
+        ctx = Path(folder) / "context"
+        ctx.mkdir()
+        np.save(ctx / "positions.npy", grid.positions)
+        np.save(ctx / "normals.npy", grid.normals)
+        for j, ((intrinsics, _), path) in enumerate(zip(cameras, photo_paths, strict=True)):
+            np.save(ctx / f"photo-{j:04d}.npy", load_photo(path, intrinsics))
+            np.save(ctx / f"depth-{j:04d}.npy", depths[j])
+        meta = {
+            "cameras": cameras,
+            "tolerance": tolerance,
+            "diffuse_rms": diffuse_rms,
+            "basis": basis,
+        }
+        (ctx / "meta.pkl").write_bytes(pickle.dumps(meta, protocol=pickle.HIGHEST_PROTOCOL))
+        return str(folder)
+
+    @staticmethod
+    def read(folder: str) -> _ChunkContext:
+        ctx = Path(folder) / "context"
+        meta = pickle.loads((ctx / "meta.pkl").read_bytes())
+        grid = _GridRows(
+            np.load(ctx / "positions.npy", mmap_mode="r"),
+            np.load(ctx / "normals.npy", mmap_mode="r"),
+        )
+        num = len(meta["cameras"])
+        depths = [np.load(ctx / f"depth-{j:04d}.npy", mmap_mode="r") for j in range(num)]
+        photos: dict[int, np.ndarray] = {}
+
+        def photo(j: int) -> np.ndarray:
+            if j not in photos:
+                photos[j] = np.load(ctx / f"photo-{j:04d}.npy", mmap_mode="r")
+            return photos[j]
+
+        return _ChunkContext(
+            folder, grid, meta["cameras"], photo, depths, meta["tolerance"],
+            meta["diffuse_rms"], meta["basis"],
+        )  # fmt: skip
+
+
+# A worker's open contexts and models, by path (the newest few; a new run's replace them).
+_WORKER_CACHE: dict = {}
+_WORKER_LOCK = threading.Lock()
+
+
+def _cached(key: tuple, load: Callable):
+    with _WORKER_LOCK:
+        if key not in _WORKER_CACHE:
+            if len(_WORKER_CACHE) >= 4:
+                _WORKER_CACHE.clear()
+            _WORKER_CACHE[key] = load()
+        return _WORKER_CACHE[key]
+
+
+def _forget_worker_cache() -> None:
+    """Unmap a finished run's files (a long-lived Dask worker would keep them)."""
+    with _WORKER_LOCK:
+        _WORKER_CACHE.clear()
+
+
+def _context(ref) -> _ChunkContext:
+    if isinstance(ref, _ChunkContext):
+        return ref
+    return _cached(("context", ref), lambda: _ChunkContext.read(ref))
+
+
+def _gather_chunk(ctx_ref, chunk: int, p0: int, p1: int) -> dict:
+    """Task: the data lumispheres of grid points ``p0:p1`` (chunk ``chunk``), median
+    removal, reflection and the skip test; the fitted points' residual samples go to the
+    spill folder. Returns the chunk's small per-point arrays and visibility totals."""
+    ctx = _context(ctx_ref)
+    lumis, stats = gather(
+        ctx.grid,
+        ctx.cameras,
+        ctx.photo,
+        ctx.depths,
+        depth_tolerance_m=ctx.tolerance,
+        point_range=(p0, p1),
+    )
+    medians, residual = median_and_reflect(lumis, ctx.grid.normals[p0:p1])
+    diffuse = _residual_rms(residual) < ctx.diffuse_rms
+    local = np.flatnonzero(~diffuse & (lumis.counts > 0))
+    _spill_put(ctx.folder, chunk, residual.subset(local))
+    return {
+        "medians": medians,
+        "counts": lumis.counts,
+        "diffuse": diffuse,
+        "local": local,
+        "stats": stats.summary(),
+    }
+
+
+def _fair_chunk(ctx_ref, chunk: int, lam: float) -> np.ndarray:
+    """Task: pointwise fairing of a chunk's fitted points, float16 as stored."""
+    ctx = _context(ctx_ref)
+    return fair(_spill_get(ctx.folder, chunk), ctx.basis, lam=lam).astype(np.float16)
+
+
+def _project_chunk(ctx_ref, chunk: int, model_ref) -> dict:
+    """Task: a chunk's fitted points projected onto the fitted model (codebook,
+    prototypes or subspaces); ``model_ref``: (method, model, lam, mu) or a pickle of it."""
+    ctx = _context(ctx_ref)
+    if isinstance(model_ref, tuple):
+        method, model, lam, mu = model_ref
+    else:
+        method, model, lam, mu = _cached(
+            ("model", model_ref), lambda: pickle.loads(Path(model_ref).read_bytes())
+        )
+    return _project_part(method, model, _spill_get(ctx.folder, chunk), ctx.basis, lam, mu)
 
 
 # Candidates of ``--lambda auto`` (half decades over the range where the measured optima
@@ -248,10 +405,14 @@ def _fit_chunks(
     lam,
     mu,
     training_size,
+    executor: ChunkExecutor | None = None,
+    ctx_ref=None,
+    timings: dict | None = None,
 ) -> tuple[dict, float, list[dict] | None]:
     """The method on the fitted points of every chunk in ``spill`` (``sizes[c]`` points
     in chunk c): codebooks and prototypes from a random training set drawn over all
-    chunks, then every chunk projected in turn.
+    chunks (here), then every chunk projected (fair: faired) by a task on ``executor``
+    (default in-process), the results taken in chunk order.
 
     Returns
     -------
@@ -259,6 +420,10 @@ def _fit_chunks(
     lam : float, the lambda used (chosen by :func:`select_lambda` when ``lam`` is "auto")
     curve : the selection's validation curve, or None
     """
+    executor = ChunkExecutor() if executor is None else executor
+    timings = {} if timings is None else timings
+    if ctx_ref is None:  # in-process: the spill folder is all the tasks read
+        ctx_ref = _ChunkContext(spill.folder, None, None, None, None, None, None, basis)
     total = int(sum(sizes))
     nv = basis.num_vertices
     bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
@@ -266,6 +431,7 @@ def _fit_chunks(
     if total == 0:  # every point diffuse or unseen: nothing to fit
         lam = DEFAULT_LAMBDA[method] if lam == "auto" else lam
         return _empty_fit(method, nv, dim), lam, None
+    t0 = time.perf_counter()
     train = None
     if method != "fair" or lam == "auto":
         # The training set: a random subset of all fitted points, gathered chunk by chunk.
@@ -291,15 +457,28 @@ def _fit_chunks(
             AUTO_LAMBDAS,
         )
     if method == "fair":
+        timings["train_s"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
         values = spill.scratch_array("values", (total, nv, 3), np.float16)
-        for c in chunks:
-            values[bounds[c] : bounds[c + 1]] = fair(spill.get(c), basis, lam=lam)
+        tasks = [(c, (ctx_ref, c, lam)) for c in chunks]
+        for c, part in zip(chunks, executor.map(_fair_chunk, tasks, label="fairing"), strict=True):
+            values[bounds[c] : bounds[c + 1]] = part
+        timings["project_s"] = round(time.perf_counter() - t0, 1)
         return {"values": values}, lam, curve
-    arrays, _, project = _fit_model(method, train, basis, codewords, dim, lam, mu)
+    arrays, _, model = _fit_model(method, train, basis, codewords, dim, lam, mu)
     del train
-    parts = [project(spill.get(c)) for c in chunks]
+    timings["train_s"] = round(time.perf_counter() - t0, 1)
+    t0 = time.perf_counter()
+    model_ref = (method, model, lam, mu)
+    if not isinstance(ctx_ref, _ChunkContext):  # workers read the model from the spill
+        path = spill.folder / "model.pkl"
+        path.write_bytes(pickle.dumps(model_ref, protocol=pickle.HIGHEST_PROTOCOL))
+        model_ref = str(path)
+    tasks = [(c, (ctx_ref, c, model_ref)) for c in chunks]
+    parts = list(executor.map(_project_chunk, tasks, label="projection"))
     for name in parts[0]:
         arrays[name] = np.concatenate([p[name] for p in parts])
+    timings["project_s"] = round(time.perf_counter() - t0, 1)
     return arrays, lam, curve
 
 
@@ -325,7 +504,7 @@ def _fit_model(method, train, basis, codewords, dim, lam, mu):
     arrays : dict, the shared arrays (codewords or prototypes; empty for fair)
     predict : (lumis, point_idx, directions) -> (k, 3), the residual at the points of
         ``lumis`` after projecting them (fair: fitting them) onto the model
-    project : lumis -> dict of per-point arrays (not for fair)
+    model : the fitted model (None for fair), for :func:`_project_part`
     """
     zeros = lambda n: np.zeros((n, 3))  # noqa: E731  (residuals: no median added)
     if method == "fair":
@@ -337,35 +516,25 @@ def _fit_model(method, train, basis, codewords, dim, lam, mu):
     if method == "fq":
         model = quantize(train, basis, num_codewords=codewords, lam=lam, training_size=None)
 
-        def project(part):
-            return {"indices": project_codebook(part, model, basis, lam=lam)[0]}
-
         def predict(part, idx, dirs):
-            k = project(part)["indices"]
+            k = _project_part(method, model, part, basis, lam, mu)["indices"]
             return evaluate_fq(zeros(len(k)), model, k, basis, idx, dirs)
 
-        return {"codewords": model.codewords}, predict, project
+        return {"codewords": model.codewords}, predict, model
     if method == "pfa":
         model = principal_functions(train, basis, dim=dim, lam=lam, mu=mu, training_size=None)
 
-        def project(part):
-            return {"coefficients": project_prototypes(part, model, basis, lam=lam)[0]}
-
         def predict(part, idx, dirs):
-            b = project(part)["coefficients"]
+            b = _project_part(method, model, part, basis, lam, mu)["coefficients"]
             return evaluate_pfa(zeros(len(b)), model, b, basis, idx, dirs)
 
-        return {"prototypes": model.prototypes}, predict, project
+        return {"prototypes": model.prototypes}, predict, model
     model = hybrid(
         train, basis, num_subspaces=codewords, dim=dim, lam=lam, mu=mu, training_size=None
     )
 
-    def project(part):
-        a, c, _ = project_hybrid(part, model, basis, lam=lam, mu=mu)
-        return {"assignments": a, "coefficients": c}
-
     def predict(part, idx, dirs):
-        p = project(part)
+        p = _project_part(method, model, part, basis, lam, mu)
         return evaluate_hybrid(
             zeros(len(p["assignments"])),
             model,
@@ -376,7 +545,17 @@ def _fit_model(method, train, basis, codewords, dim, lam, mu):
             dirs,
         )
 
-    return {"prototypes": model.prototypes}, predict, project
+    return {"prototypes": model.prototypes}, predict, model
+
+
+def _project_part(method, model, part, basis, lam, mu) -> dict:
+    """Per-point arrays of ``part`` projected onto a fitted FQ, PFA or hybrid model."""
+    if method == "fq":
+        return {"indices": project_codebook(part, model, basis, lam=lam)[0]}
+    if method == "pfa":
+        return {"coefficients": project_prototypes(part, model, basis, lam=lam)[0]}
+    a, c, _ = project_hybrid(part, model, basis, lam=lam, mu=mu)
+    return {"assignments": a, "coefficients": c}
 
 
 def _residual_rms(lumis: DataLumispheres) -> np.ndarray:
@@ -408,6 +587,8 @@ def run_estimate(
     fill_holes: bool = True,
     force: bool = False,
     progress: Progress | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> StageResult:
     """Estimate and compress the surface light field; write ``estimate/<run>/``.
 
@@ -447,6 +628,12 @@ def run_estimate(
     fill_holes : bool
         Unseen grid points get a median diffused over the surface and the view-dependent
         part of their nearest seen point (``estimate._fill``); False leaves them black.
+    workers : int or None
+        Local worker processes for the per-chunk tasks (data lumispheres, projection);
+        None: ``os.cpu_count()``; 1: in-process. The result does not depend on it.
+    scheduler : str or None
+        A Dask scheduler's address: the tasks run on its workers instead (they must see
+        the session folder at the same path). Not with ``workers``.
     """
     if method not in METHODS:
         raise EstimateError(f"--method: expected one of {METHODS}, found {method!r}")
@@ -470,6 +657,12 @@ def run_estimate(
         raise EstimateError(
             f"--exclude-within: expected an angle in [0, 180) degrees, found {exclude_within_deg}"
         )
+    if scheduler is not None and workers is not None:
+        raise EstimateError(
+            "--workers: not with --scheduler (the cluster's workers run the chunks)"
+        )
+    if workers is not None and not (isinstance(workers, (int, np.integer)) and workers >= 1):
+        raise EstimateError(f"--workers: expected an integer >= 1, found {workers!r}")
     heldout_shots = sorted({int(k) for k in heldout_shots}) if heldout_shots else None
     if exclude_within_deg and holdout == 0 and not heldout_shots:
         raise EstimateError(
@@ -523,6 +716,21 @@ def run_estimate(
             progress(k, total, text)
 
     def body() -> StageOutput:
+        with contextlib.ExitStack() as stack:
+            # A scheduler first: one that cannot be reached fails before any work.
+            cluster = stack.enter_context(open_executor(scheduler=scheduler)) if scheduler else None
+
+            def executor_for(num_points: int) -> ChunkExecutor:
+                if cluster is not None:
+                    return cluster
+                count = workers
+                if count is None:  # small grids in-process: a pool's start costs more
+                    count = (os.cpu_count() or 1) if num_points >= POOL_MIN_POINTS else 1
+                return stack.enter_context(open_executor(count))
+
+            return estimate_body(executor_for)
+
+    def estimate_body(executor_for: Callable[[int], ChunkExecutor]) -> StageOutput:
         from reconstruct import read_subdivision_npz
         from reconstruct._mesh import build_base_mesh
 
@@ -555,13 +763,15 @@ def run_estimate(
         t0 = time.perf_counter()
         step(0, 4, "grid points")
         grid = grid_points(mesh, cameras=used_cameras, max_spacing_px=spacing_px)
+        # Workers start (and import) while the depth images are cast.
+        executor = executor_for(grid.num_points)
+        executor.warm_up(__name__)
         step(1, 4, "depth images")
         finest = (mesh.vertices[-1], mesh.faces[-1])
         depths = depth_images(used_cameras, [finest, *occluders])
         tolerance = default_depth_tolerance(grid, used_cameras)
         timings["grid_s"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
-        photos = [load_photo(session.path(images[k]), cameras[k][0]) for k in used]
         basis = LumisphereBasis.build(subdivision)
         n = grid.num_points
         m0 = len(mesh.faces[0])
@@ -570,38 +780,53 @@ def run_estimate(
             grid.point_range(first, min(m0, first + chunk_faces))
             for first in range(0, m0, chunk_faces)
         ]
-        with _Spill(session.path("estimate")) as spill:
-            # Data lumispheres chunk by chunk of base faces; median removal, reflection
-            # and the skip test per chunk; only the fitted points' residual samples are
-            # kept, on disk, so memory follows the chunk, not the grid.
+        # The executor closes first (on an error too): no task writes to a removed spill.
+        with _Spill(session.path("estimate")) as spill, contextlib.closing(executor):
+            # Data lumispheres chunk by chunk of base faces, each chunk a task on the
+            # executor: median removal, reflection and the skip test per chunk; only the
+            # fitted points' residual samples are kept, on disk, so memory follows the
+            # chunk, not the grid. Worker processes read the photos and depth images
+            # from files in the spill folder (written once here, photo by photo).
+            photo_paths = [session.path(images[k]) for k in used]
+            if executor.kind == "in-process":
+                pairs = zip(photo_paths, used_cameras, strict=True)
+                photos = [load_photo(path, camera[0]) for path, camera in pairs]
+                ctx_ref = _ChunkContext(
+                    spill.folder, grid, used_cameras, photos.__getitem__, depths, tolerance,
+                    diffuse_rms, basis,
+                )  # fmt: skip
+                del photos
+            else:
+                t1 = time.perf_counter()
+                ctx_ref = _ChunkContext.write(
+                    spill.folder, grid, used_cameras, photo_paths, depths, tolerance,
+                    diffuse_rms, basis,
+                )  # fmt: skip
+                timings["share_s"] = round(time.perf_counter() - t1, 1)
+            del depths
             medians = np.zeros((n, 3), np.float32)
             diffuse = np.zeros(n, bool)
             counts = np.zeros(n, np.int64)
             fitted_parts, totals = [], None
-            for c, (p0, p1) in enumerate(ranges):
-                lumis, stats = gather(
-                    grid,
-                    used_cameras,
-                    photos.__getitem__,
-                    depths,
-                    depth_tolerance_m=tolerance,
-                    point_range=(p0, p1),
-                )
-                medians[p0:p1], residual = median_and_reflect(lumis, grid.normals[p0:p1])
-                counts[p0:p1] = lumis.counts
-                diffuse[p0:p1] = _residual_rms(residual) < diffuse_rms
-                local = np.flatnonzero(~diffuse[p0:p1] & (lumis.counts > 0))
-                spill.put(c, residual.subset(local))
-                fitted_parts.append(p0 + local)
-                s = stats.summary()
+            tasks = [(c, (ctx_ref, c, p0, p1)) for c, (p0, p1) in enumerate(ranges)]
+            results = executor.map(_gather_chunk, tasks, label="data lumispheres")
+            for (p0, p1), part in zip(ranges, results, strict=True):
+                medians[p0:p1] = part["medians"]
+                counts[p0:p1] = part["counts"]
+                diffuse[p0:p1] = part["diffuse"]
+                fitted_parts.append(p0 + part["local"])
+                s = part["stats"]
                 totals = s if totals is None else {k: totals[k] + s[k] for k in totals}
                 step(p1, n, f"data lumispheres, grid points {p1}/{n}")
-            del photos, depths, lumis, residual
+            del part, results
+            if isinstance(ctx_ref, _ChunkContext):  # the photos are no longer needed
+                ctx_ref = _ChunkContext(spill.folder, *[None] * 6, basis)
             fitted = np.concatenate(fitted_parts)
             timings["gather_s"] = round(time.perf_counter() - t0, 1)
 
             t0 = time.perf_counter()
             step(2, 4, f"fitting ({method}, {len(fitted)} points)")
+            fit_timings: dict[str, float] = {}
             fit, lam_used, lam_curve = _fit_chunks(
                 spill,
                 [len(f) for f in fitted_parts],
@@ -612,8 +837,16 @@ def run_estimate(
                 lam=lam,
                 mu=mu,
                 training_size=training_size,
+                executor=executor,
+                ctx_ref=ctx_ref,
+                timings=fit_timings,
             )
+            del ctx_ref
+            executor_info = executor.describe()
+            executor.broadcast(_forget_worker_cache)
+            executor.close()  # before the report: the workers' memory is free again
             timings["fit_s"] = round(time.perf_counter() - t0, 1)
+            timings.update(fit_timings)  # the training and the projection, within fit_s
             filled = 0
             median_only = diffuse | (counts == 0)
             if fill_holes:
@@ -712,10 +945,16 @@ def run_estimate(
             "visibility": totals,
             "depth_tolerance_m": tolerance,
             "views": per_view,
+            "executor": executor_info,
             "seconds": {**timings, "total_s": round(time.perf_counter() - started, 1)},
         }
-        atomic_write_bytes(session.path(f"{out_dir}/slf.npz"), field.encode_npz(geometry_arrays))
-        atomic_write_json(session.path(f"{out_dir}/report.json"), report)
+        # Together: a new slf.npz never sits beside an old report (a full disk).
+        atomic_write_files(
+            [
+                (session.path(f"{out_dir}/slf.npz"), field.encode_npz(geometry_arrays)),
+                (session.path(f"{out_dir}/report.json"), _report_bytes(report)),
+            ]
+        )
         summary = {
             "run": name,
             "grid_points": report["num_grid_points"],
@@ -735,6 +974,23 @@ def run_estimate(
     return run_stage(
         session, f"estimate:{name}", settings, inputs, body, force=force, code_version=_code()
     )
+
+
+def _report_bytes(report: dict) -> bytes:
+    """``report.json`` as ``atomic_write_json`` writes it; a figure that has no value
+    (a PSNR over no pixels is NaN) is written as null rather than failing the run."""
+
+    def finite(value):
+        if isinstance(value, float) and not np.isfinite(value):
+            return None
+        if isinstance(value, dict):
+            return {k: finite(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [finite(v) for v in value]
+        return value
+
+    plain = json.loads(json.dumps(report, default=lambda o: o.tolist()))  # NaN kept
+    return (json.dumps(finite(plain), indent=2, allow_nan=False) + "\n").encode()
 
 
 def _heldout_photos(

@@ -153,8 +153,13 @@ def to_srgb8(linear: np.ndarray) -> np.ndarray:
 
 
 def psnr_db(a_srgb8: np.ndarray, b_srgb8: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
-    """PSNR (dB, peak 255) and RMS (0-255) between two 8-bit images over masked pixels."""
+    """PSNR (dB, peak 255) and RMS (0-255) between two 8-bit images over masked pixels.
+
+    Identical images give 168.1 dB (the squared error floored at 1e-12, as the
+    estimate's overall PSNR is), not an infinity that no JSON report can hold; no pixels
+    give NaN.
+    """
     diff = a_srgb8[mask].astype(np.float64) - b_srgb8[mask].astype(np.float64)
     mse = float(np.mean(diff**2)) if diff.size else float("nan")
     rms = float(np.sqrt(mse))
-    return (float("inf") if mse == 0 else 10.0 * np.log10(255.0**2 / mse)), rms
+    return float(10.0 * np.log10(255.0**2 / max(mse, 1e-12))) if diff.size else mse, rms

@@ -53,9 +53,28 @@ On the real bunny the result lies up to 0.27 degrees from the published alignmen
 it does: point-to-plane RMS 0.164 against 0.170 mm, point-to-point RMS 0.578 against
 0.580 mm. The previous point-to-point fits agreed with ``bun.conf`` within 0.17 degrees.
 
-Known limits: rotations about an axis of symmetry (the turntable rig's torus) are not
-fixed by the geometry and may end anywhere; with 160 x 120 blob scans (1.2 mm spacing)
-wrong slid poses pass both fitness and free-space tests.
+Ill-posed poses. A plane slides within itself, a sphere turns about its centre, a
+cylinder or a torus about its axis: the overlaps do not fix every direction of a pose,
+and Gauss-Newton (or Open3D's ICP in the join) moves along such a direction by whatever
+the noise says (10 to 20 degrees and 15 mm from 1-degree priors on synthetic planes,
+spheres and cylinders). The final fit therefore measures, at the join's poses, how much
+each direction of the poses is constrained: the point-to-plane normal matrix J^T J of
+every pair, each sample with its own normal fitted over 21 x 21 cells (small windows'
+normals are tilted at random by range noise, which feigns constraint along a plane),
+rotations as arcs at the samples' RMS radius (so the figure has no unit), each scan's
+block scaled by its own strongest direction. Directions below 3e-5 are reported: the
+scan's status is ``ill-posed: ...`` naming them (a translation, or a rotation about an
+axis through a point), the join's motion along them from the prior is undone and the
+fit moves only in the others. Measured (weakest direction): synthetic planes, spheres
+and cylinders with 0.03 to 0.2 mm noise at 0.5 to 1 mm spacing 3e-8 to 3e-5; bumpy
+height fields 9e-4 to 2e-3; the real bunny 3.9e-3; the simulated blob 1.1e-4; the
+simulated torus (20,000 facets, which fix the turn a little) 1.2e-5 for its weakest
+direction, 5e-5 to 8e-5 for the next four, so only some of its scans are reported.
+
+Known limits: rotations about an axis of symmetry that the object's facets or noise
+constrain above the threshold (most of the turntable rig's torus) are not reported and
+may end anywhere; with 160 x 120 blob scans (1.2 mm spacing) wrong slid poses pass both
+fitness and free-space tests.
 """
 
 from __future__ import annotations
@@ -114,6 +133,18 @@ class RegistrationOptions:
     min_overlap : float
         A pair takes part in the final fit when this fraction of one scan's trusted
         samples lies within 4 sample spacings of the other's.
+    min_constraint : float
+        A direction of the final fit's poses whose curvature, relative to the strongest
+        direction of the same scan's pose, is below this is not fixed by the geometry
+        (a plane slides in itself, a surface of revolution turns about its axis; the
+        module notes give measured values): the scan is reported ``"ill-posed: ..."``
+        and keeps its prior along that direction.
+        Rotations are measured as the arc at the placed samples' RMS radius, so the test
+        does not depend on the unit of length.
+    shape_cells : int
+        Side of the grid windows of the normals that test the poses' conditioning (odd;
+        wide, so that range noise, which tilts small windows' normals at random and so
+        feigns constraint along a plane, hardly counts).
     """
 
     coarse_voxel_m: float | None = None
@@ -129,6 +160,8 @@ class RegistrationOptions:
     free_space_voxels: float = 1.0
     max_free_space: float = 0.1
     min_overlap: float = 0.2
+    min_constraint: float = 3e-5
+    shape_cells: int = 21
 
 
 @dataclass(frozen=True)
@@ -177,6 +210,9 @@ class PreparedScan:
     smooth : (n, 3) float64
         Mean of each sample's grid neighbours, itself left out: independent of its own
         noise (where partners are looked for, and the lever arm of its residual).
+    shape_normals : (n, 3) float64
+        Of planes fitted over ``RegistrationOptions.shape_cells`` cells (the conditioning
+        test); NaN where a window is not full (those samples do not take part in it).
     trusted : (n,) bool
     tree : scipy.spatial.cKDTree
         Of ``smooth``.
@@ -194,6 +230,7 @@ class PreparedScan:
     points: np.ndarray
     normals: np.ndarray
     smooth: np.ndarray
+    shape_normals: np.ndarray
     trusted: np.ndarray
     tree: cKDTree
     sight: _SightIndex
@@ -213,7 +250,9 @@ class ScanPose:
         Fraction of its fine samples within the inlier distance of the other scans.
     inlier_rmse_m : float
     status : str
-        ``"ok"``, or why it failed (``"failed: no overlap found"``).
+        ``"ok"``; ``"ill-posed: ..."`` when the overlaps leave a direction of its pose
+        unfixed (the pose keeps its prior along it; the message names the direction);
+        or why it failed (``"failed: no overlap found"``, ``world_from_scan`` None).
     how : str
         ``"anchor"``, ``"prior"`` (ICP from its prior) or ``"global"`` (FPFH + RANSAC).
     """
@@ -242,10 +281,11 @@ def _grid_image(scan: RangeGrid) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return g, valid, p
 
 
-def _fitted_normals(scan: RangeGrid, cells: int) -> np.ndarray:
+def _fitted_normals(scan: RangeGrid, cells: int, min_share: float = 0.6) -> np.ndarray:
     """Normals of planes fitted to the samples of ``cells`` x ``cells`` grid windows.
 
-    Facing the sensor; NaN where fewer than 60 % of the window's cells hold a sample.
+    Facing the sensor; NaN where fewer than ``min_share`` of the window's cells hold a
+    sample.
     """
     g, valid, p = _grid_image(scan)
 
@@ -258,7 +298,7 @@ def _fitted_normals(scan: RangeGrid, cells: int) -> np.ndarray:
     for a in range(3):
         for b in range(a, 3):
             second[..., a, b] = second[..., b, a] = box(p[..., a] * p[..., b])
-    ok = valid & (share >= 0.6)
+    ok = valid & (share >= min_share)
     m = mean[ok] / share[ok][:, None]
     covariance = second[ok] / share[ok][:, None, None] - m[:, :, None] * m[:, None, :]
     out = np.full((len(scan.points_scan), 3), np.nan)
@@ -359,6 +399,8 @@ def prepare_scan(scan: RangeGrid, options: RegistrationOptions) -> PreparedScan:
     good = np.all(np.isfinite(normals), axis=1)
     fitted = _fitted_normals(scan, options.normal_cells)
     fitted = np.where(np.isfinite(fitted), fitted, normals)
+    # Whole windows only: a part of a window on a curved surface tilts its plane.
+    shape = _fitted_normals(scan, options.shape_cells, min_share=0.999)
     cos = sample_weights(scan, np.nan_to_num(fitted), edge_cells=0.0)
     edges = _edge_distance_past_holes(scan, options.hole_cells)
     trusted = good & (edges > options.edge_cells) & (cos >= options.min_cos)
@@ -381,6 +423,7 @@ def prepare_scan(scan: RangeGrid, options: RegistrationOptions) -> PreparedScan:
         points=np.ascontiguousarray(scan.points_scan[good]),
         normals=np.ascontiguousarray(fitted[good]),
         smooth=smooth,
+        shape_normals=np.ascontiguousarray(shape[good]),
         trusted=trusted[good],
         tree=cKDTree(smooth),
         sight=_sight_index(scan, solid),
@@ -508,11 +551,12 @@ def register_scans(
             f"RegistrationOptions.fine_schedule: expected positive distances (sample "
             f"spacings), found {options.fine_schedule!r}"
         )
-    if options.normal_cells < 3 or options.normal_cells % 2 == 0:
-        raise ValueError(
-            f"RegistrationOptions.normal_cells: expected an odd number >= 3, found "
-            f"{options.normal_cells!r}"
-        )
+    for name in ("normal_cells", "shape_cells"):
+        cells = getattr(options, name)
+        if cells < 3 or cells % 2 == 0:
+            raise ValueError(
+                f"RegistrationOptions.{name}: expected an odd number >= 3, found {cells!r}"
+            )
     n = len(scans)
     prepared = [prepare_scan(s, options) for s in scans]
     spacing = float(np.median([p.spacing_m for p in prepared]))
@@ -598,7 +642,7 @@ def register_scans(
             progress(done, n, f"placed {scans[i].name}")
 
     placed = sorted(poses)
-    refined = _refine_jointly(prepared, placed, poses, anchor, spacing, options)
+    refined, ill_posed = _refine_jointly(prepared, placed, poses, priors, anchor, spacing, options)
     results = []
     for i in range(n):
         if i not in refined:
@@ -609,7 +653,12 @@ def register_scans(
         ev = _reg.evaluate_registration(prepared[i].fine, union, 2 * spacing, refined[i])
         results.append(
             ScanPose(
-                scans[i].name, refined[i], float(ev.fitness), float(ev.inlier_rmse), "ok", how[i]
+                scans[i].name,
+                refined[i],
+                float(ev.fitness),
+                float(ev.inlier_rmse),
+                ill_posed.get(i, "ok"),
+                how[i],
             )
         )
     return results
@@ -658,67 +707,223 @@ def _correspondences(source: PreparedScan, target: PreparedScan, target_from_sou
     return rows[keep], index[keep]
 
 
-def _refine_jointly(prepared, placed, poses, anchor, spacing, options) -> dict[int, np.ndarray]:
+def _normal_equations(prepared, pairs, poses, column, centre, distance, plane, shape=False):
+    """Gauss-Newton normal equations ``h delta = b`` of every pair's residuals, both ways,
+    over the free poses (``column``: scan -> first of its 6 columns, omega then shift);
+    ``shape``: point-to-plane with the wide windows' normals (the conditioning test)."""
+    h = np.zeros((6 * len(column), 6 * len(column)))
+    b = np.zeros(6 * len(column))
+    for i, j in pairs:
+        for s, t in ((i, j), (j, i)):
+            src, tgt = prepared[s], prepared[t]
+            rows, index = _correspondences(src, tgt, np.linalg.inv(poses[t]) @ poses[s], distance)
+            if len(rows) == 0:
+                continue
+            # World frame, about the centre. The lever arm is taken at the neighbour
+            # mean: at the sample itself it would carry the sample's sideways noise,
+            # correlated with the residual.
+            p = _transform(poses[s], src.points[rows]) - centre
+            q = _transform(poses[t], tgt.points[index]) - centre
+            lever = _transform(poses[s], src.smooth[rows]) - centre
+            if shape:
+                # Each sample with its own wide-window normal (Gelfand et al. 2003): on
+                # a sphere or a cylinder these rows vanish exactly along the symmetry,
+                # where a partner's normal, a sample away, would not.
+                normal = np.nan_to_num(src.shape_normals[rows]) @ poses[s][:3, :3].T
+                jac = np.hstack([np.cross(lever, normal), normal])[:, None, :]
+                res = np.einsum("ij,ij->i", normal, p - q)[:, None]
+            elif plane:
+                normal = tgt.normals[index] @ poses[t][:3, :3].T
+                jac = np.hstack([np.cross(lever, normal), normal])[:, None, :]
+                res = np.einsum("ij,ij->i", normal, p - q)[:, None]
+            else:
+                skew = np.zeros((len(p), 3, 3))
+                skew[:, 0, 1], skew[:, 0, 2] = -lever[:, 2], lever[:, 1]
+                skew[:, 1, 2] = -lever[:, 0]
+                skew -= skew.transpose(0, 2, 1)
+                jac = np.concatenate([-skew, np.broadcast_to(np.eye(3), skew.shape)], 2)
+                res = p - q
+            jtj = np.einsum("nki,nkj->ij", jac, jac)
+            jtr = np.einsum("nki,nk->i", jac, res)
+            # The residual moves with s's pose (+) and against t's (-).
+            for u, sign_u in ((s, 1.0), (t, -1.0)):
+                if u not in column:
+                    continue
+                cu = column[u]
+                b[cu : cu + 6] -= sign_u * jtr
+                for v, sign_v in ((s, 1.0), (t, -1.0)):
+                    if v in column:
+                        cv = column[v]
+                        h[cu : cu + 6, cv : cv + 6] += sign_u * sign_v * jtj
+    return h, b
+
+
+@dataclass(frozen=True)
+class _Conditioning:
+    """The free poses' normal matrix in unit-free coordinates, and its weak directions.
+
+    ``z = scale * delta``: rotations as arcs at the radius ``radius`` (so both halves of
+    a pose are lengths), then each scan's block divided by its own largest curvature, so
+    that a scan with little overlap is not mistaken for an ill-posed one. Scans without
+    pairs (an all-zero block) are left out (``active``).
+    """
+
+    scale: np.ndarray
+    active: np.ndarray
+    values: np.ndarray
+    vectors: np.ndarray
+    weak: np.ndarray
+
+
+def _conditioning(h: np.ndarray, radius: float, min_constraint: float) -> _Conditioning:
+    unit = np.tile([radius] * 3 + [1.0] * 3, len(h) // 6)
+    hy = h / np.outer(unit, unit)
+    top = np.array([np.linalg.eigvalsh(hy[k : k + 6, k : k + 6])[-1] for k in range(0, len(h), 6)])
+    active = np.repeat(top > 0, 6)
+    scale = unit * np.repeat(np.sqrt(np.where(top > 0, top, 1.0)), 6)
+    hz = (h / np.outer(scale, scale))[np.ix_(active, active)]
+    values, vectors = np.linalg.eigh(hz)
+    return _Conditioning(scale, active, values, vectors, values < min_constraint)
+
+
+def _twist(motion: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(omega, shift) with ``_rigid(omega, shift, centre) == motion`` (inverse of _rigid)."""
+    rotation = motion[:3, :3]
+    angle = float(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)))
+    axis = np.array(
+        [
+            rotation[2, 1] - rotation[1, 2],
+            rotation[0, 2] - rotation[2, 0],
+            rotation[1, 0] - rotation[0, 1],
+        ]
+    )
+    if angle < 1e-12:
+        omega = axis / 2.0
+    elif angle > np.pi - 1e-6:  # half a turn: the axis from the symmetric part
+        eigenvalues, eigenvectors = np.linalg.eigh((rotation + rotation.T) / 2.0)
+        omega = angle * eigenvectors[:, -1]
+    else:
+        omega = angle * axis / (2.0 * np.sin(angle))
+    shift = motion[:3, 3] - (centre - rotation @ centre)
+    return np.concatenate([omega, shift])
+
+
+def _describe_weak(
+    cond: _Conditioning, free: list, centre: np.ndarray, min_constraint: float
+) -> dict[int, str]:
+    """Per scan, the directions of its pose the overlaps leave unfixed, in words.
+
+    The weak directions restricted to a scan's pose span its unfixed motions (left
+    singular vectors with a share above 0.3); each is named as a screw: a translation,
+    or a rotation about an axis through a point (world frame, session units).
+    """
+    where = np.flatnonzero(cond.active)
+    weak = np.zeros((len(cond.scale), int(cond.weak.sum())))
+    weak[where] = cond.vectors[:, cond.weak]
+    smallest = float(max(cond.values[cond.weak].min(), 0.0)) if cond.weak.any() else 0.0
+    out: dict[int, str] = {}
+    for n, i in enumerate(free):
+        block = weak[6 * n : 6 * n + 6]
+        if not block.any():
+            continue
+        left, share, _ = np.linalg.svd(block, full_matrices=False)
+        # Back from unit-free coordinates to (omega, shift), then a basis of the same
+        # motions in which the translations are pure (a plane: two translations and a
+        # rotation, rather than three rotations about arbitrary points).
+        basis = left[:, share**2 > 0.3] / cond.scale[6 * n : 6 * n + 6, None]
+        arcs = basis[:3] * cond.scale[6 * n] / cond.scale[6 * n + 3]
+        basis = basis @ np.linalg.svd(arcs)[2].T
+        words = []
+        for x in basis.T:
+            omega, shift = x[:3], x[3:]
+            arc = np.linalg.norm(omega) * cond.scale[6 * n] / cond.scale[6 * n + 3]
+            if arc < 0.1 * np.linalg.norm(shift):
+                words.append("translation along ({:.2f}, {:.2f}, {:.2f})".format(*_unit(shift)))
+            else:
+                # Motion of x: omega x (x - centre) + shift; the axis passes through
+                # centre + omega x shift / |omega|^2.
+                through = centre + np.cross(omega, shift) / (omega @ omega)
+                axis = "({:.2f}, {:.2f}, {:.2f})".format(*_unit(omega))
+                words.append(
+                    f"rotation about {axis} through ({', '.join(f'{c:.4g}' for c in through)})"
+                )
+        if words:
+            out[i] = (
+                f"ill-posed: the overlaps leave {len(words)} of the pose's 6 directions "
+                f"unfixed ({'; '.join(words)}; world frame), constraint {smallest:.1e} of "
+                f"the strongest, minimum {min_constraint:g}; the pose keeps its prior there"
+            )
+    return out
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    v = v / np.linalg.norm(v)
+    return v * np.sign(v[np.argmax(np.abs(v))])  # one sign for one axis
+
+
+def _refine_jointly(
+    prepared, placed, poses, priors, anchor, spacing, options
+) -> tuple[dict[int, np.ndarray], dict[int, str]]:
     """Point-to-plane (or point-to-point) ICP of every overlapping pair at once.
 
     Minimises the sum, over overlapping pairs both ways, of squared distances between
     trusted samples and their partners, by Gauss-Newton over every pose but the anchor's.
     Each pose is updated by a small rotation about the centre of the placed samples and
     a shift (world frame), which keeps the normal equations well scaled.
+
+    Directions of the poses the overlaps do not fix (``RegistrationOptions.min_constraint``:
+    planes, spheres, surfaces of revolution) get no Gauss-Newton steps, and the motion
+    the join made along them from the priors is undone: the pose keeps its prior there.
+
+    Returns
+    -------
+    poses : dict of scan -> (4, 4)
+    ill_posed : dict of scan -> status
+        ``"ill-posed: ..."`` for the scans with a direction left unfixed.
     """
     poses = {i: np.array(poses[i], dtype=float) for i in placed}
     if len(placed) < 2:
-        return poses
+        return poses, {}
     pairs = _overlapping_pairs(prepared, placed, poses, spacing, options.min_overlap)
     free = [i for i in placed if i != anchor]
     column = {i: 6 * k for k, i in enumerate(free)}
-    centre = np.mean([_transform(poses[i], prepared[i].points).mean(axis=0) for i in placed], 0)
+    world = [_transform(poses[i], prepared[i].points) for i in placed]
+    centre = np.mean([w.mean(axis=0) for w in world], 0)
+    # The rotations' lever: the placed samples' RMS distance from the centre.
+    radius = float(np.sqrt(np.mean(np.concatenate([np.sum((w - centre) ** 2, 1) for w in world]))))
     plane = options.fine_method == "point-to-plane"
+    # Which directions the geometry fixes, from the wide windows' normals at the
+    # join's poses (a pose moves little from here on).
+    h, _ = _normal_equations(
+        prepared, pairs, poses, column, centre, options.fine_schedule[0] * spacing, plane, True
+    )
+    cond = _conditioning(h, radius, options.min_constraint)
+    strong = None
+    if cond.weak.any():
+        # Undo the join's motion (from the prior) along the unfixed directions, and
+        # take Gauss-Newton steps only in the others: x = strong @ y.
+        x = np.concatenate([_twist(poses[i] @ np.linalg.inv(priors[i]), centre) for i in free])
+        weak = np.zeros((len(x), int(cond.weak.sum())))
+        weak[cond.active] = cond.vectors[:, cond.weak]
+        back = -(weak @ (weak.T @ (x * cond.scale))) / cond.scale
+        for i in free:
+            c = column[i]
+            poses[i] = _rigid(back[c : c + 3], back[c + 3 : c + 6], centre) @ poses[i]
+        strong = np.zeros((len(x), int((~cond.weak).sum())))
+        strong[cond.active] = cond.vectors[:, ~cond.weak]
+        strong /= cond.scale[:, None]
     for step in options.fine_schedule:
         for _ in range(options.fine_iterations):
-            h = np.zeros((6 * len(free), 6 * len(free)))
-            b = np.zeros(6 * len(free))
-            for i, j in pairs:
-                for s, t in ((i, j), (j, i)):
-                    src, tgt = prepared[s], prepared[t]
-                    rows, index = _correspondences(
-                        src, tgt, np.linalg.inv(poses[t]) @ poses[s], step * spacing
-                    )
-                    if len(rows) == 0:
-                        continue
-                    # World frame, about the centre. The lever arm is taken at the
-                    # neighbour mean: at the sample itself it would carry the sample's
-                    # sideways noise, correlated with the residual.
-                    p = _transform(poses[s], src.points[rows]) - centre
-                    q = _transform(poses[t], tgt.points[index]) - centre
-                    lever = _transform(poses[s], src.smooth[rows]) - centre
-                    if plane:
-                        normal = tgt.normals[index] @ poses[t][:3, :3].T
-                        jac = np.hstack([np.cross(lever, normal), normal])[:, None, :]
-                        res = np.einsum("ij,ij->i", normal, p - q)[:, None]
-                    else:
-                        skew = np.zeros((len(p), 3, 3))
-                        skew[:, 0, 1], skew[:, 0, 2] = -lever[:, 2], lever[:, 1]
-                        skew[:, 1, 2] = -lever[:, 0]
-                        skew -= skew.transpose(0, 2, 1)
-                        jac = np.concatenate([-skew, np.broadcast_to(np.eye(3), skew.shape)], 2)
-                        res = p - q
-                    jtj = np.einsum("nki,nkj->ij", jac, jac)
-                    jtr = np.einsum("nki,nk->i", jac, res)
-                    # The residual moves with s's pose (+) and against t's (-).
-                    for u, sign_u in ((s, 1.0), (t, -1.0)):
-                        if u not in column:
-                            continue
-                        cu = column[u]
-                        b[cu : cu + 6] -= sign_u * jtr
-                        for v, sign_v in ((s, 1.0), (t, -1.0)):
-                            if v in column:
-                                cv = column[v]
-                                h[cu : cu + 6, cv : cv + 6] += sign_u * sign_v * jtj
-            # A scan without pairs (or a part of the graph cut off from the anchor) has no
-            # information: a touch of damping keeps it where the join put it.
-            h += np.eye(len(h)) * 1e-9 * max(np.trace(h) / max(len(h), 1), 1e-30)
-            delta = np.linalg.solve(h, b)
+            h, b = _normal_equations(prepared, pairs, poses, column, centre, step * spacing, plane)
+            # A scan without pairs (or a part of the graph cut off from the anchor) has
+            # no information: a touch of damping keeps it where the join put it.
+            if strong is not None:
+                hs = strong.T @ h @ strong
+                hs += np.eye(len(hs)) * 1e-9 * max(np.trace(hs) / max(len(hs), 1), 1e-30)
+                delta = strong @ np.linalg.solve(hs, strong.T @ b)
+            else:
+                h += np.eye(len(h)) * 1e-9 * max(np.trace(h) / max(len(h), 1), 1e-30)
+                delta = np.linalg.solve(h, b)
             largest = 0.0
             for i in free:
                 omega = delta[column[i] : column[i] + 3]
@@ -729,7 +934,7 @@ def _refine_jointly(prepared, placed, poses, anchor, spacing, options) -> dict[i
             # hundredth of a sample spacing (10 cm lever for rotations) they are noise.
             if largest < 0.01 * spacing:
                 break
-    return poses
+    return poses, _describe_weak(cond, free, centre, options.min_constraint)
 
 
 def _rigid(omega: np.ndarray, shift: np.ndarray, centre: np.ndarray) -> np.ndarray:

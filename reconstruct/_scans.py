@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from capture import Session, read_jsonl
+from capture import Session, read_jsonl, sha256_file
 from rigs._ply import read_ply
 
 from ._errors import ReconstructError
@@ -130,10 +130,14 @@ def edge_distance(scan: RangeGrid) -> np.ndarray:
 def load_scans(session: Session, *, records_file: str = "capture/scans.jsonl") -> list[RangeGrid]:
     """Every range scan of a session, in record order.
 
+    Each scan file must still have the hash its record gives (captured data is
+    write-once: a changed or damaged scan is refused, not registered), and its pose
+    prior and sensor must be finite.
+
     Raises
     ------
     ReconstructError
-        Naming the session file or scan at fault.
+        Naming the session file or scan at fault, what was expected and what was found.
     """
     path = session.path(records_file)
     if not path.exists():
@@ -141,32 +145,92 @@ def load_scans(session: Session, *, records_file: str = "capture/scans.jsonl") -
             f"{path}: no range scans in this session (expected {records_file}; run "
             "slf-capture, or import scans with slf-capture SESSION import-scans)"
         )
-    records, _ = read_jsonl(path)
+    try:
+        records, _ = read_jsonl(path)
+    except ValueError as exc:
+        raise ReconstructError(str(exc)) from None
     scans = []
-    for record in records:
-        data = read_ply(session.path(record["file"]))
+    for number, record in enumerate(records, 1):
+        where = f"{path}: record {number}"
+        if not isinstance(record.get("file"), str):
+            raise ReconstructError(
+                f"{where}: field 'file': expected a path, found {record.get('file')!r}"
+            )
+        file = session.path(record["file"])
+        expected = record.get("sha256")
+        if expected is not None:
+            try:
+                found = sha256_file(file)
+            except OSError as exc:
+                raise ReconstructError(f"{file}: cannot read: {exc.strerror or exc}") from None
+            if found != expected:
+                raise ReconstructError(
+                    f"{file}: expected the sha256 recorded in {records_file} "
+                    f"({expected[:19]}...), found {found[:19]}...: the scan was changed or "
+                    "damaged after capture (restore it, or capture again)"
+                )
+        data = read_ply(file)
         if data.grid_index is None:
             raise ReconstructError(
-                f"{session.path(record['file'])}: expected a range grid (range_grid element), "
-                "found a plain point cloud"
+                f"{file}: expected a range grid (range_grid element), found a plain point cloud"
             )
         prior = record.get("world_from_scan_prior")
+        if prior is not None:
+            prior = _finite_matrix(prior, f"{where}: field 'world_from_scan_prior'")
         sensor = record.get("sensor") or {"model": "perspective", "position_scan": [0, 0, 0]}
         model = sensor.get("model", "perspective")
-        vector = (
-            sensor.get("direction_scan")
-            if model == "orthographic"
-            else sensor.get("position_scan", [0.0, 0.0, 0.0])
-        )
+        if model not in ("perspective", "orthographic"):
+            raise ReconstructError(
+                f"{where}: field 'sensor.model': expected 'perspective' or 'orthographic', "
+                f"found {model!r}"
+            )
+        key = "direction_scan" if model == "orthographic" else "position_scan"
+        vector = sensor.get(key, [0.0, 0.0, 0.0])
+        try:
+            vector = np.array(vector, dtype=float)
+        except (TypeError, ValueError):
+            vector = np.full(3, np.nan)
+        if (
+            vector.shape != (3,)
+            or not np.all(np.isfinite(vector))
+            or (model == "orthographic" and not np.linalg.norm(vector) > 0)
+        ):
+            raise ReconstructError(
+                f"{where}: field 'sensor.{key}': expected 3 finite numbers"
+                + (" (a non-zero direction)" if model == "orthographic" else "")
+                + f", found {sensor.get(key)!r}"
+            )
         scans.append(
             RangeGrid(
                 name=record["file"],
                 points_scan=data.vertices,
                 grid_index=data.grid_index,
                 grid_shape=data.grid_shape,
-                world_from_scan_prior=None if prior is None else np.array(prior, dtype=float),
+                world_from_scan_prior=prior,
                 sensor_model=model,
-                sensor_scan=np.array(vector, dtype=float),
+                sensor_scan=vector,
             )
         )
     return scans
+
+
+def _finite_matrix(value, where: str) -> np.ndarray:
+    """A 4 x 4 rigid transform from JSON, or a ReconstructError naming ``where``."""
+    try:
+        matrix = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        matrix = None
+    if matrix is None or matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
+        shown = repr(value) if len(repr(value)) < 80 else repr(value)[:77] + "..."
+        raise ReconstructError(f"{where}: expected a finite 4 x 4 matrix, found {shown}")
+    rotation = matrix[:3, :3]
+    if (
+        np.abs(rotation.T @ rotation - np.eye(3)).max() > 1e-3
+        or np.linalg.det(rotation) <= 0
+        or np.abs(matrix[3] - [0, 0, 0, 1]).max() > 1e-6
+    ):
+        raise ReconstructError(
+            f"{where}: expected a rigid transform (orthonormal rotation, last row 0 0 0 1), "
+            f"found {np.round(matrix, 6).tolist()}"
+        )
+    return matrix

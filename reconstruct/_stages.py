@@ -13,6 +13,7 @@ from capture import (
     StageOutput,
     StageResult,
     atomic_write_bytes,
+    atomic_write_files,
     atomic_write_json,
     read_jsonl,
     run_stage,
@@ -47,7 +48,10 @@ def _scan_inputs(session: Session) -> list[str]:
             f"{session.path(SCANS)}: no range scans (run slf-capture, or import them with "
             "slf-capture SESSION import-scans)"
         )
-    records, _ = read_jsonl(session.path(SCANS))
+    try:
+        records, _ = read_jsonl(session.path(SCANS))
+    except ValueError as exc:  # a damaged line with records after it
+        raise ReconstructError(str(exc)) from None
     return [SCANS] + [r["file"] for r in records]
 
 
@@ -102,11 +106,14 @@ def run_register(
             ],
         }
         atomic_write_json(session.path(REGISTRATION), document)
-        ok = [r for r in results if r.status == "ok"]
+        ok = [r for r in results if r.world_from_scan is not None]
         summary = {
             "scans": len(results),
             "registered": len(ok),
-            "failed": [r.name for r in results if r.status != "ok"],
+            "failed": [r.name for r in results if r.world_from_scan is None],
+            # Placed, but a direction of the pose is not fixed by the geometry (a plane,
+            # a surface of revolution): the status in registration.json names it.
+            "ill_posed": [r.name for r in results if r.status.startswith("ill-posed")],
             "median_inlier_rmse_mm": round(
                 1000 * float(np.median([r.inlier_rmse_m for r in ok])), 4
             ),
@@ -135,16 +142,19 @@ def run_merge(
 
     def body() -> StageOutput:
         started = time.perf_counter()
-        registration = json.loads(session.path(REGISTRATION).read_text())
-        poses = {e["file"]: e for e in registration["scans"]}
-        scans, transforms, left_out = [], [], []
+        poses = _read_registration(session.path(REGISTRATION))
+        scans, transforms, left_out, ill_posed = [], [], [], []
         for scan in load_scans(session):
             entry = poses.get(scan.name)
-            if entry is None or entry["status"] != "ok":
+            if entry is None or entry[0] is None:
                 left_out.append(scan.name)  # never merged at a wrong pose
                 continue
+            # An ill-posed scan is merged: along the directions its overlaps leave
+            # unfixed, moving it does not move its surface (it slides within itself).
+            if entry[1].startswith("ill-posed"):
+                ill_posed.append(scan.name)
             scans.append(scan)
-            transforms.append(np.array(entry["world_from_scan"], dtype=float))
+            transforms.append(entry[0])
         if not scans:
             raise ReconstructError(f"{session.path(REGISTRATION)}: no registered scan to merge")
         merged = merge_scans(scans, transforms, voxel_m=voxel_m, progress=progress)
@@ -156,6 +166,7 @@ def run_merge(
         summary = {
             "scans_merged": len(scans),
             "scans_left_out": left_out,
+            "scans_ill_posed": ill_posed,
             "voxel_mm": round(1000 * merged.voxel_m, 4),
             "voxels_observed": merged.num_voxels_observed,
             "vertices": int(len(vertices)),
@@ -166,6 +177,54 @@ def run_merge(
         return StageOutput(outputs=[MERGED], summary=summary)
 
     return run_stage(session, "merge", config, inputs, body, force=force, code_version=_code())
+
+
+def _read_registration(path) -> dict[str, tuple[np.ndarray | None, str]]:
+    """``registration.json``: scan file -> (world_from_scan or None, status).
+
+    Raises
+    ------
+    ReconstructError
+        Naming the file and the field that is not as ``run_register`` writes it.
+    """
+    try:
+        document = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReconstructError(
+            f"{path}: expected registration JSON, cannot read it ({exc})"
+        ) from None
+    if not isinstance(document, dict) or document.get("schema") != 1:
+        found = document.get("schema") if isinstance(document, dict) else type(document).__name__
+        raise ReconstructError(
+            f"{path}: field 'schema': expected 1, found {found!r} (written by another "
+            "version: rerun slf-reconstruct SESSION register --force)"
+        )
+    if not isinstance(document.get("scans"), list):
+        raise ReconstructError(
+            f"{path}: field 'scans': expected a list, found {document.get('scans')!r}"
+        )
+    poses = {}
+    for k, entry in enumerate(document["scans"]):
+        status = entry.get("status") if isinstance(entry, dict) else None
+        if not isinstance(status, str) or not isinstance(entry.get("file"), str):
+            raise ReconstructError(
+                f"{path}: scans[{k}]: expected an object with string 'file' and 'status', "
+                f"found {entry!r:.80}"
+            )
+        matrix = None
+        if status == "ok" or status.startswith("ill-posed"):
+            try:
+                matrix = np.array(entry.get("world_from_scan"), dtype=float)
+            except (TypeError, ValueError):
+                matrix = None
+            if matrix is None or matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
+                raise ReconstructError(
+                    f"{path}: scans[{k}] ({entry['file']}): field 'world_from_scan': expected "
+                    f"a finite 4 x 4 matrix for status {status[:9]!r}, found "
+                    f"{entry.get('world_from_scan')!r:.80}"
+                )
+        poses[entry["file"]] = (matrix, status)
+    return poses
 
 
 def run_basemesh(
@@ -209,13 +268,20 @@ def run_basemesh(
         if progress is not None:
             progress(2, 3, "step: measure against the merged mesh")
         quality = base_mesh_quality(mesh, merged.vertices, faces)
-        atomic_write_bytes(
-            session.path(BASE),
-            encode_ply(
-                mesh.vertices[0], faces=mesh.faces[0], comment="base mesh K0, world frame, metres"
-            ),
+        # Together: a new K0 must never sit beside the old subdivision (a full disk).
+        atomic_write_files(
+            [
+                (
+                    session.path(BASE),
+                    encode_ply(
+                        mesh.vertices[0],
+                        faces=mesh.faces[0],
+                        comment="base mesh K0, world frame, metres",
+                    ),
+                ),
+                (session.path(SUBDIV), encode_subdivision_npz(mesh)),
+            ]
         )
-        atomic_write_bytes(session.path(SUBDIV), encode_subdivision_npz(mesh))
         if progress is not None:
             progress(3, 3, "step: written")
         summary = {
@@ -451,6 +517,56 @@ def run_cameras(
         "remeasure": bool(remeasure),
     }
 
+    def _photos_only(session, records, intrinsics, tracks, priors, timings, started):
+        """``--no-mesh``: every pose and point at once against the pose priors."""
+        from ._bundle import bundle_adjust
+
+        t0 = time.perf_counter()
+        result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
+        timings["refine_s"] = round(time.perf_counter() - t0, 1)
+        n = len(records)
+        document = {
+            "schema": 1,
+            "mode": "photos-only",
+            "intrinsics": intrinsics.to_json(),
+            "world_from_rig": None,
+            "shots": [
+                {
+                    "index": int(r["index"]),
+                    "image": r["image"],
+                    "world_from_cam": result.world_from_cams[k].tolist()
+                    if result.status[k] == "ok"
+                    else None,
+                    "reprojection_rms_px": None
+                    if not np.isfinite(result.rms_px[k])
+                    else round(float(result.rms_px[k]), 4),
+                    "inliers": int(result.inliers[k]),
+                    "rotation_sigma_deg": None
+                    if not np.isfinite(result.rotation_sigma_deg[k])
+                    else round(float(result.rotation_sigma_deg[k]), 4),
+                    "status": result.status[k],
+                }
+                for k, r in enumerate(records)
+            ],
+            "rounds": result.history,
+        }
+        atomic_write_json(session.path(CAMERAS), document)
+        ok = [k for k in range(n) if result.status[k] == "ok"]
+        summary = {
+            "photos": n,
+            "registered": len(ok),
+            "failed": [
+                f"{records[k]['image']}: {result.status[k]}" for k in range(n) if k not in ok
+            ],
+            "mode": "photos-only",
+            "tracks": int(tracks.num_tracks),
+            "tracks_used": int(np.isfinite(result.points).all(axis=1).sum()),
+            "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
+            **timings,
+            "seconds": round(time.perf_counter() - started, 1),
+        }
+        return StageOutput(outputs=[CAMERAS], summary=summary)
+
     def body() -> StageOutput:
         started = time.perf_counter()
         timings = {}
@@ -504,6 +620,8 @@ def run_cameras(
             world_from_rig, placement_fitness = coarse_placement(points[ok], surface)
         timings["placement_s"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
+        if surface is None:
+            return _photos_only(session, records, intrinsics, tracks, priors, timings, started)
         if mode == "rig":
             names = list(rig.axis_names())
             axes = np.array([[r["axes_deg"][a] for a in names] for r in records], dtype=float)
@@ -522,11 +640,10 @@ def run_cameras(
             params_start,
             num_photos=n,
             surface=surface,
-            priors=None if surface is not None else priors,
             progress=progress,
         )
         remeasured = None
-        if surface is not None and remeasure:
+        if remeasure:
             # Keypoints are biased on curved surfaces; re-measure against the mesh at the
             # refined poses, then refine again (see remeasure_on_mesh).
             tracks_mesh, remeasured = remeasure_on_mesh(
@@ -550,7 +667,7 @@ def run_cameras(
         timings["refine_s"] = round(time.perf_counter() - t0, 1)
         document = {
             "schema": 1,
-            "mode": mode if surface is not None else "photos-only",
+            "mode": mode,
             "intrinsics": intrinsics.to_json(),
             "world_from_rig": np.asarray(result.params_world_from_rig(model)).tolist()
             if mode == "rig"

@@ -89,19 +89,43 @@ def _parse_header(raw: bytes, path: str) -> tuple[str, list[_Element], dict, int
         words = line.split()
         if not words or words[0] in ("ply", "comment"):
             continue
+        # A damaged header names its line: what was expected there, and what is there.
         if words[0] == "format":
+            if len(words) < 2:
+                raise PlyError(
+                    f"{path}: header line {number}: expected 'format KIND 1.0', "
+                    f"found {line.strip()!r}"
+                )
             fmt = words[1]
         elif words[0] == "obj_info" and len(words) >= 2:
             obj_info[words[1]] = " ".join(words[2:])
         elif words[0] == "element":
+            if len(words) != 3 or not words[2].isdigit():
+                raise PlyError(
+                    f"{path}: header line {number}: expected 'element NAME COUNT' with a "
+                    f"count >= 0, found {line.strip()!r}"
+                )
             elements.append(_Element(words[1], int(words[2]), []))
-        elif words[0] == "property" and elements:
-            if words[1] == "list":
+        elif words[0] == "property":
+            if not elements:
+                raise PlyError(
+                    f"{path}: header line {number}: expected 'element' before 'property', "
+                    f"found {line.strip()!r}"
+                )
+            if len(words) >= 2 and words[1] == "list":
+                if len(words) != 5 or words[2] not in _TYPES or words[3] not in _TYPES:
+                    raise PlyError(
+                        f"{path}: header line {number}: expected 'property list COUNT_TYPE "
+                        f"VALUE_TYPE NAME' with known types, found {line.strip()!r}"
+                    )
                 elements[-1].properties.append((words[4], _TYPES[words[3]], _TYPES[words[2]]))
-            elif words[1] in _TYPES:
+            elif len(words) == 3 and words[1] in _TYPES:
                 elements[-1].properties.append((words[2], _TYPES[words[1]], None))
             else:
-                raise PlyError(f"{path}: header line {number}: unknown property type {words[1]!r}")
+                raise PlyError(
+                    f"{path}: header line {number}: expected 'property TYPE NAME' with a "
+                    f"known type, found {line.strip()!r}"
+                )
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise PlyError(f"{path}: unsupported PLY format {fmt!r}")
     return fmt, elements, obj_info, body_start
@@ -339,8 +363,27 @@ def encode_ply(
         A Stanford range grid: row-major vertex index per cell, ``-1`` for none.
     double : bool
         Store coordinates as float64 (ground truth) instead of float32.
+
+    Raises
+    ------
+    PlyError
+        If a vertex or normal has a NaN or infinite coordinate (`read_ply` refuses such
+        files, so none is written), or a float32 file cannot hold a coordinate.
     """
     n = len(vertices)
+    for name, values in (("vertices", vertices), ("normals", normals)):
+        if values is None:
+            continue
+        values = np.asarray(values, np.float64)
+        bad = ~np.all(np.isfinite(values), axis=1) if values.ndim == 2 else ~np.isfinite(values)
+        if not double:
+            with np.errstate(over="ignore"):
+                bad |= ~np.all(np.isfinite(values.astype(np.float32)), axis=-1)
+        if np.any(bad):
+            raise PlyError(
+                f"{name}: expected finite coordinates, found {int(np.count_nonzero(bad))} of "
+                f"{len(values)} with NaN or infinite ones (first at row {int(np.argmax(bad))})"
+            )
     ftype, fcode = ("double", "f8") if double else ("float", "f4")
     fields = [("x", fcode), ("y", fcode), ("z", fcode)]
     if normals is not None:

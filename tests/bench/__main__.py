@@ -22,6 +22,7 @@ BENCHMARKS = [
     "tests.bench.bench_manual",
     "tests.bench.bench_photos_only",
     "tests.bench.bench_scaleout",
+    "tests.bench.bench_paper_scale",
 ]
 
 

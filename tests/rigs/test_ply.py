@@ -316,8 +316,13 @@ def test_face_index_out_of_range_ascii(tmp_path):
 def test_non_finite_coordinates(tmp_path, value):
     vertices = np.eye(4, 3)
     vertices[2, 1] = value
+    with pytest.raises(PlyError, match="vertices: expected finite coordinates, found 1 of 4"):
+        encode_ply(vertices, faces=np.array([[0, 1, 2]]))  # never written ...
+    data = bytearray(encode_ply(np.eye(4, 3), faces=np.array([[0, 1, 2]])))
+    start = data.index(b"end_header\n") + len(b"end_header\n")
+    data[start + 4 * (3 * 2 + 1) : start + 4 * (3 * 2 + 2)] = np.float32(value).tobytes()
     path = tmp_path / "nan.ply"
-    path.write_bytes(encode_ply(vertices, faces=np.array([[0, 1, 2]])))
+    path.write_bytes(bytes(data))  # ... but refused when read
     _expect_ply_error(path, "1 vertices have NaN or infinite coordinates")
 
 
