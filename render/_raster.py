@@ -29,7 +29,6 @@ __all__ = ["Fragments", "camera_rays", "rasterize"]
 BACKGROUND = -1
 OCCLUDER = -2
 TILE = 8  # pixels per side of the occluder pass's depth tiles
-_NO_TILES = np.zeros((1, 1), np.float32)
 
 
 @dataclass
@@ -125,7 +124,9 @@ def rasterize(
     meshes = [(vertices_world, faces, 0, cull_backfaces)]
     meshes += [(v, f, OCCLUDER, False) for v, f in occluders]
     clip = np.array([0, w - 1, 0, h - 1], np.int64)
-    tiles = None
+    # The farthest depth written per 8 x 8 tile by the object pass: an upper bound on
+    # the object's depth there (later writes are nearer), kept while drawing.
+    tiles = np.full(((h + TILE - 1) // TILE, (w + TILE - 1) // TILE), -np.inf, np.float32)
     k1, k2, p1, p2, k3 = (abs(float(x)) for x in intrinsics.dist)
     corner_rays = rays[[0, 0, -1, -1], [0, -1, 0, -1]]
     r_image = float(np.max(np.hypot(corner_rays[:, 0], corner_rays[:, 1]) / corner_rays[:, 2]))
@@ -144,8 +145,6 @@ def rasterize(
         front = vc[:, 2] > 1e-6
         uv = np.full((len(vc), 2), np.nan)
         uv[front] = intrinsics.project(vc[front])
-        if tag != 0 and tiles is None:
-            tiles = _tile_max_depth(face_buf, depth_buf, TILE, clip)
         count, bbox = _raster(
             vc,
             uv,
@@ -159,27 +158,14 @@ def rasterize(
             cull,
             clip,
             margin_px,
-            tiles if tag != 0 else _NO_TILES,
+            tiles,
             lens,
+            float(tiles.max()) if tag != 0 else np.inf,
         )
         if tag == 0:
             drawn += count
             clip = bbox  # the object's pixels lie in here
     return Fragments(face_buf, bary_buf, depth_buf, int(drawn))
-
-
-@numba.njit(cache=True, nogil=True)
-def _tile_max_depth(face_buf, depth_buf, tile, clip):
-    """(ceil(h / tile), ceil(w / tile)) float32: the farthest object depth per tile,
-    -inf where a tile has no object pixel (object pixels lie in ``clip``, i0, i1, j0,
-    j1). An occluder face nearer nowhere than this cannot hide anything in the tile."""
-    h, w = face_buf.shape
-    out = np.full(((h + tile - 1) // tile, (w + tile - 1) // tile), -np.inf, np.float32)
-    for j in range(max(clip[2], 0), min(clip[3], h - 1) + 1):
-        for i in range(max(clip[0], 0), min(clip[1], w - 1) + 1):
-            if face_buf[j, i] >= 0 and depth_buf[j, i] > out[j // tile, i // tile]:
-                out[j // tile, i // tile] = depth_buf[j, i]
-    return out
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -295,11 +281,13 @@ def _clip_to_image(vc, a, b, c, lens, poly):
 
 @numba.njit(cache=True, nogil=True)
 def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull, clip,
-            margin0, tiles, lens):  # fmt: skip
+            margin0, tiles, lens, far):  # fmt: skip
     """The per-face loop over pixels inside ``clip`` (i0, i1, j0, j1). ``tag`` 0 writes
     face ids; a negative tag (an occluder) is tested only at object pixels, only in
-    ``tiles`` (:func:`_tile_max_depth`) where the object lies beyond the face's nearest
-    point, and writes the tag. Returns the faces drawn and the bounding box of the
+    ``tiles`` where the object may lie beyond the face's nearest point (``far``: the
+    farthest object depth, to skip a face at once), and writes the tag. The object pass
+    (tag 0) raises ``tiles`` to every depth it writes (an upper bound on each 8 x 8
+    tile's final object depth). Returns the faces drawn and the bounding box of the
     pixels written.
 
     Per row, only the span of pixel centres inside the projected face grown by
@@ -403,6 +391,8 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
         if tag != 0:
             dmin = _origin_to_triangle(vc[a, 0], vc[a, 1], vc[a, 2], vc[b, 0], vc[b, 1],
                                        vc[b, 2], vc[c, 0], vc[c, 1], vc[c, 2])  # fmt: skip
+            if dmin >= far:
+                continue  # behind the farthest object pixel: hides nothing
         # Per pixel ray d: the scalar triple products d.(b x c), d.(c x a), d.(a x b)
         # (camera at the origin) are the barycentrics times n.d; inside where all three
         # have the sign of det = a.(b x c), at distance det / (n.d) along d.
@@ -460,6 +450,8 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
                     continue
                 depth_buf[j, col] = t
                 if tag == 0:
+                    if t > tiles[j // tile, col // tile]:
+                        tiles[j // tile, col // tile] = t
                     face_buf[j, col] = f
                     bary_buf[j, col, 0] = 1.0 - u - v
                     bary_buf[j, col, 1] = u
