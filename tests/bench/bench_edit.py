@@ -34,6 +34,12 @@ RUNS = [  # (label, world, run, arguments)
     ("glossy, distant lights, pfa q2", "glossy", *PFA_S3),
     ("glossy, distant lights, pfa q2 s4", "glossy", *PFA_S4),
     ("black glossy, distant lights, pfa q2 s4", "glossy-black", *PFA_S4),
+    (
+        "glossy, distant lights, fq 64 s4",
+        "glossy",
+        "fq-k64-l1-s4-gt",
+        ["--method", "fq", "--codewords", "64", "--subdivision", "4"],
+    ),
 ]
 ALBEDO = {"glossy": "[0.10, 0.09, 0.08]", "glossy-black": "[0.01, 0.01, 0.01]"}
 GLOSSY_MATERIAL = "[sim.material]\nalbedo = {albedo}\nspecular = 1.5\nroughness = 0.2\n\n"
