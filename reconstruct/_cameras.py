@@ -14,12 +14,21 @@ placement ``world_from_rig`` is unknown and the kinematics are slightly off.
    3D point on the mesh (the plane is the mesh's tangent plane at the closest point,
    renewed each outer round). Points off the mesh (the platform) stay free and still
    constrain the poses. Parameters: in ``rig`` mode the placement and the kinematic
-   errors that the data can tell apart (elevation offset, hand-eye 6-DoF: the arm length
-   trades off against the hand-eye's z, the azimuth offset against the placement's yaw,
-   the centre height against its z, so those stay nominal); in ``free`` mode every pose.
-   With no mesh (``photos-only``): a joint bundle adjustment of every pose and point
-   against weak priors on every pose (``_bundle.py``).
-4. Photos whose inliers are too few or whose reprojection RMS is too large are reported
+   errors (elevation offset, hand-eye 6-DoF: the arm length is exactly the hand-eye's
+   z, the azimuth offset the placement's yaw and the centre height its z, so those
+   stay nominal; the elevation offset turns the camera about the elevation axis, a
+   fixed rigid motion in the arm's frame that the hand-eye's 6 degrees of freedom
+   absorb exactly, so the 13 parameters have a one-dimensional null space that the
+   poses do not see; fitted to the simulated gantry's true poses they reproduce every
+   pose to 1e-15, seeded arm length error included); in
+   ``free`` mode every pose. With no mesh (``photos-only``): a joint bundle
+   adjustment of every pose and point against weak priors on every pose
+   (``_bundle.py``).
+4. Re-measurement (with a mesh): the object's observations are re-measured by aligning
+   patches warped through the mesh at the refined poses (:func:`remeasure_on_mesh`,
+   coarse to fine), in rig mode the platform's through its plane
+   (:func:`platform_tracks`), and the refinement runs again.
+5. Photos whose inliers are too few or whose reprojection RMS is too large are reported
    as failed and left out downstream.
 """
 
@@ -46,7 +55,9 @@ __all__ = [
     "RefineResult",
     "coarse_placement",
     "neighbour_pairs",
+    "platform_tracks",
     "refine_poses",
+    "remeasure_on_mesh",
     "triangulate",
 ]
 
@@ -769,7 +780,7 @@ def remeasure_on_mesh(
     points: np.ndarray,
     on_mesh: np.ndarray,
     *,
-    half_size: int = 5,
+    half_size: int = 8,
     iterations: int = 10,
     min_ncc: float = 0.8,
     max_shift_px: float = 2.0,
@@ -782,22 +793,26 @@ def remeasure_on_mesh(
     SIFT finds a texture blob where its image is centred, and the image of a blob on a
     curved surface is centred on different surface points from different views: on the
     simulated gantry, triangulated keypoints sit 0.2 mm inside the object even with the
-    true poses, and every camera ends 2 mm too close. Here the surface points seen by a
-    square of pixels around the reference keypoint (ray cast onto the mesh) are
-    projected into every other view of the track, and a shift, gain and offset are
-    fitted (Gauss-Newton) so that the two photos agree on them: the foreshortening is
-    in the warp, not in the measurement.
+    true poses (the keypoints lie 0.26 px inside the true projections on average,
+    towards the object's interior in the image), and every camera ends 1.9 mm too far
+    from the object. Here the surface points seen by a square of pixels around the
+    reference keypoint (ray cast onto the mesh) are projected into every other view of
+    the track, and a shift, gain and offset are fitted (Gauss-Newton) so that the two
+    photos agree on them: the foreshortening is in the warp, not in the measurement.
 
     The fit runs coarse to fine (``blur_px``): first on photos blurred by a Gaussian of
     1.2 px, then on the photos themselves from where that ended. On the sharp photos
-    alone the fit settles in a local minimum near wherever it starts (the texture has
-    detail near the pixel pitch, and the photos' noise): on the simulated gantry with
-    the true poses, fits started 0.3 px either side of the true position ended 0.10 px
-    apart on average, and started at the SIFT keypoints they kept two thirds of the
-    keypoints' bias (0.14 of 0.26 px towards the object's inside), which put every
-    camera 0.6 mm too far from the object. After the blurred fit they end 0.01 px apart,
-    and the sharp fit (the photos' own resolution, which a blur would spread
-    differently on the surface in each view) only polishes.
+    alone the fit settles in a local minimum near wherever it starts (the photos'
+    noise, and texture detail near the pixel pitch): on the simulated gantry with the
+    true poses and an 11 x 11 patch, fits started 0.3 px either side of the true
+    position ended 0.16 px apart on average, and started at the SIFT keypoints they
+    kept two thirds of the keypoints' bias (0.14 of 0.26 px), which left every camera
+    0.6 mm too far from the object. After the blurred fit they end 0.01 px apart; the
+    sharp pass (the photos' own resolution, which a blur would spread differently on
+    the surface in each view) only polishes. The 17 x 17 patch (``half_size`` 8) is
+    less noisy than 11 x 11 at the simulated rig's 640 x 480 and noise (median error
+    0.38 against 0.43 px in the unit test) and halves what is left of the bias (the
+    cameras 0.12 mm too far instead of 0.25).
 
     Parameters
     ----------
@@ -912,3 +927,67 @@ def remeasure_on_mesh(
     }
     refined = Tracks(tracks.photo, pixel, tracks.track, tracks.num_tracks)
     return _subset(refined, keep), stats
+
+
+# -- the platform's top, for the observations of the tracks on it ----------------------------
+
+
+def platform_tracks(
+    points: np.ndarray,
+    free: np.ndarray,
+    world_from_rig: np.ndarray,
+    *,
+    band_m: float = 0.005,
+    tolerance_m: float = 0.001,
+    min_tracks: int = 50,
+) -> tuple[MeshSurface, np.ndarray] | None:
+    """The platform's top as a plane, and the free tracks that lie on it (rig mode).
+
+    The rig frame's origin is on the platform's top and its z axis is the azimuth
+    axis, so the platform's points (the checkerboard's corners on the simulated rigs)
+    lie near rig z = 0. A plane is fitted to the free track points within ``band_m`` of
+    it (three rounds, each keeping those within ``tolerance_m`` of the last fit: the
+    nominal centre height may be a little off), and returned as a square of two
+    triangles for :func:`remeasure_on_mesh`: the platform's observations are then
+    re-measured through its plane, as the object's are through the mesh. Their points
+    stay free in the refinement (the platform is no part of the scanned mesh).
+
+    Parameters
+    ----------
+    points : (t, 3)
+        Track points, world frame (NaN: unused).
+    free : (t,) bool
+        Tracks not held on the mesh.
+    world_from_rig : (4, 4)
+
+    Returns
+    -------
+    (plane, on_plane) or None
+        The plane as a :class:`MeshSurface` (world frame) and a (t,) mask of the tracks
+        on it; None when fewer than ``min_tracks`` tracks are.
+    """
+    rig_from_world = _inv(world_from_rig)
+    finite = free & np.isfinite(points).all(axis=1)
+    rig = np.full_like(points, np.nan)
+    rig[finite] = points[finite] @ rig_from_world[:3, :3].T + rig_from_world[:3, 3]
+    on = finite.copy()
+    on[finite] = np.abs(rig[finite, 2]) < band_m
+    if on.sum() < min_tracks:
+        return None
+    centre, normal = np.zeros(3), np.array([0.0, 0.0, 1.0])
+    for _ in range(3):
+        centre = rig[on].mean(axis=0)
+        _, _, vt = np.linalg.svd(rig[on] - centre, full_matrices=False)
+        normal = vt[2] if vt[2, 2] > 0 else -vt[2]
+        on = finite.copy()
+        on[finite] = np.abs((rig[finite] - centre) @ normal) < tolerance_m
+        if on.sum() < min_tracks:
+            return None
+    # A square around the platform's points, four times their extent.
+    half = 2.0 * float(np.max(np.linalg.norm(rig[on, :2] - centre[:2], axis=1)))
+    u = np.cross(normal, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    corners = centre + half * np.array([-u - v, u - v, u + v, -u + v])
+    corners = corners @ world_from_rig[:3, :3].T + world_from_rig[:3, 3]
+    return MeshSurface(corners, np.array([[0, 1, 2], [0, 2, 3]])), on

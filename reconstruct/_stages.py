@@ -443,7 +443,8 @@ def run_cameras(
         Photos-only mode: bundle adjustment against the pose priors, no mesh.
     remeasure : bool
         With a mesh: after a first refinement, re-measure the object's observations by
-        aligning mesh-warped patches (:func:`remeasure_on_mesh`) and refine again.
+        aligning mesh-warped patches (:func:`remeasure_on_mesh`), in rig mode the
+        platform's too through its plane (:func:`platform_tracks`), and refine again.
     correspondences : str, optional
         Manual mode (the paper's): a JSON file of hand-picked 2D-3D pairs per photo
         (``reconstruct._manual``), each photo solved by PnP; no features, no mesh.
@@ -460,6 +461,7 @@ def run_cameras(
         _inv,
         coarse_placement,
         neighbour_pairs,
+        platform_tracks,
         refine_poses,
         remeasure_on_mesh,
         triangulate,
@@ -646,15 +648,32 @@ def run_cameras(
         if remeasure:
             # Keypoints are biased on curved surfaces; re-measure against the mesh at the
             # refined poses, then refine again (see remeasure_on_mesh).
+            cam_from_world = _inv(result.world_from_cams)
             tracks_mesh, remeasured = remeasure_on_mesh(
                 tracks,
                 grey,
-                _inv(result.world_from_cams),
+                cam_from_world,
                 intrinsics,
                 surface,
                 result.points,
                 result.on_mesh,
             )
+            remeasured["platform"] = None
+            if mode == "rig":
+                # The platform's tracks the same way, through its plane (rig z = 0).
+                free = ~result.on_mesh & np.isfinite(result.points).all(axis=1)
+                found = platform_tracks(result.points, free, result.params_world_from_rig(model))
+                if found is not None:
+                    plane, on_plane = found
+                    tracks_mesh, remeasured["platform"] = remeasure_on_mesh(
+                        tracks_mesh,
+                        grey,
+                        cam_from_world,
+                        intrinsics,
+                        plane,
+                        result.points,
+                        on_plane,
+                    )
             result = refine_poses(
                 tracks_mesh,
                 intrinsics,

@@ -165,18 +165,17 @@ def _look_at(centre, eye):
     return pose
 
 
-def test_remeasured_observations_land_on_the_true_projections(tmp_path):
-    """Photos of the simulated blob from two views 10 degrees apart: observations in
-    the second view, moved 0.7 px off the true projection of the surface point the
-    first view's pixel sees, come back to it (the alignment is against the truth)."""
-    from reconstruct._cameras import remeasure_on_mesh
+@pytest.fixture(scope="module")
+def two_views(tmp_path_factory):
+    """Photos of the simulated blob from two views 10 degrees apart, at the simulated
+    rig's size and noise (640 x 480, 4 samples per pixel, noise 1 level), grey
+    float32; and pixels of view 0 on the object (away from its outline) with the
+    surface points they see and those points' true pixels in view 1."""
     from rigs.sim import SimCamera, build_world
     from rigs.sim._camera import encode_photo
     from tests.conftest import write_rig
 
-    rig = load_rig(
-        write_rig(tmp_path, "sim.toml", width="320", height="240", cx="159.5", cy="119.5")
-    )
+    rig = load_rig(write_rig(tmp_path_factory.mktemp("rig"), "sim.toml"))
     world, _ = build_world(rig)
     intrinsics = rig.intrinsics()
     vertices, faces, _ = world.object_mesh
@@ -187,59 +186,119 @@ def test_remeasured_observations_land_on_the_true_projections(tmp_path):
         eye = centre + 0.55 * np.array([np.cos(azimuth), np.sin(azimuth), 0.3])
         poses.append(_look_at(centre, eye))
     poses = np.stack(poses)
-    camera = SimCamera(world, intrinsics, samples_per_pixel=4, noise_sigma=0.0)
+    camera = SimCamera(world, intrinsics, samples_per_pixel=4, noise_sigma=1.0)
     grey = np.stack(
         [
-            encode_photo(camera.render_linear(p), exposure=1.0, noise_sigma=0.0, rng=None)
+            encode_photo(
+                camera.render_linear(p), exposure=1.0, noise_sigma=1.0, rng=np.random.default_rng(k)
+            )
             .mean(axis=2)
             .astype(np.float32)
-            for p in poses
+            for k, p in enumerate(poses)
         ]
     )
-    # Pixels of view 0 on the object, away from its outline; their surface points.
     rng = np.random.default_rng(1)
-    pixels0 = np.column_stack([rng.uniform(120, 200, 300), rng.uniform(90, 150, 300)])
+    pixels0 = np.column_stack([rng.uniform(240, 400, 400), rng.uniform(180, 300, 400)])
     rays = intrinsics.pixel_rays(pixels0) @ poses[0][:3, :3].T
     origins = np.broadcast_to(poses[0][:3, 3], rays.shape)
     t_hit, normals = surface.cast(origins.copy(), rays, normals=True)
     ok = np.isfinite(t_hit) & (np.abs(np.einsum("ij,ij->i", rays, normals)) > 0.7)
     pixels0, points = pixels0[ok], origins[ok] + t_hit[ok, None] * rays[ok]
-    cam1 = points @ _inv(poses[1])[:3, :3].T + _inv(poses[1])[:3, 3]
-    truth1 = intrinsics.project(cam1)
+    truth1 = intrinsics.project(points @ _inv(poses[1])[:3, :3].T + _inv(poses[1])[:3, 3])
+    return intrinsics, surface, poses, grey, pixels0, points, truth1
+
+
+def _remeasured_view1(two_views, offset, **options):
+    """Re-measure view 1's observations started ``offset`` off their truth: view 1's
+    re-measured pixels (k, 2) where view 0 kept its pixel (it was the reference), NaN
+    elsewhere; and the stats."""
+    from reconstruct._cameras import remeasure_on_mesh
+
+    intrinsics, surface, poses, grey, pixels0, points, truth1 = two_views
     k = len(points)
     tracks = Tracks(
         np.tile([0, 1], k),
-        np.stack([pixels0, truth1 + [0.5, -0.5]], 1).reshape(-1, 2),
+        np.stack([pixels0, truth1 + offset], 1).reshape(-1, 2),
         np.repeat(np.arange(k), 2),
         k,
     )
-    remeasured, stats = remeasure_on_mesh(
-        tracks, grey, _inv(poses), intrinsics, surface, points, np.ones(k, bool)
+    out, stats = remeasure_on_mesh(
+        tracks, grey, _inv(poses), intrinsics, surface, points, np.ones(k, bool), **options
     )
-    assert stats["remeasured"] > 0.8 * k
-    # Per track, one view (the more frontal) keeps its pixel; the other must now show
-    # the surface point that pixel sees, at its true projection.
-    before = tracks.pixel.reshape(k, 2, 2)
-    both = np.bincount(remeasured.track, minlength=k) == 2  # a dropped view leaves one
-    assert both.sum() == stats["remeasured"]
-    kept_tracks = np.flatnonzero(both)
-    after = remeasured.pixel[both[remeasured.track]].reshape(-1, 2, 2)
-    errors = []
-    for row, t in enumerate(kept_tracks):
-        same = np.all(after[row] == before[t], axis=1)
-        assert same.sum() >= 1  # the reference is untouched
-        ref = int(np.flatnonzero(same)[0])
-        other = 1 - ref
-        ray = intrinsics.pixel_rays(after[row, ref][None]) @ poses[ref][:3, :3].T
-        hit = surface.cast(poses[ref][None, :3, 3].copy(), ray)
-        point = poses[ref][:3, 3] + hit[0] * ray[0]
-        cam = _inv(poses[other])[:3, :3] @ point + _inv(poses[other])[:3, 3]
-        errors.append(np.linalg.norm(intrinsics.project(cam[None])[0] - after[row, other]))
-    errors = np.array(errors)
-    # Before: 0.71 px off (the 0.5, -0.5 shift) where view 1 is re-measured, 0.71 px
-    # from the target where view 0 is. Measured after: median 0.088 px, 75th
-    # percentile 0.22, but a tail (90th percentile 0.79 px, mostly where view 1 is
-    # re-measured) of alignments that settle on a wrong shift; the bundle adjustment's
-    # robust loss and outlier rounds are what keep those out. Patch half-sizes 3 to 8
-    # and 30 iterations give the same median; a 1 px blur first makes it worse (0.13).
-    assert np.median(errors) < 0.12 and np.percentile(errors, 75) < 0.3
+    result = np.full((k, 2), np.nan)
+    pairs = np.bincount(out.track, minlength=k) == 2  # a dropped view leaves one
+    both = out.pixel[pairs[out.track]].reshape(-1, 2, 2)
+    assert np.all(np.any(np.all(both == tracks.pixel.reshape(k, 2, 2)[pairs], axis=2), axis=1))
+    view0_kept = np.all(both[:, 0] == pixels0[pairs], axis=1)
+    result[np.flatnonzero(pairs)[view0_kept]] = both[view0_kept, 1]
+    return result, stats
+
+
+# The re-measurement's settings before coarse to fine and the larger patch.
+_SHARP_11 = {"half_size": 5, "blur_px": (0.0,)}
+
+
+def test_remeasured_observations_land_on_the_true_projections(two_views):
+    """Observations in view 1 moved 0.7 px off the true projection of the surface point
+    that view 0's pixel sees come back to it (the alignment is against the truth)."""
+    truth1 = two_views[-1]
+
+    def errors(**options):
+        after, stats = _remeasured_view1(two_views, [0.5, -0.5], **options)
+        assert stats["remeasured"] > 0.7 * len(truth1)
+        e = np.linalg.norm(after - truth1, axis=1)
+        e = e[np.isfinite(e)]
+        assert len(e) > 50
+        return np.median(e), np.percentile(e, 75)
+
+    # Measured (80 tracks where view 1 is re-measured): median 0.38 px, 75th percentile
+    # 0.78 with the defaults (17 x 17 patch, coarse to fine); 0.51 and 0.94 with an
+    # 11 x 11 patch on the sharp photos alone. Noise-free at 320 x 240 the 11 x 11
+    # patch did better at the 75th percentile (0.22 against 0.34 px; the median 0.09
+    # either way): the larger patch spans twice the surface there.
+    median, p75 = errors()
+    assert median < 0.45 and p75 < 0.85
+    old_median, old_p75 = errors(**_SHARP_11)
+    assert old_median > median and old_p75 > p75
+
+
+def test_remeasurement_does_not_depend_on_where_it_starts(two_views):
+    """The same observations started 0.4 px either side of the truth (both axes) must end
+    in the same place. Fitted on the sharp photos alone with an 11 x 11 patch the
+    alignment settles near wherever it starts: here 0.16 px apart on average, and on the
+    simulated gantry it kept two thirds of SIFT's bias (0.6 mm of camera distance)."""
+
+    def spread(**options):
+        a, _ = _remeasured_view1(two_views, [0.4, 0.4], **options)
+        b, _ = _remeasured_view1(two_views, [-0.4, -0.4], **options)
+        d = (a - b)[np.isfinite(a - b).all(axis=1)]
+        assert len(d) > 50
+        return float(np.mean(np.linalg.norm(d, axis=1)))
+
+    # Measured: 0.156 px (11 x 11, sharp only), 0.042 (11 x 11, coarse to fine), 0.032
+    # (17 x 17, sharp only), 0.009 (the defaults: 17 x 17, coarse to fine).
+    assert spread() < 0.03
+    assert spread(**_SHARP_11) > 0.1
+
+
+def test_platform_tracks_finds_the_platform_plane():
+    """Free points on the platform (rig z = 0, 0.3 mm of noise, 0.5 mm below nominal),
+    above it (the object) and none: the plane, its tracks, and None when too few."""
+    from reconstruct._cameras import platform_tracks
+
+    rng = np.random.default_rng(0)
+    world_from_rig = _transform(np.array([0.01, -0.02, 2.0]), np.array([0.02, -0.01, 0.003]))
+    on = np.column_stack([rng.uniform(-0.12, 0.12, (300, 2)), -0.0005 + rng.normal(0, 0.0003, 300)])
+    above = np.column_stack([rng.uniform(-0.05, 0.05, (200, 2)), rng.uniform(0.004, 0.1, 200)])
+    rig = np.concatenate([on, above, np.full((10, 3), np.nan)])
+    points = rig @ world_from_rig[:3, :3].T + world_from_rig[:3, 3]
+    free = np.ones(len(points), bool)
+    free[:20] = False  # held on the mesh: not the platform's
+    plane, on_plane = platform_tracks(points, free, world_from_rig)
+    assert not np.any(on_plane[:20]) and on_plane[20:300].mean() > 0.99
+    assert on_plane[300:].sum() < 5  # a few of the object's lowest points at most
+    # The plane's points, back in the rig frame: 0.5 mm below z = 0, level.
+    corners = (plane.vertices - world_from_rig[:3, 3]) @ world_from_rig[:3, :3]
+    np.testing.assert_allclose(corners[:, 2], -0.0005, atol=5e-5)
+    assert plane.size_m > 0.3
+    assert platform_tracks(points[270:], free[270:], world_from_rig) is None  # 30 on it
