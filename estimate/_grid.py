@@ -130,17 +130,32 @@ def finest_face_parameters(mesh: SubdivisionMesh) -> tuple[np.ndarray, np.ndarra
     m0 = len(mesh.faces[0])
     corners = np.broadcast_to(np.eye(3), (m0, 3, 3)).copy()
     for _ in range(len(mesh.faces) - 1):
-        a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
-        e01, e12, e20 = (a + b) / 2, (b + c) / 2, (c + a) / 2
-        corners = np.concatenate(
-            [
-                np.stack([a, e01, e20], 1),
-                np.stack([e01, b, e12], 1),
-                np.stack([e20, e12, c], 1),
-                np.stack([e01, e12, e20], 1),
-            ]
-        )
+        corners = child_corner_bary(corners)
     return np.arange(len(corners), dtype=np.int64) % m0, corners
+
+
+def child_corner_bary(corners: np.ndarray) -> np.ndarray:
+    """Base-face barycentrics of the corners of the next level's faces.
+
+    Parameters
+    ----------
+    corners : (m, 3, 3) float, per face of level l its corners' base-face barycentrics
+
+    Returns
+    -------
+    (4 m, 3, 3) float, in the order of the 4-to-1 subdivision: children of face i are
+    rows ``i + k m`` (k = 0..3: corners a, b, c, then the middle face)
+    """
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    e01, e12, e20 = (a + b) / 2, (b + c) / 2, (c + a) / 2
+    return np.concatenate(
+        [
+            np.stack([a, e01, e20], 1),
+            np.stack([e01, b, e12], 1),
+            np.stack([e20, e12, c], 1),
+            np.stack([e01, e12, e20], 1),
+        ]
+    )
 
 
 def locate_finest(

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from estimate._grid import child_corner_bary
 from rigs import CameraIntrinsics
 
 __all__ = ["LodHierarchy", "LodMesh", "LodOptions", "LodState"]
@@ -124,16 +125,7 @@ class LodHierarchy:
                 ends = np.stack([f, np.roll(f, -1, axis=1)], 2)  # (m, 3, 2): edge k = (k, k+1)
                 self.vertex_parents[mid.ravel()] = ends.reshape(-1, 2)
                 self.vertex_level[mid.ravel()] = level + 1
-                a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
-                e01, e12, e20 = (a + b) / 2, (b + c) / 2, (c + a) / 2
-                corners = np.concatenate(
-                    [
-                        np.stack([a, e01, e20], 1),
-                        np.stack([e01, b, e12], 1),
-                        np.stack([e20, e12, c], 1),
-                        np.stack([e01, e12, e20], 1),
-                    ]
-                )
+                corners = child_corner_bary(corners)
             else:
                 midpoints.append(np.full((m, 3), -1, np.int64))
             neighbours.append(_edge_neighbours(f))

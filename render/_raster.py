@@ -214,6 +214,17 @@ def _origin_to_triangle(ax, ay, az, bx, by, bz, cx, cy, cz):
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
+def _lens_bend_px(r2, edge2, lens):
+    """Twice the bound (pixels) on how far the lens bends a segment of squared length
+    ``edge2`` lying within squared radius ``r2`` of the normalised image plane (see
+    :func:`_raster`)."""
+    k1, k2, k3, p12, focal = lens[0], lens[1], lens[2], lens[3], lens[4]
+    r = np.sqrt(r2)
+    second = 6.0 * k1 * r + 20.0 * k2 * r * r2 + 42.0 * k3 * r * r2 * r2 + 6.0 * p12
+    return 2.0 * focal * edge2 / 8.0 * second
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
 def _distort(x, y, lens):
     """OpenCV's projection of a normalised image point to pixels (``cv2.projectPoints``)."""
     fx, fy, cx, cy = lens[10], lens[11], lens[12], lens[13]
@@ -302,7 +313,7 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
     ``clip`` instead: its projection onto the normalised image plane (an exact triangle)
     is clipped to the image's bounds there, and the clipped polygon's projected corners
     bound it."""
-    k1, k2, k3, p12, focal, r_valid = lens[0], lens[1], lens[2], lens[3], lens[4], lens[5]
+    r_valid = lens[5]
     poly = np.empty((2, 10, 2))  # a triangle cut by 5 planes has at most 8 corners
     drawn = 0
     tile = TILE
@@ -338,11 +349,9 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
             xq, yq = vc[q, 0] / vc[q, 2], vc[q, 1] / vc[q, 2]
             r2 = max(r2, xp * xp + yp * yp)
             edge2 = max(edge2, (xq - xp) ** 2 + (yq - yp) ** 2)
-        r = np.sqrt(r2)
         # Partly behind the camera (a large occluder), or reaching well out of the image.
-        outside = in_front < 3 or r > r_valid
-        second = 6.0 * k1 * r + 20.0 * k2 * r * r2 + 42.0 * k3 * r * r2 * r2 + 6.0 * p12
-        margin = margin0 + 2.0 * focal * edge2 / 8.0 * second
+        outside = in_front < 3 or np.sqrt(r2) > r_valid
+        margin = margin0 + _lens_bend_px(r2, edge2, lens)
         if outside:
             count = _clip_to_image(vc, a, b, c, lens, poly)
             if count == 0:
@@ -358,9 +367,7 @@ def _raster(vc, uv, front, faces, rays, face_buf, bary_buf, depth_buf, tag, cull
                 pu, pv = _distort(x, y, lens)
                 umin, umax = min(umin, pu), max(umax, pu)
                 vmin, vmax = min(vmin, pv), max(vmax, pv)
-            r = np.sqrt(r2)
-            second = 6.0 * k1 * r + 20.0 * k2 * r * r2 + 42.0 * k3 * r * r2 * r2 + 6.0 * p12
-            margin = margin0 + 2.0 * focal * edge2 / 8.0 * second
+            margin = margin0 + _lens_bend_px(r2, edge2, lens)
             i0 = max(int(np.ceil(umin - margin)), clip[0])
             i1 = min(int(np.floor(umax + margin)), clip[1])
             j0 = max(int(np.ceil(vmin - margin)), clip[2])
