@@ -417,6 +417,25 @@ def _run_manual(session, records, inputs, intrinsics, correspondences, mode, for
     )
 
 
+def _rounded(value: float) -> float | None:
+    return round(float(value), 4) if np.isfinite(value) else None
+
+
+def _shot_entry(record: dict, k: int, result, **extra: float) -> dict:
+    """One shot of ``cameras.json``: its pose only when its status is "ok"; ``extra``
+    figures (rounded, null when not finite) go before the status."""
+    entry = {
+        "index": int(record["index"]),
+        "image": record["image"],
+        "world_from_cam": result.world_from_cams[k].tolist() if result.status[k] == "ok" else None,
+        "reprojection_rms_px": _rounded(result.rms_px[k]),
+        "inliers": int(result.inliers[k]),
+    }
+    entry.update({key: _rounded(value) for key, value in extra.items()})
+    entry["status"] = result.status[k]
+    return entry
+
+
 def run_cameras(
     session: Session,
     *,
@@ -533,21 +552,7 @@ def run_cameras(
             "intrinsics": intrinsics.to_json(),
             "world_from_rig": None,
             "shots": [
-                {
-                    "index": int(r["index"]),
-                    "image": r["image"],
-                    "world_from_cam": result.world_from_cams[k].tolist()
-                    if result.status[k] == "ok"
-                    else None,
-                    "reprojection_rms_px": None
-                    if not np.isfinite(result.rms_px[k])
-                    else round(float(result.rms_px[k]), 4),
-                    "inliers": int(result.inliers[k]),
-                    "rotation_sigma_deg": None
-                    if not np.isfinite(result.rotation_sigma_deg[k])
-                    else round(float(result.rotation_sigma_deg[k]), 4),
-                    "status": result.status[k],
-                }
+                _shot_entry(r, k, result, rotation_sigma_deg=result.rotation_sigma_deg[k])
                 for k, r in enumerate(records)
             ],
             "rounds": result.history,
@@ -691,21 +696,7 @@ def run_cameras(
             "world_from_rig": np.asarray(result.params_world_from_rig(model)).tolist()
             if mode == "rig"
             else None,
-            "shots": [
-                {
-                    "index": int(r["index"]),
-                    "image": r["image"],
-                    "world_from_cam": result.world_from_cams[k].tolist()
-                    if result.status[k] == "ok"
-                    else None,
-                    "reprojection_rms_px": None
-                    if not np.isfinite(result.rms_px[k])
-                    else round(float(result.rms_px[k]), 4),
-                    "inliers": int(result.inliers[k]),
-                    "status": result.status[k],
-                }
-                for k, r in enumerate(records)
-            ],
+            "shots": [_shot_entry(r, k, result) for k, r in enumerate(records)],
             "rounds": result.history,
         }
         atomic_write_json(session.path(CAMERAS), document)
