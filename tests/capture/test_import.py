@@ -306,7 +306,8 @@ def test_import_scans_records(bunny_session):
         assert record["sensor"] == {"model": "orthographic", "direction_scan": [0.0, 0.0, 1.0]}
         assert record["file"] == f"capture/scans/{record['index']:03d}.ply"
         assert record["sha256"] == _sha(bunny_session / record["file"])
-        assert record["source"] == str(BUNNY / scan.file)
+        # Resolved on both sides: ../shared may be a symlink (the import records the real path).
+        assert Path(record["source"]).resolve() == (BUNNY / scan.file).resolve()
         np.testing.assert_array_equal(record["world_from_scan_prior"], scan.world_from_scan)
         assert record["grid"] == [400, 512]
     # Vertices unchanged in the scanner frame (float32), range grid and obj_info kept.
@@ -555,7 +556,7 @@ def test_import_temple_records(temple_session):
             k[0, 0], k[1, 1], k[0, 2], k[1, 2],
         )  # fmt: skip
     calib = json.loads((temple_session / "capture" / "calib" / "intrinsics.json").read_text())
-    assert calib["source"] == str(TEMPLE_PAR)
+    assert Path(calib["source"]).resolve() == TEMPLE_PAR.resolve()
     assert calib["intrinsics"] == {
         "width": 640, "height": 480, "fx": 1520.4, "fy": 1525.9, "cx": 302.32, "cy": 246.87,
         "dist": [0.0] * 5,
