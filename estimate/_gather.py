@@ -39,6 +39,7 @@ __all__ = [
     "check_photos",
     "GatherStats",
     "PhotoError",
+    "backfacing_cameras",
     "default_depth_tolerance",
     "depth_edges",
     "depth_images",
@@ -449,6 +450,56 @@ def _downsample_of(intrinsics: CameraIntrinsics, depth: np.ndarray, j: int) -> i
     return d
 
 
+def backfacing_cameras(
+    positions: np.ndarray, normals: np.ndarray, centres: np.ndarray
+) -> np.ndarray:
+    """Cameras that see every one of a patch's points from behind, by bounds alone.
+
+    Parameters
+    ----------
+    positions : (n, 3) float64, metres, world frame
+    normals : (n, 3) float64, unit
+    centres : (k, 3) float64, metres, world frame
+        Camera centres.
+
+    Returns
+    -------
+    (k,) bool
+        True only where ``normal . (centre - position) <= 0`` for all n points
+        (conservative: False where the bounds cannot tell).
+
+    Notes
+    -----
+    The points lie in a sphere (centre ``o``, radius ``r``) and the normals in a cone
+    (axis ``a``, half angle ``alpha``). From a camera at distance ``d > r`` from ``o``,
+    every direction ``centre - position`` lies within ``asin(r / d)`` of ``centre -
+    o``; if that direction is at least ``90 + alpha + asin(r / d)`` degrees from
+    ``a``, no normal can face the camera. A patch of a few base faces has a cone of
+    30-100 degrees, so about a third of the cameras of a surrounding rig drop out.
+    """
+    centres = np.asarray(centres, np.float64).reshape(-1, 3)
+    out = np.zeros(len(centres), bool)
+    if len(positions) == 0:
+        return ~out
+    origin = positions.mean(axis=0)
+    radius = float(np.sqrt(np.max(np.sum((positions - origin) ** 2, axis=1))))
+    axis = normals.sum(axis=0)
+    length = float(np.linalg.norm(axis))
+    if length < 1e-6 * len(normals):  # normals all round: no cone
+        return out
+    axis /= length
+    half = float(np.arccos(np.clip(np.min(normals @ axis), -1.0, 1.0)))
+    to_cam = centres - origin
+    dist = np.linalg.norm(to_cam, axis=1)
+    far = dist > radius * (1 + 1e-9)
+    cos_beta = np.einsum("ij,j->i", to_cam[far], axis) / dist[far]
+    beta = np.arccos(np.clip(cos_beta, -1.0, 1.0))
+    spread = np.arcsin(radius / dist[far])
+    # A margin of 1e-9 rad for rounding: a camera exactly on the bound is not culled.
+    out[far] = beta - half - spread >= np.pi / 2 + 1e-9
+    return out
+
+
 def gather(
     grid: GridPoints,
     cameras: Sequence[tuple[CameraIntrinsics, np.ndarray]],
@@ -459,6 +510,7 @@ def gather(
     point_range: tuple[int, int] | None = None,
     margin_px: int = 1,
     max_slope_deg: float = 80.0,
+    cull_cameras: bool = True,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> tuple[DataLumispheres, GatherStats]:
     """Data lumispheres of a contiguous range of grid points.
@@ -483,6 +535,10 @@ def gather(
         photo pixels integrate over).
     max_slope_deg : float
         See :func:`depth_edges`.
+    cull_cameras : bool
+        Skip, without per-point work, the cameras that see the whole range from behind
+        (:func:`backfacing_cameras`); the result is the same either way (the benchmark
+        measures the time saved).
     progress : callable(done, total, message), optional
 
     Returns
@@ -532,7 +588,18 @@ def gather(
     stats = {k: np.zeros(num_cameras, np.int64) for k in names}
     photo_of = _photo_source(photos, cameras)
     parts_idx, parts_col, parts_dir, parts_cam = [], [], [], []
+    centres = np.array([np.asarray(c[1], np.float64)[:3, 3] for c in cameras]).reshape(-1, 3)
+    behind = (
+        backfacing_cameras(positions, normals, centres)
+        if cull_cameras
+        else np.zeros(num_cameras, bool)
+    )
     for j, (intrinsics, world_from_cam) in enumerate(cameras):
+        if behind[j]:  # every point back-facing: the cascade's first step, for all at once
+            stats["backfacing"][j] = num
+            if progress is not None:
+                progress(j + 1, num_cameras, f"photo {j}")
+            continue
         world_from_cam = np.asarray(world_from_cam, np.float64)
         centre = world_from_cam[:3, 3]
         depth = np.asarray(depths[j])

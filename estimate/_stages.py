@@ -122,6 +122,12 @@ def run_name(method: str, settings: dict) -> str:
     if settings.get("fill_holes") is False:
         parts.append("nofill")
     if settings["geometry"] == "ground-truth":
+        # The true mesh's base mesh is a setting too (was unnamed: a run at other
+        # levels replaced the default one's folder).
+        if settings.get("base_faces", 1000) != 1000:
+            parts.append(f"b{settings['base_faces']}")
+        if settings.get("levels", 4) != 4:
+            parts.append(f"r{settings['levels']}")
         parts.append("gt")
     return "-".join(parts)
 

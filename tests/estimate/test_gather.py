@@ -13,6 +13,7 @@ import rigs
 from capture import CaptureOptions, run_capture
 from estimate._gather import (
     PhotoError,
+    backfacing_cameras,
     check_photos,
     default_depth_tolerance,
     depth_edges,
@@ -175,6 +176,53 @@ def test_chunks_of_base_faces_give_the_same_samples(scene):
         np.testing.assert_array_equal(
             np.concatenate([getattr(p, name) for p in parts]), getattr(lum, name)
         )
+
+
+def test_backfacing_cameras_never_cull_a_camera_that_sees_a_point():
+    # Random patches (a cap of a sphere, normals within a cone) and cameras all round:
+    # a culled camera must see every point from behind (brute force), and the bound must
+    # cull (a camera straight behind a narrow patch, and some of the random ones).
+    rng = np.random.default_rng(3)
+    culled_total = 0
+    for trial in range(200):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        spread = rng.uniform(0.02, 1.2)  # radians, the patch's angular size on a unit sphere
+        directions = axis + spread * rng.normal(size=(50, 3))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        positions = directions * rng.uniform(0.05, 0.2)
+        normals = directions
+        centres = rng.normal(size=(64, 3)) * rng.uniform(0.1, 2.0)
+        culled = backfacing_cameras(positions, normals, centres)
+        facing = np.einsum("pj,cpj->cp", normals, centres[:, None, :] - positions[None]) > 0
+        assert not np.any(culled & facing.any(axis=1)), f"trial {trial}: culled a camera that sees"
+        culled_total += int(culled.sum())
+        if spread < 0.3:  # a narrow patch is culled for a camera straight behind it
+            assert backfacing_cameras(positions, normals, -3.0 * axis[None])[0]
+    assert culled_total > 0.03 * 200 * 64
+    # Normals all round (a closed surface): no cone, nothing culled.
+    directions = rng.normal(size=(100, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    assert not backfacing_cameras(directions, directions, rng.normal(size=(20, 3)) * 5).any()
+
+
+def test_camera_cull_leaves_the_samples_unchanged(scene):
+    grid = scene["grid"]
+    photos = [load_photo(p) for p in scene["paths"]]
+    m0 = len(grid.face_resolution)
+    for first in range(0, m0, m0 // 8):
+        start, stop = grid.point_range(first, min(m0, first + m0 // 8))
+        got = {}
+        for cull in (False, True):
+            got[cull] = gather(
+                grid, scene["cameras"], lambda j: photos[j], scene["depths"],
+                depth_tolerance_m=scene["tolerance"], point_range=(start, stop),
+                cull_cameras=cull,
+            )  # fmt: skip
+        for name in ("offsets", "directions", "colors", "photo_ids"):
+            np.testing.assert_array_equal(getattr(got[True][0], name), getattr(got[False][0], name))
+        for name in ("backfacing", "frustum", "edge", "occluded", "off_surface", "kept"):
+            np.testing.assert_array_equal(getattr(got[True][1], name), getattr(got[False][1], name))
 
 
 def test_depth_images_are_z_depths_of_the_scene(scene):
