@@ -19,6 +19,7 @@ BENCHMARKS = [
     "tests.bench.bench_estimate",
     "tests.bench.bench_slf_render",
     "tests.bench.bench_edit",
+    "tests.bench.bench_skip",
     "tests.bench.bench_manual",
     "tests.bench.bench_photos_only",
     "tests.bench.bench_scaleout",
