@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from estimate import EstimateError
-from estimate._stages import _heldout_photos
+from estimate._stages import DEFAULT_DIFFUSE_RMS, DEFAULT_LAMBDA, _heldout_photos, run_name
 
 
 def _ring(num=36, radius=0.5):
@@ -34,3 +34,22 @@ def test_the_cone_leaves_out_exactly_the_photos_within_it():
     assert list(np.flatnonzero(excluded)) == [16, 17, 19, 20]
     with pytest.raises(EstimateError, match=r"--heldout-shots: shots \[7\] are not usable"):
         _heldout_photos(cameras, shots, object_points, 0, [7], 0.0, "cameras.json")
+
+
+def test_run_names_differ_whenever_the_true_base_mesh_does():
+    # Runs must never overwrite each other: the true mesh's base faces and levels are
+    # settings of a ground-truth run and name its folder when not the default.
+    base = {
+        "method": "pfa", "dim": 2, "codewords": 256, "lambda": DEFAULT_LAMBDA["pfa"],
+        "subdivision": 3, "spacing_px": 1.0, "training_size": 10000,
+        "diffuse_rms": DEFAULT_DIFFUSE_RMS, "geometry": "ground-truth",
+    }  # fmt: skip
+    names = {
+        run_name("pfa", {**base, "base_faces": faces, "levels": levels})
+        for faces in (200, 1000)
+        for levels in (2, 3, 4)
+    }
+    assert len(names) == 6
+    assert run_name("pfa", {**base, "base_faces": 1000, "levels": 4}) == run_name("pfa", base)
+    assert run_name("pfa", base).endswith("-gt")
+    assert run_name("pfa", {**base, "base_faces": 200, "levels": 3}).endswith("-b200-r3-gt")
