@@ -147,9 +147,16 @@ def run_calibrate_hand_eye(
         raise CaptureError(f"{session.path(INTRINSICS)}: no intrinsics; calibrate them first")
 
     def body() -> StageOutput:
-        intrinsics = CameraIntrinsics.from_json(
-            json.loads(session.path(INTRINSICS).read_text())["intrinsics"]
-        )
+        try:
+            document = json.loads(session.path(INTRINSICS).read_text())
+        except (OSError, ValueError) as exc:
+            raise CaptureError(f"{session.path(INTRINSICS)}: cannot read ({exc})") from None
+        try:
+            intrinsics = CameraIntrinsics.from_json(
+                document.get("intrinsics"), f"{session.path(INTRINSICS)}: intrinsics"
+            )
+        except ValueError as exc:
+            raise CaptureError(str(exc)) from None
         kinematics = RigKinematics.from_config(rig.rig.kind, rig.kinematics)
         records, _ = read_jsonl(shots_path)
         names = rig.axis_names()

@@ -105,7 +105,7 @@ def read_cameras(path: str | Path) -> tuple[list[tuple[CameraIntrinsics, np.ndar
     data = json.loads(path.read_text())
     if data.get("schema") != 1:
         raise ValueError(f"{path}: schema: expected 1, found {data.get('schema')}")
-    intrinsics = CameraIntrinsics.from_json(data["intrinsics"])
+    intrinsics = CameraIntrinsics.from_json(data.get("intrinsics"), f"{path}: intrinsics")
     cameras, images = [], []
     for shot in data["shots"]:
         world_from_cam = np.asarray(shot["world_from_cam"], np.float64)

@@ -142,7 +142,10 @@ def _cameras(session: Session, rel: str):
         raise EstimateError(f"{path}: cannot read ({exc})") from None
     if data.get("schema") != 1:
         raise EstimateError(f"{path}: schema: expected 1, found {data.get('schema')}")
-    intrinsics = CameraIntrinsics.from_json(data["intrinsics"])
+    try:
+        intrinsics = CameraIntrinsics.from_json(data.get("intrinsics"), f"{path}: intrinsics")
+    except ValueError as exc:
+        raise EstimateError(str(exc)) from None
     cameras, images, indices = [], [], []
     for shot in data.get("shots", []):
         # Photos that could not be registered are excluded, never used with a wrong pose.

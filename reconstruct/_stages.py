@@ -309,9 +309,18 @@ def _photo_inputs(session: Session) -> tuple[list[dict], list[str]]:
             f"{session.path(SHOTS)}: no photos (run slf-capture, or import them with "
             "slf-capture SESSION import-photos)"
         )
-    records, _ = read_jsonl(session.path(SHOTS))
+    try:
+        records, _ = read_jsonl(session.path(SHOTS))
+    except ValueError as exc:  # a damaged line with records after it (names the line)
+        raise ReconstructError(str(exc)) from None
     if not records:
         raise ReconstructError(f"{session.path(SHOTS)}: no photo records")
+    for k, record in enumerate(records):
+        if not isinstance(record.get("image"), str) or "index" not in record:
+            raise ReconstructError(
+                f"{session.path(SHOTS)}: record {k + 1}: expected 'index' and 'image', found "
+                f"{sorted(record)}"
+            )
     return records, [SHOTS, INTRINSICS] + [r["image"] for r in records]
 
 
@@ -493,13 +502,21 @@ def run_cameras(
             f"{session.path(INTRINSICS)}: no intrinsics (slf-capture writes them; or run "
             "slf-capture SESSION calibrate-intrinsics)"
         )
-    intrinsics_doc = json.loads(session.path(INTRINSICS).read_text())
+    try:
+        intrinsics_doc = json.loads(session.path(INTRINSICS).read_text())
+    except (OSError, ValueError) as exc:
+        raise ReconstructError(f"{session.path(INTRINSICS)}: cannot read ({exc})") from None
     if intrinsics_doc.get("intrinsics") is None:
         raise ReconstructError(
             f"{session.path(INTRINSICS)}: intrinsics: expected one set shared by every photo, "
             "found per-view intrinsics (not supported yet)"
         )
-    intrinsics = CameraIntrinsics.from_json(intrinsics_doc["intrinsics"])
+    try:
+        intrinsics = CameraIntrinsics.from_json(
+            intrinsics_doc["intrinsics"], source=f"{session.path(INTRINSICS)}: intrinsics"
+        )
+    except ValueError as exc:
+        raise ReconstructError(str(exc)) from None
     if correspondences is not None:
         return _run_manual(session, records, inputs, intrinsics, correspondences, mode, force)
     has_axes = all(r.get("axes_deg") for r in records)

@@ -6,6 +6,8 @@ pixel centres sit at integer coordinates, so pixel (0, 0) spans [-0.5, 0.5] in u
 
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,16 +59,52 @@ class CameraIntrinsics:
         }
 
     @classmethod
-    def from_json(cls, obj: dict) -> CameraIntrinsics:
-        """Inverse of :meth:`to_json`."""
+    def from_json(cls, obj: dict, source: str = "intrinsics") -> CameraIntrinsics:
+        """Inverse of :meth:`to_json`, checked.
+
+        Raises
+        ------
+        ValueError
+            ``"{source}: {field}: expected ..., found ..."`` for a missing field, a size
+            that is not a positive integer, a focal length that is not finite and
+            positive, a principal point or distortion coefficient that is not finite
+            (a NaN would otherwise put every projection off the image, silently).
+        """
+        if not isinstance(obj, dict):
+            raise ValueError(f"{source}: expected an object, found {type(obj).__name__}")
+        missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy", "dist") if k not in obj]
+        if missing:
+            raise ValueError(f"{source}: expected fields {', '.join(missing)}, found none")
+
+        def number(key, value=None):
+            value = obj[key] if value is None else value
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"{source}: {key}: expected a number, found {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"{source}: {key}: expected a finite number, found {value}")
+            return float(value)
+
+        size = {}
+        for key in ("width", "height"):
+            value = obj[key]
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ValueError(f"{source}: {key}: expected a positive integer, found {value!r}")
+            size[key] = int(value)
+        focal = {k: number(k) for k in ("fx", "fy")}
+        for key, value in focal.items():
+            if value <= 0:
+                raise ValueError(f"{source}: {key}: expected > 0 pixels, found {value}")
+        dist = obj["dist"]
+        if not isinstance(dist, list | tuple) or len(dist) != 5:
+            raise ValueError(f"{source}: dist: expected 5 coefficients, found {dist!r}")
         return cls(
-            width=int(obj["width"]),
-            height=int(obj["height"]),
-            fx=float(obj["fx"]),
-            fy=float(obj["fy"]),
-            cx=float(obj["cx"]),
-            cy=float(obj["cy"]),
-            dist=tuple(float(d) for d in obj["dist"]),
+            width=size["width"],
+            height=size["height"],
+            fx=focal["fx"],
+            fy=focal["fy"],
+            cx=number("cx"),
+            cy=number("cy"),
+            dist=tuple(number(f"dist[{i}]", d) for i, d in enumerate(dist)),
         )
 
     # -- forward model -------------------------------------------------------------------

@@ -422,3 +422,49 @@ def test_a_corrupt_line_in_the_photo_records_stops_a_resume(broken, before, caps
     code, err = run(capture_main, [broken, "--rig", broken / "rig.toml", "--resume"], capsys)
     assert code == 1 and "shots.jsonl: line 3" in err and "restore the file" in err, err
     assert_nothing_lost(broken, *state, damaged=("capture/shots.jsonl",))
+
+
+# -- camera intrinsics ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "field, value, expected",
+    [
+        ("fx", float("nan"), "fx: expected a finite number, found nan"),
+        ("fy", -700.0, "fy: expected > 0 pixels, found -700.0"),
+        ("width", 0, "width: expected a positive integer, found 0"),
+        ("dist", [0.0, 0.1], "dist: expected 5 coefficients"),
+    ],
+)
+def test_bad_intrinsics_in_the_cameras_stop_the_estimate(broken, before, field, value, expected,
+                                                         capsys):  # fmt: skip
+    path = broken / "ground_truth/cameras.json"
+    document = json.loads(path.read_text())
+    document["intrinsics"][field] = value
+    path.write_text(json.dumps(document))
+    state = before()
+    code, err = run(estimate_main, [broken, *ESTIMATE_ARGS, "--force"], capsys)
+    assert code == 1 and "ground_truth/cameras.json: intrinsics: " + expected in err, err
+    assert_nothing_lost(broken, *state, damaged=("ground_truth/cameras.json",))
+
+
+def test_nan_intrinsics_stop_photo_registration(broken, before, capsys):
+    path = broken / "capture/calib/intrinsics.json"
+    document = json.loads(path.read_text())
+    document["intrinsics"]["cx"] = float("nan")
+    path.write_text(json.dumps(document))
+    state = before()
+    code, err = run(reconstruct_main, [broken, "cameras"], capsys)
+    assert code == 1 and "intrinsics.json: intrinsics: cx: expected a finite number" in err, err
+    assert_nothing_lost(broken, *state, damaged=("capture/calib/intrinsics.json",))
+
+
+def test_a_corrupt_line_in_the_photo_records_stops_photo_registration(broken, before, capsys):
+    path = broken / "capture/shots.jsonl"
+    lines = path.read_text().splitlines()
+    lines[3] = lines[3][: len(lines[3]) // 2]
+    path.write_text("\n".join(lines) + "\n")
+    state = before()
+    code, err = run(reconstruct_main, [broken, "cameras"], capsys)
+    assert code == 1 and "shots.jsonl: line 4" in err, err
+    assert_nothing_lost(broken, *state, damaged=("capture/shots.jsonl",))

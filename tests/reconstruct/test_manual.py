@@ -98,30 +98,38 @@ def test_the_file_is_checked_and_errors_name_the_entry(tmp_path):
 
 def test_manual_mode_on_the_simulated_rig(tmp_path):
     """40 photos at 320 x 240, 8 picks each from the true mesh (visible vertices, 0.5 px
-    click noise): in rig mode every photo within 0.2 degrees of its true pose."""
+    click noise), three independent draws of the picks: in rig mode the photos' median
+    error within 0.2 degrees of their true poses, 90 % within 0.25, all within 0.4."""
     size = {"width": "320", "height": "240", "fx": "700.0", "fy": "700.0", "cx": "159.5",
             "cy": "119.5", "object_triangles": "4000"}  # fmt: skip
     rig = write_rig(tmp_path / "rigs", "sim.toml", **size, num_shots="40")
     run_capture(tmp_path / "s", load_rig(rig), CaptureOptions(scans=False))
     session = Session.open(tmp_path / "s")
     truth = json.loads(session.path("ground_truth/cameras.json").read_text())
-    shots = simulated_picks(session, np.random.default_rng(2), count=8, noise_px=PICK_NOISE_PX)
-    shots[4]["pairs"] = shots[4]["pairs"][:3]  # one photo with too few picks
-    (tmp_path / "picks.json").write_text(json.dumps({"schema": 1, "shots": shots}))
     argv = [str(session.root), "cameras", "--correspondences", str(tmp_path / "picks.json")]
-    # Rig mode (the default here): the kinematics from all picks at once.
-    assert reconstruct_main(argv) == 0
-    solved = json.loads(session.path("reconstruct/cameras.json").read_text())
-    assert solved["mode"] == "manual-rig" and solved["world_from_rig"] is not None
-    errors = [
-        rotation_angle_deg(np.asarray(ours["world_from_cam"]), np.asarray(theirs["world_from_cam"]))
-        for ours, theirs in zip(solved["shots"], truth["shots"], strict=True)
-    ]
-    # Measured: median 0.067, max 0.128 degrees, the 3-pick photo included (its pose is
-    # the rig's); with 10 photos 0.25-0.5 (too few picks to separate the hand-eye
-    # rotation from its translation); the full default gantry (120 photos at 640 x 480)
-    # 0.029 median, 0.044 max.
-    assert all(s["status"] == "ok" for s in solved["shots"]) and max(errors) < 0.2, errors
+    # Rig mode (the default here): the kinematics from all picks at once. One draw of
+    # the picks is not enough to bound the worst photo: measured over ten draws (seeds
+    # 2-11), median 0.05-0.17 degrees, 90th percentile 0.07-0.24, worst photo 0.08-0.32
+    # (the 0.128 worst noted before was one lucky draw); the full default gantry (120
+    # photos at 640 x 480) 0.029 median, 0.044 max.
+    errors = []
+    for seed in (2, 3, 4):
+        shots = simulated_picks(session, np.random.default_rng(seed), count=8,
+                                noise_px=PICK_NOISE_PX)  # fmt: skip
+        shots[4]["pairs"] = shots[4]["pairs"][:3]  # one photo with too few picks
+        (tmp_path / "picks.json").write_text(json.dumps({"schema": 1, "shots": shots}))
+        assert reconstruct_main([*argv, "--force"]) == 0
+        solved = json.loads(session.path("reconstruct/cameras.json").read_text())
+        assert solved["mode"] == "manual-rig" and solved["world_from_rig"] is not None
+        # The 3-pick photo too: its pose is the rig's.
+        assert all(s["status"] == "ok" for s in solved["shots"])
+        errors += [
+            rotation_angle_deg(np.asarray(ours["world_from_cam"]),
+                               np.asarray(theirs["world_from_cam"]))
+            for ours, theirs in zip(solved["shots"], truth["shots"], strict=True)
+        ]  # fmt: skip
+    assert np.median(errors) < 0.2 and np.percentile(errors, 90) < 0.25, errors
+    assert max(errors) < 0.4, errors
     # Free mode: each photo alone; 8 picks over a narrow view leave the orientation
     # coupled to the position (the default gantry: 0.35 degrees median, 1.35 max), the
     # 3-pick photo is reported and gets no pose.
