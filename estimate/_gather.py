@@ -24,6 +24,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 import open3d as o3d
 
@@ -428,8 +429,34 @@ def _photo_source(photos, cameras):
     return lambda j: (load_photo(paths[j], cameras[j][0]), str(paths[j]))
 
 
+@numba.njit(cache=True, nogil=True)
+def _bilinear_kernel(image, u, v, out):
+    # The numpy reference's float32 arithmetic in its order (same values to the bit),
+    # in one pass: the fancy-indexed version made four (k, 3) temporaries per call and
+    # was a third of the gather's time.
+    channels = out.shape[1]
+    for k in range(len(u)):
+        u0, v0 = int(np.floor(u[k])), int(np.floor(v[k]))
+        fu, fv = np.float32(u[k] - u0), np.float32(v[k] - v0)
+        gu, gv = np.float32(1) - fu, np.float32(1) - fv
+        for c in range(channels):
+            top = image[v0, u0, c] * gu + image[v0, u0 + 1, c] * fu
+            bottom = image[v0 + 1, u0, c] * gu + image[v0 + 1, u0 + 1, c] * fu
+            out[k, c] = top * gv + bottom * fv
+
+
 def _bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Bilinear samples ``(k, ...)``; ``(u, v)`` must keep both neighbours inside."""
+    if image.dtype == np.float32 and image.ndim in (2, 3) and len(u):
+        planes = image if image.ndim == 3 else image[:, :, None]
+        out = np.empty((len(u), planes.shape[2]), np.float32)
+        _bilinear_kernel(planes, np.asarray(u, np.float64), np.asarray(v, np.float64), out)
+        return out if image.ndim == 3 else out[:, 0]
+    return _bilinear_numpy(image, u, v)
+
+
+def _bilinear_numpy(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The reference of :func:`_bilinear` (any dtype)."""
     u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
     fu, fv = (u - u0).astype(np.float32), (v - v0).astype(np.float32)
     if image.ndim == 3:

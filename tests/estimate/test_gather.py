@@ -206,6 +206,22 @@ def test_backfacing_cameras_never_cull_a_camera_that_sees_a_point():
     assert not backfacing_cameras(directions, directions, rng.normal(size=(20, 3)) * 5).any()
 
 
+def test_the_bilinear_kernel_equals_the_numpy_reference_to_the_bit():
+    from estimate._gather import _bilinear, _bilinear_numpy
+
+    rng = np.random.default_rng(5)
+    photo = rng.random((48, 64, 3), dtype=np.float32)
+    depth = rng.random((48, 64), dtype=np.float32)
+    # Random points, integer points and the last valid cell's corner.
+    u = np.concatenate([rng.uniform(0, 62.999, 500), np.arange(63.0), [62.999999]])
+    v = np.concatenate([rng.uniform(0, 46.999, 500), np.arange(63.0) % 47, [46.999999]])
+    for image in (photo, depth, photo[:, ::-1]):  # a non-contiguous view too
+        got, want = _bilinear(image, u, v), _bilinear_numpy(image, u, v)
+        assert got.dtype == want.dtype == np.float32 and got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
+    assert _bilinear(photo, u[:0], v[:0]).shape == (0, 3)
+
+
 def test_camera_cull_leaves_the_samples_unchanged(scene):
     grid = scene["grid"]
     photos = [load_photo(p) for p in scene["paths"]]
