@@ -3,11 +3,9 @@ and the ``slf-render`` command."""
 
 from ._raster import BACKGROUND, OCCLUDER, Fragments, camera_rays, rasterize
 from ._scene import Frame, RenderError, SlfScene, subdivision_faces
-from ._views import LOD_MIN_FACES
 
 __all__ = [
     "BACKGROUND",
-    "LOD_MIN_FACES",
     "OCCLUDER",
     "Frame",
     "Fragments",

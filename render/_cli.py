@@ -17,7 +17,7 @@ from capture._progress import ProgressPrinter  # noqa: E402
 from estimate import EstimateError  # noqa: E402
 from rigs import RigError  # noqa: E402
 
-from ._views import LOD_MIN_FACES, ViewSpec, render_session  # noqa: E402
+from ._views import ViewSpec, render_session  # noqa: E402
 
 __all__ = ["main"]
 
@@ -70,11 +70,6 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lod-tolerance", type=float, default=0.5, metavar="PX",
         help="LOD screen-space error tolerance, pixels (0.4 of it at the silhouette)",
-    )  # fmt: skip
-    p.add_argument(
-        "--lod-min-faces", type=int, default=LOD_MIN_FACES, metavar="N",
-        help="meshes with fewer finest faces are drawn uniform even with --lod (LOD saves "
-        f"no time there; default {LOD_MIN_FACES})",
     )  # fmt: skip
     return p
 
@@ -144,7 +139,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         fps=args.fps,
         lod=args.lod,
         lod_tolerance_px=args.lod_tolerance,
-        lod_min_faces=args.lod_min_faces,
     )
     try:
         session = Session.open(args.session)
@@ -156,12 +150,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p1 = sorted(e["pass1_ms"] for e in frames)[len(frames) // 2]
     p2 = sorted(e["pass2_ms"] for e in frames)[len(frames) // 2]
     shown = sorted(e["faces_shown"] for e in frames)[len(frames) // 2]
-    if summary["lod"] and "skipped" in summary["lod"]:
-        lod = f", LOD skipped ({summary['lod']['skipped']})"
-    elif summary["lod"]:
-        lod = f", LOD {sorted(e['lod_ms'] for e in frames)[len(frames) // 2]} ms"
-    else:
-        lod = ""
+    lod = (
+        f", LOD {sorted(e['lod_ms'] for e in frames)[len(frames) // 2]} ms"
+        if summary["lod"]
+        else ""
+    )
     print(
         f"render: {len(frames)} images of {summary['run']} ({summary['method']}, "
         f"{summary['faces']} faces, {summary['size'][0]}x{summary['size'][1]}) -> "

@@ -99,12 +99,6 @@ def _png(rgb8: np.ndarray) -> bytes:
     return data.tobytes()
 
 
-# Below this many finest faces ``--lod`` draws the uniform mesh: measured (bench_skip,
-# 640 x 480) LOD frames no faster than uniform ones at 4,000 and 16,000 faces, faster from
-# 64,000 on.
-LOD_MIN_FACES = 20_000
-
-
 @dataclass(frozen=True)
 class ViewSpec:
     """What to render: photo shots, azimuth/elevation views, an orbit."""
@@ -119,7 +113,6 @@ class ViewSpec:
     fps: float = 30.0
     lod: bool = False
     lod_tolerance_px: float = 0.5
-    lod_min_faces: int | None = None  # default LOD_MIN_FACES
 
 
 def find_slf(session: Session, run: str | None) -> tuple[str, Path]:
@@ -234,13 +227,6 @@ def render_session(
         # The silhouette's tolerance is 0.4 of the interior's (measured: LOD against
         # uniform at 0.5 px stays above 47 dB on the default object).
         lod_options = LodOptions(spec.lod_tolerance_px, 0.4 * spec.lod_tolerance_px)
-    lod_skipped = None
-    min_faces = LOD_MIN_FACES if spec.lod_min_faces is None else spec.lod_min_faces
-    if lod_options is not None and len(scene.faces[-1]) < min_faces:
-        # Small meshes: the frame is pixel-bound, LOD saves no time and only approximates
-        # (bench_skip, skip_lod.csv), so the uniform mesh is drawn.
-        lod_skipped = f"{len(scene.faces[-1])} finest faces < {min_faces}: uniform mesh drawn"
-        lod_options = None
     orbit_lod = None
     started = time.perf_counter()
     try:
@@ -298,7 +284,7 @@ def render_session(
         "slf": str(slf_path.relative_to(session.root)),
         "method": scene.field.method,
         "faces": int(len(scene.faces[-1])),
-        "lod": ({"skipped": lod_skipped} if lod_skipped else None)
+        "lod": None
         if lod_options is None
         else {
             "tolerance_px": lod_options.tolerance_px,

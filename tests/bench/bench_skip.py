@@ -12,8 +12,9 @@ saved and that the result did not change.
 - diffuse points: ``bench_estimate``'s diffuse material with and without the median-only
   path (read from its ``estimate.json``, not rerun);
 - LOD on small meshes: frame time (640 x 480, 12-frame orbit, PFA q2) of the uniform mesh
-  against LOD at 4,000 to 256,000 finest faces; below ``render.LOD_MIN_FACES`` finest
-  faces ``slf-render --lod`` draws the uniform mesh, the better one there;
+  against LOD at 4,000 to 256,000 finest faces: whether skipping LOD on a small mesh
+  would pay (on an idle machine it did not: LOD was faster at every size, so no such
+  skip is made; under load the two were even at 4,000 and 16,000 faces);
 - convex objects' occlusion test: not a skip the pipeline makes (the depth images also
   guard silhouettes, which a convex object has too); their share of the estimate's time
   on the gantry is reported, which bounds what such a skip could save.
@@ -261,7 +262,6 @@ def _lod_small(session_path: Path, out: Path) -> list[dict]:
 
 
 def run(out: Path) -> dict:
-    from render import LOD_MIN_FACES
     from tests.bench.bench_estimate import _capture, _estimate
 
     small = _small_session(out / "work" / "skip-small")
@@ -272,16 +272,17 @@ def run(out: Path) -> dict:
     rows += list(_culled_cameras(gantry))
     rows += _diffuse(out)
     lod = _lod_small(small, out)
-    small_rows = [r for r in lod if r["finest_faces"] < LOD_MIN_FACES]
-    for r in small_rows:
+    for r in lod[:2]:  # the small meshes: what skipping LOD there would change
         rows.append({
-            "skip": f"LOD on a small mesh ({r['finest_faces']} faces)",
-            "status_rerun": f"uniform drawn (< {LOD_MIN_FACES} faces)",
+            "skip": f"LOD on a small mesh ({r['finest_faces']} faces; not made)",
+            "status_rerun": "LOD faster" if r["lod_frame_ms"] < r["uniform_frame_ms"]
+            else "uniform faster or even",
             "run_s": round(r["lod_frame_ms"] / 1000, 4),
             "skipped_s": round(r["uniform_frame_ms"] / 1000, 4),
             "saved_s": round((r["lod_frame_ms"] - r["uniform_frame_ms"]) / 1000, 4),
-            "result_changed": False,  # the uniform mesh is the reference LOD approximates
-            "detail": f"per 640 x 480 frame, plus {r['hierarchy_s']} s to build the hierarchy",
+            "result_changed": None,
+            "detail": f"per 640 x 480 frame, LOD {r['lod_vs_uniform_db_min']} dB against "
+            f"uniform, hierarchy {r['hierarchy_s']} s once",
             "load_avg_1min": r["load_avg_1min"],
         })  # fmt: skip
     keys = list(rows[0])
@@ -292,4 +293,4 @@ def run(out: Path) -> dict:
     for r in rows:
         print(f"  {r['skip']:<48} {r['run_s']} -> {r['skipped_s']} s  changed={r['result_changed']}"
               f"  {r['detail']}")  # fmt: skip
-    return {"benchmark": "skip", "skips": rows, "lod_small": lod, "lod_min_faces": LOD_MIN_FACES}
+    return {"benchmark": "skip", "skips": rows, "lod_small": lod}

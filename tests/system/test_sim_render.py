@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from estimate import run_estimate
-from render import LOD_MIN_FACES, SlfScene
 from render._cli import main as render_main
 from rigs import load_rig
 
@@ -169,9 +168,7 @@ def test_level_of_detail_matches_the_uniform_mesh_without_cracks(estimated):
 
 def test_lod_orbit_records_its_settings_and_faces(estimated):
     session, run = estimated
-    # The fixture's mesh is small: forced on (the default skip has its own test).
-    argv = [str(session.root), "--slf", run, "--orbit", "4", "--view", "30,20", "--lod",
-            "--lod-min-faces", "0"]  # fmt: skip
+    argv = [str(session.root), "--slf", run, "--orbit", "4", "--view", "30,20", "--lod"]
     assert render_main([*argv, "--heldout"]) == 0
     rendered = json.loads(session.path(f"render/{run}/render.json").read_text())
     assert rendered["lod"] == {"tolerance_px": 0.5, "silhouette_tolerance_px": 0.2,
@@ -182,16 +179,3 @@ def test_lod_orbit_records_its_settings_and_faces(estimated):
     photos = [e for e in rendered["images"] if "psnr_db" in e]
     assert photos and all(e["faces_shown"] == rendered["faces"] for e in photos)
     assert render_main([*argv, "--lod-tolerance", "0"]) == 1
-
-
-def test_lod_is_skipped_on_a_small_mesh(estimated, capsys):
-    session, run = estimated
-    faces = len(SlfScene.load(session.path(f"estimate/{run}/slf.npz")).faces[-1])
-    assert faces < LOD_MIN_FACES
-    assert render_main([str(session.root), "--slf", run, "--view", "30,20", "--lod"]) == 0
-    rendered = json.loads(session.path(f"render/{run}/render.json").read_text())
-    assert rendered["lod"] == {
-        "skipped": f"{faces} finest faces < {LOD_MIN_FACES}: uniform mesh drawn"
-    }
-    assert [e["faces_shown"] for e in rendered["images"]] == [faces]
-    assert "LOD skipped" in capsys.readouterr().out
