@@ -25,6 +25,7 @@ shared machine (the 1-minute load average is recorded).
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import json
 import os
@@ -48,6 +49,14 @@ SMALL_RIG = {
 LOD_LEVELS = [1, 2, 3, 4]  # 1000 base faces: 4,000 to 256,000 finest faces
 LOD_FRAMES = 12
 CULL_CHUNKS = 8  # of the 32 chunks, evenly spread
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    # The csv module: the detail column holds commas.
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def _sha(path: Path) -> str:
@@ -254,10 +263,7 @@ def _lod_small(session_path: Path, out: Path) -> list[dict]:
             "load_avg_1min": _load(),
         })  # fmt: skip
         print("LOD", rows[-1], flush=True)
-    keys = list(rows[0])
-    (out / "skip_lod.csv").write_text(
-        "\n".join([",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]) + "\n"
-    )
+    _write_csv(out / "skip_lod.csv", rows)
     return rows
 
 
@@ -285,10 +291,7 @@ def run(out: Path) -> dict:
             f"uniform, hierarchy {r['hierarchy_s']} s once",
             "load_avg_1min": r["load_avg_1min"],
         })  # fmt: skip
-    keys = list(rows[0])
-    (out / "skip.csv").write_text(
-        "\n".join([",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]) + "\n"
-    )
+    _write_csv(out / "skip.csv", rows)
     print("\nskips: time saved, result unchanged")
     for r in rows:
         print(f"  {r['skip']:<48} {r['run_s']} -> {r['skipped_s']} s  changed={r['result_changed']}"
