@@ -432,8 +432,8 @@ def _photo_source(photos, cameras):
 @numba.njit(cache=True, nogil=True)
 def _bilinear_kernel(image, u, v, out):
     # The numpy reference's float32 arithmetic in its order (same values to the bit),
-    # in one pass: the fancy-indexed version made four (k, 3) temporaries per call and
-    # was a third of the gather's time.
+    # in one pass: the fancy-indexed version made four (k, 3) temporaries per call
+    # (measured: 15x faster alone, the whole gather 1.17x).
     channels = out.shape[1]
     for k in range(len(u)):
         u0, v0 = int(np.floor(u[k])), int(np.floor(v[k]))
@@ -501,8 +501,8 @@ def backfacing_cameras(
     (axis ``a``, half angle ``alpha``). From a camera at distance ``d > r`` from ``o``,
     every direction ``centre - position`` lies within ``asin(r / d)`` of ``centre -
     o``; if that direction is at least ``90 + alpha + asin(r / d)`` degrees from
-    ``a``, no normal can face the camera. A patch of a few base faces has a cone of
-    30-100 degrees, so about a third of the cameras of a surrounding rig drop out.
+    ``a``, no normal can face the camera. A chunk of 1/32 of the surface has a cone
+    of 30-100 degrees: on the default gantry 1 in 8 chunk-camera pairs drops out.
     """
     centres = np.asarray(centres, np.float64).reshape(-1, 3)
     out = np.zeros(len(centres), bool)

@@ -74,10 +74,9 @@ class CameraIntrinsics:
             raise ValueError(f"{source}: expected an object, found {type(obj).__name__}")
         missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy", "dist") if k not in obj]
         if missing:
-            raise ValueError(f"{source}: expected fields {', '.join(missing)}, found none")
+            raise ValueError(f"{source}: expected fields {', '.join(missing)}, not found")
 
-        def number(key, value=None):
-            value = obj[key] if value is None else value
+        def number(key, value):
             if isinstance(value, bool) or not isinstance(value, numbers.Real):
                 raise ValueError(f"{source}: {key}: expected a number, found {value!r}")
             if not math.isfinite(value):
@@ -90,7 +89,7 @@ class CameraIntrinsics:
             if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
                 raise ValueError(f"{source}: {key}: expected a positive integer, found {value!r}")
             size[key] = int(value)
-        focal = {k: number(k) for k in ("fx", "fy")}
+        focal = {k: number(k, obj[k]) for k in ("fx", "fy")}
         for key, value in focal.items():
             if value <= 0:
                 raise ValueError(f"{source}: {key}: expected > 0 pixels, found {value}")
@@ -102,8 +101,8 @@ class CameraIntrinsics:
             height=size["height"],
             fx=focal["fx"],
             fy=focal["fy"],
-            cx=number("cx"),
-            cy=number("cy"),
+            cx=number("cx", obj["cx"]),
+            cy=number("cy", obj["cy"]),
             dist=tuple(number(f"dist[{i}]", d) for i, d in enumerate(dist)),
         )
 
