@@ -310,6 +310,7 @@ class GrblCounters:
     status_reports: int = 0
     oks_sent: int = 0
     oks_dropped: int = 0
+    move_oks_dropped: int = 0  # of oks_dropped, those answering an accepted motion line
     errors: int = 0
     garbage_bursts: int = 0
     alarms: list[int] = field(default_factory=list)
@@ -365,6 +366,9 @@ class GrblEmulator:
         if self._settings[20] and not self._settings[22]:
             raise ValueError("settings: $20=1 (soft limits) needs $22=1 (homing), as in GRBL")
         self._rng = random.Random(faults.seed)
+        # The ok drops draw from their own stream: which ok is dropped then depends only
+        # on the order of the lines, not on how many status reports (timing) came between.
+        self._ok_rng = random.Random(faults.seed + 7919)
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -534,11 +538,12 @@ class GrblEmulator:
             self._counters.garbage_bursts += 1
         self._out += text.encode("ascii") + b"\r\n"
 
-    def _ok(self) -> None:
+    def _ok(self, *, move: bool = False) -> None:
         if self._stalled:
             return
-        if self.faults.drop_ok_rate and self._rng.random() < self.faults.drop_ok_rate:
+        if self.faults.drop_ok_rate and self._ok_rng.random() < self.faults.drop_ok_rate:
             self._counters.oks_dropped += 1
+            self._counters.move_oks_dropped += int(move)
             return
         self._counters.oks_sent += 1
         self._emit("ok")
@@ -917,7 +922,7 @@ class GrblEmulator:
         self._counters.moves += 1
         if self._state == "Idle":
             self._start_next_block(now)
-        self._ok()
+        self._ok(move=True)
         stall = self.faults.stall_after_moves
         if stall is not None and self._counters.moves >= stall:
             self._stalled = True

@@ -359,8 +359,12 @@ def test_lost_oks_and_noise_are_survived_without_double_moves():
         assert len(set(moves)) == 5
         counters = emulator.counters
         assert counters.moves == len(targets) * 3
-        assert counters.oks_dropped >= 3 and counters.garbage_bursts >= 10
-        assert controller.lost_oks >= 3
+        # The ok drops follow the order of the lines, not the timing (their own random
+        # stream), so this seed drops the same move oks on every run.
+        assert counters.move_oks_dropped >= 3 and counters.garbage_bursts >= 10
+        # Every dropped ok (the moves' and homing's) was found lost; nothing was resent.
+        assert controller.lost_oks == counters.oks_dropped
+        assert controller.resends == 0
         assert _degrees(axes) == {
             "azimuth": pytest.approx(0.0, abs=1e-9),
             "elevation": pytest.approx(60.0),

@@ -142,7 +142,9 @@ def test_ctrl_c_stops_after_the_shot_with_servos_torque_off(tmp_path):
 def test_grbl_faults_are_survived(tmp_path):
     rig_path = write_rig(tmp_path / "rigs", "sim-grbl.toml", **SMALL_NO_SCAN, shots_per_ring="2")
     rig = rigs.load_rig(rig_path)
-    recorder = Recorder({"grbl": GrblFaults(drop_ok_rate=0.05, garbage_rate=0.05, seed=4)})
+    # Seed 12 drops the 5th of this capture's 8 oks (the drops follow the order of the
+    # lines, whatever the timing).
+    recorder = Recorder({"grbl": GrblFaults(drop_ok_rate=0.05, garbage_rate=0.05, seed=12)})
     result = run_capture(tmp_path / "s", rig, CaptureOptions(scans=False), open_devices=recorder)
     assert result.status == "ran"
     _check(tmp_path / "s", 6)
