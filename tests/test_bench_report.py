@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from tests.bench._report import build
 
 
@@ -28,3 +30,76 @@ def test_index_shows_every_benchmark_its_machine_and_the_paper_table(tmp_path):
     assert "not run (bench_estimate)" in page  # no estimate benchmark here
     assert "bench_broken.json: not valid JSON" in page
     assert "<img src='slf_render.png'" in page
+
+
+def _fake_benchmarks(monkeypatch, calls: list, fail: set):
+    """Two benchmark modules that record their runs; those in ``fail`` raise."""
+    import sys
+    import types
+
+    import tests.bench.__main__ as bench
+
+    names = []
+    for short in ("bench_one", "bench_two"):
+        module = types.ModuleType(f"tests._fake.{short}")
+
+        def run(out, short=short):
+            calls.append(short)
+            if short in fail:
+                raise RuntimeError(f"{short} broke")
+            return {"benchmark": short, "rows": [{"x": 1}]}
+
+        module.run = run
+        monkeypatch.setitem(sys.modules, module.__name__, module)
+        names.append(module.__name__)
+    monkeypatch.setattr(bench, "BENCHMARKS", names)
+    return bench
+
+
+def test_bench_resumes_only_what_the_same_code_has_not_finished(tmp_path, monkeypatch, capsys):
+    calls: list = []
+    fail = {"bench_two"}
+    bench = _fake_benchmarks(monkeypatch, calls, fail)
+    out = str(tmp_path / "results")
+    monkeypatch.setattr(bench, "code_fingerprint", lambda: "code-a")
+    # A failing benchmark does not stop the others; the run says so and exits 1.
+    assert bench.main(["--out", out]) == 1
+    assert calls == ["bench_one", "bench_two"]
+    assert "failed: bench_two" in capsys.readouterr().err
+    one = json.loads((tmp_path / "results" / "bench_one.json").read_text())
+    assert one["run"]["code"] == "code-a" and one["run"]["seconds"] >= 0
+    assert not (tmp_path / "results" / "bench_two.json").exists()
+    # Rerun: the finished one is skipped, the failed one runs again.
+    fail.clear()
+    assert bench.main(["--out", out]) == 0
+    assert calls == ["bench_one", "bench_two", "bench_two"]
+    assert "bench_one: up to date" in capsys.readouterr().out
+    # Everything up to date: nothing runs; --redo runs it all.
+    assert bench.main(["--out", out]) == 0 and len(calls) == 3
+    assert bench.main(["--out", out, "--redo", "--only", "bench_one"]) == 0
+    assert calls[3:] == ["bench_one"]
+    # Other code: its results are stale.
+    monkeypatch.setattr(bench, "code_fingerprint", lambda: "code-b")
+    assert bench.main(["--out", out]) == 0
+    assert calls[4:] == ["bench_one", "bench_two"]
+    page = (tmp_path / "results" / "index.html").read_text()
+    assert "2 benchmarks" in page and "all measured on the same code" in page
+
+
+def test_bench_rejects_an_unknown_benchmark_name(tmp_path, monkeypatch, capsys):
+    bench = _fake_benchmarks(monkeypatch, [], set())
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--out", str(tmp_path), "--only", "bench_oen"])
+    assert exc.value.code == 2
+    assert "unknown benchmark(s) ['bench_oen']" in capsys.readouterr().err
+
+
+def test_code_fingerprint_follows_the_source(tmp_path):
+    from tests.bench.__main__ import code_fingerprint
+
+    (tmp_path / "estimate").mkdir()
+    (tmp_path / "estimate" / "a.py").write_text("x = 1\n")
+    first = code_fingerprint(tmp_path)
+    assert code_fingerprint(tmp_path) == first
+    (tmp_path / "estimate" / "a.py").write_text("x = 2\n")
+    assert code_fingerprint(tmp_path) != first

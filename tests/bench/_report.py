@@ -82,6 +82,26 @@ def _machine(info: dict | None) -> str:
     )
 
 
+def _runs(docs: dict) -> str:
+    """How long each benchmark took and which code it measured."""
+    rows = []
+    for name, doc in docs.items():
+        run = doc.get("run") or {}
+        rows.append({"benchmark": name, "seconds": run.get("seconds", "not recorded"),
+                     "finished": run.get("finished", ""), "code": run.get("code", "")})  # fmt: skip
+    codes = {r["code"] for r in rows}
+    total = sum(r["seconds"] for r in rows if isinstance(r["seconds"], (int, float)))
+    note = (
+        "all measured on the same code"
+        if len(codes) == 1 and "" not in codes
+        else "<b>measured on different versions of the code</b> (see the code column)"
+    )
+    return (
+        f"<h2>Runs</h2><p>{len(rows)} benchmarks, {total / 3600:.2f} hours in all; {note}.</p>"
+        + (_table(rows) if rows else "")
+    )
+
+
 def build(folder: Path) -> Path:
     """Write ``folder/index.html`` from the ``bench_*.json`` there; returns its path."""
     docs = {}
@@ -99,6 +119,7 @@ def build(folder: Path) -> Path:
         "<h1>Surface light fields: benchmarks</h1>",
         f"<p>Built {time.strftime('%Y-%m-%d %H:%M')} from the bench_*.json files in this "
         "folder (<code>make bench</code>). Benchmarks measure; tests assert.</p>",
+        _runs(docs),
         "<h2>The paper's figures beside ours</h2>",
         "<p>Wood et al. 2000 (fish and elephant, real photos; a 450 MHz Pentium III) against "
         "this pipeline on the default simulated object (256,000 finest faces, 640 x 480); "
