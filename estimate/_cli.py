@@ -90,6 +90,13 @@ def _parser() -> argparse.ArgumentParser:
         "surface, copy the nearest seen point's view-dependent part)",
     )
     p.add_argument(
+        "--no-gather-cache",
+        action="store_true",
+        help="gather the data lumispheres afresh and keep nothing (default: reuse and keep "
+        "them in SESSION/estimate/.gather/ for runs with the same geometry, photos, "
+        "cameras, spacing and diffuse threshold; the field is the same either way)",
+    )
+    p.add_argument(
         "--workers",
         type=int,
         default=None,
@@ -161,6 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             **({} if args.diffuse_rms is None else {"diffuse_rms": args.diffuse_rms}),
             exclude_within_deg=args.exclude_within,
             fill_holes=not args.no_fill,
+            gather_cache=not args.no_gather_cache,
             force=args.force,
             progress=ProgressPrinter("estimate"),
             workers=args.workers,

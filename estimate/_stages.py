@@ -37,6 +37,7 @@ from capture import code_version as _code_version
 from rigs import CameraIntrinsics, load_rig
 from rigs._ply import PlyError, read_ply
 
+from . import _gather_cache
 from ._executor import ChunkExecutor, open_executor
 from ._field import METHODS, SurfaceLightField
 from ._fill import fill_unseen
@@ -301,6 +302,18 @@ class _ChunkContext:
             "diffuse_rms": diffuse_rms,
             "basis": basis,
         }
+        (ctx / "meta.pkl").write_bytes(pickle.dumps(meta, protocol=pickle.HIGHEST_PROTOCOL))
+        return str(folder)
+
+    @staticmethod
+    def write_fit_only(folder, basis) -> str:
+        """A context for the fit's tasks alone (they read the spill's chunk files and the
+        basis, no photos): what a run that reuses gathered data gives its workers."""
+        ctx = Path(folder) / "context"
+        ctx.mkdir()
+        np.save(ctx / "positions.npy", np.zeros((0, 3)))
+        np.save(ctx / "normals.npy", np.zeros((0, 3)))
+        meta = {"cameras": [], "tolerance": None, "diffuse_rms": None, "basis": basis}
         (ctx / "meta.pkl").write_bytes(pickle.dumps(meta, protocol=pickle.HIGHEST_PROTOCOL))
         return str(folder)
 
@@ -594,6 +607,7 @@ def run_estimate(
     heldout_shots: list[int] | None = None,
     exclude_within_deg: float = 0.0,
     fill_holes: bool = True,
+    gather_cache: bool = True,
     force: bool = False,
     progress: Progress | None = None,
     workers: int | None = None,
@@ -637,6 +651,11 @@ def run_estimate(
     fill_holes : bool
         Unseen grid points get a median diffused over the surface and the view-dependent
         part of their nearest seen point (``estimate._fill``); False leaves them black.
+    gather_cache : bool
+        Keep the grid points and data lumispheres in ``estimate/.gather/`` and start from
+        them when another run has the same geometry, photos, cameras, spacing and
+        diffuse threshold (``estimate._gather_cache``); the field is the same to the bit
+        either way. False gathers afresh and keeps nothing (for timing the gather).
     workers : int or None
         Local worker processes for the per-chunk tasks (data lumispheres, projection);
         None: ``os.cpu_count()``; 1: in-process. The result does not depend on it.
@@ -737,9 +756,16 @@ def run_estimate(
                     count = (os.cpu_count() or 1) if num_points >= POOL_MIN_POINTS else 1
                 return stack.enter_context(open_executor(count))
 
-            return estimate_body(executor_for)
+            # A gather kept for later runs goes into place only once this run's outputs
+            # are written: a run that fails adds nothing to the session.
+            pending: list = []
+            try:
+                return estimate_body(executor_for, pending)
+            finally:
+                for tmp in pending:
+                    _gather_cache.discard(tmp, session.path("estimate"))
 
-    def estimate_body(executor_for: Callable[[int], ChunkExecutor]) -> StageOutput:
+    def estimate_body(executor_for: Callable[[int], ChunkExecutor], pending: list) -> StageOutput:
         from reconstruct import read_subdivision_npz
         from reconstruct._mesh import build_base_mesh
 
@@ -767,69 +793,105 @@ def run_estimate(
         if len(used) < 2:
             raise EstimateError(f"{session.path(cameras_rel)}: too few photos left ({len(used)})")
         used_cameras = [cameras[k] for k in used]
-
-        # Grid points and data lumispheres, chunk by chunk of base faces.
-        t0 = time.perf_counter()
-        step(0, 4, "grid points")
-        grid = grid_points(mesh, cameras=used_cameras, max_spacing_px=spacing_px)
-        # Workers start (and import) while the depth images are cast.
-        executor = executor_for(grid.num_points)
-        executor.warm_up(__name__)
-        step(1, 4, "depth images")
+        photo_paths = [session.path(images[k]) for k in used]
         finest = (mesh.vertices[-1], mesh.faces[-1])
-        depths = depth_images(used_cameras, [finest, *occluders])
-        tolerance = default_depth_tolerance(grid, used_cameras)
-        timings["grid_s"] = round(time.perf_counter() - t0, 1)
-        t0 = time.perf_counter()
         basis = LumisphereBasis.build(subdivision)
-        n = grid.num_points
-        m0 = len(mesh.faces[0])
-        chunk_faces = max(1, int(np.ceil(m0 / 32)))
-        ranges = [
-            grid.point_range(first, min(m0, first + chunk_faces))
-            for first in range(0, m0, chunk_faces)
-        ]
+        estimate_dir = session.path("estimate")
+        key = None
+        if gather_cache:
+            key = _gather_cache.gather_key(
+                code=_code(), mesh=mesh, occluders=occluders, cameras=used_cameras,
+                photo_paths=photo_paths, spacing_px=spacing_px, diffuse_rms=diffuse_rms,
+            )  # fmt: skip
         # The executor closes first (on an error too): no task writes to a removed spill.
-        with _Spill(session.path("estimate")) as spill, contextlib.closing(executor):
-            # Data lumispheres chunk by chunk of base faces, each chunk a task on the
-            # executor: median removal, reflection and the skip test per chunk; only the
-            # fitted points' residual samples are kept, on disk, so memory follows the
-            # chunk, not the grid. Worker processes read the photos and depth images
-            # from files in the spill folder (written once here, photo by photo).
-            photo_paths = [session.path(images[k]) for k in used]
-            if executor.kind == "in-process":
-                pairs = zip(photo_paths, used_cameras, strict=True)
-                photos = [load_photo(path, camera[0]) for path, camera in pairs]
-                ctx_ref = _ChunkContext(
-                    spill.folder, grid, used_cameras, photos.__getitem__, depths, tolerance,
-                    diffuse_rms, basis,
-                )  # fmt: skip
-                del photos
-            else:
-                t1 = time.perf_counter()
-                ctx_ref = _ChunkContext.write(
-                    spill.folder, grid, used_cameras, photo_paths, depths, tolerance,
-                    diffuse_rms, basis,
-                )  # fmt: skip
-                timings["share_s"] = round(time.perf_counter() - t1, 1)
-            del depths
-            medians = np.zeros((n, 3), np.float32)
-            diffuse = np.zeros(n, bool)
-            counts = np.zeros(n, np.int64)
-            fitted_parts, totals = [], None
-            tasks = [(c, (ctx_ref, c, p0, p1)) for c, (p0, p1) in enumerate(ranges)]
-            results = executor.map(_gather_chunk, tasks, label="data lumispheres")
-            for (p0, p1), part in zip(ranges, results, strict=True):
-                medians[p0:p1] = part["medians"]
-                counts[p0:p1] = part["counts"]
-                diffuse[p0:p1] = part["diffuse"]
-                fitted_parts.append(p0 + part["local"])
-                s = part["stats"]
-                totals = s if totals is None else {k: totals[k] + s[k] for k in totals}
-                step(p1, n, f"data lumispheres, grid points {p1}/{n}")
-            del part, results
-            if isinstance(ctx_ref, _ChunkContext):  # the photos are no longer needed
+        with contextlib.ExitStack() as run_stack:
+            spill = run_stack.enter_context(_Spill(estimate_dir))
+            t0 = time.perf_counter()
+            cached = _gather_cache.load(estimate_dir, key, spill.folder) if key else None
+            if cached is not None:
+                # Another run's grid and data lumispheres (same geometry, photos, cameras,
+                # spacing and threshold): the fit starts from its chunk files.
+                cache_state = "reused"
+                step(1, 4, "grid points and data lumispheres: reused (estimate/.gather/)")
+                grid, tolerance = cached.grid, cached.tolerance
+                medians, counts, diffuse = cached.medians, cached.counts, cached.diffuse
+                fitted_parts, totals = cached.fitted_parts, cached.totals
+                n = grid.num_points
+                executor = executor_for(n)
+                run_stack.enter_context(contextlib.closing(executor))
+                executor.warm_up(__name__)
                 ctx_ref = _ChunkContext(spill.folder, *[None] * 6, basis)
+                if executor.kind != "in-process":
+                    ctx_ref = _ChunkContext.write_fit_only(spill.folder, basis)
+                timings["gather_cache_s"] = round(time.perf_counter() - t0, 1)
+            else:
+                # Grid points and data lumispheres, chunk by chunk of base faces.
+                t0 = time.perf_counter()
+                step(0, 4, "grid points")
+                grid = grid_points(mesh, cameras=used_cameras, max_spacing_px=spacing_px)
+                # Workers start (and import) while the depth images are cast.
+                executor = executor_for(grid.num_points)
+                run_stack.enter_context(contextlib.closing(executor))
+                executor.warm_up(__name__)
+                step(1, 4, "depth images")
+                depths = depth_images(used_cameras, [finest, *occluders])
+                tolerance = default_depth_tolerance(grid, used_cameras)
+                timings["grid_s"] = round(time.perf_counter() - t0, 1)
+                t0 = time.perf_counter()
+                n = grid.num_points
+                m0 = len(mesh.faces[0])
+                chunk_faces = max(1, int(np.ceil(m0 / 32)))
+                ranges = [
+                    grid.point_range(first, min(m0, first + chunk_faces))
+                    for first in range(0, m0, chunk_faces)
+                ]
+                # Data lumispheres chunk by chunk of base faces, each chunk a task on the
+                # executor: median removal, reflection and the skip test per chunk; only the
+                # fitted points' residual samples are kept, on disk, so memory follows the
+                # chunk, not the grid. Worker processes read the photos and depth images
+                # from files in the spill folder (written once here, photo by photo).
+                if executor.kind == "in-process":
+                    pairs = zip(photo_paths, used_cameras, strict=True)
+                    photos = [load_photo(path, camera[0]) for path, camera in pairs]
+                    ctx_ref = _ChunkContext(
+                        spill.folder, grid, used_cameras, photos.__getitem__, depths, tolerance,
+                        diffuse_rms, basis,
+                    )  # fmt: skip
+                    del photos
+                else:
+                    t1 = time.perf_counter()
+                    ctx_ref = _ChunkContext.write(
+                        spill.folder, grid, used_cameras, photo_paths, depths, tolerance,
+                        diffuse_rms, basis,
+                    )  # fmt: skip
+                    timings["share_s"] = round(time.perf_counter() - t1, 1)
+                del depths
+                medians = np.zeros((n, 3), np.float32)
+                diffuse = np.zeros(n, bool)
+                counts = np.zeros(n, np.int64)
+                fitted_parts, totals = [], None
+                tasks = [(c, (ctx_ref, c, p0, p1)) for c, (p0, p1) in enumerate(ranges)]
+                results = executor.map(_gather_chunk, tasks, label="data lumispheres")
+                for (p0, p1), part in zip(ranges, results, strict=True):
+                    medians[p0:p1] = part["medians"]
+                    counts[p0:p1] = part["counts"]
+                    diffuse[p0:p1] = part["diffuse"]
+                    fitted_parts.append(p0 + part["local"])
+                    s = part["stats"]
+                    totals = s if totals is None else {k: totals[k] + s[k] for k in totals}
+                    step(p1, n, f"data lumispheres, grid points {p1}/{n}")
+                del part, results
+                if isinstance(ctx_ref, _ChunkContext):  # the photos are no longer needed
+                    ctx_ref = _ChunkContext(spill.folder, *[None] * 6, basis)
+                cache_state = "off"
+                if key is not None:
+                    gathered = _gather_cache.Gathered(
+                        grid, tolerance, medians, counts, diffuse, fitted_parts, totals
+                    )
+                    tmp = _gather_cache.prepare(estimate_dir, key, spill.folder, gathered)
+                    if tmp is not None:
+                        pending.append(tmp)
+                        cache_state = "stored"
             fitted = np.concatenate(fitted_parts)
             timings["gather_s"] = round(time.perf_counter() - t0, 1)
 
@@ -955,6 +1017,9 @@ def run_estimate(
             "depth_tolerance_m": tolerance,
             "views": per_view,
             "executor": executor_info,
+            # "reused": the grid and data lumispheres of an earlier run (estimate/.gather/);
+            # "stored": gathered here and kept; "off": --no-gather-cache.
+            "gather_cache": cache_state,
             "seconds": {**timings, "total_s": round(time.perf_counter() - started, 1)},
         }
         # Together: a new slf.npz never sits beside an old report (a full disk).
@@ -964,6 +1029,8 @@ def run_estimate(
                 (session.path(f"{out_dir}/report.json"), _report_bytes(report)),
             ]
         )
+        while pending:
+            _gather_cache.commit(pending.pop(), key)
         summary = {
             "run": name,
             "grid_points": report["num_grid_points"],
@@ -974,6 +1041,7 @@ def run_estimate(
             "bytes_color": bytes_color,
             "compression_ratio": report["compression_ratio"],
             "diffuse_points": report["points"]["diffuse_median_only"],
+            "gather_cache": cache_state,
             "seconds": report["seconds"]["total_s"],
         }
         return StageOutput(

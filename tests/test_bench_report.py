@@ -61,7 +61,7 @@ def test_bench_resumes_only_what_the_same_code_has_not_finished(tmp_path, monkey
     fail = {"bench_two"}
     bench = _fake_benchmarks(monkeypatch, calls, fail)
     out = str(tmp_path / "results")
-    monkeypatch.setattr(bench, "code_fingerprint", lambda: "code-a")
+    monkeypatch.setattr(bench, "code_fingerprint", lambda **kw: "code-a")
     # A failing benchmark does not stop the others; the run says so and exits 1.
     assert bench.main(["--out", out]) == 1
     assert calls == ["bench_one", "bench_two"]
@@ -79,7 +79,7 @@ def test_bench_resumes_only_what_the_same_code_has_not_finished(tmp_path, monkey
     assert bench.main(["--out", out, "--redo", "--only", "bench_one"]) == 0
     assert calls[3:] == ["bench_one"]
     # Other code: its results are stale.
-    monkeypatch.setattr(bench, "code_fingerprint", lambda: "code-b")
+    monkeypatch.setattr(bench, "code_fingerprint", lambda **kw: "code-b")
     assert bench.main(["--out", out]) == 0
     assert calls[4:] == ["bench_one", "bench_two"]
     page = (tmp_path / "results" / "index.html").read_text()
@@ -103,3 +103,13 @@ def test_code_fingerprint_follows_the_source(tmp_path):
     assert code_fingerprint(tmp_path) == first
     (tmp_path / "estimate" / "a.py").write_text("x = 2\n")
     assert code_fingerprint(tmp_path) != first
+    # Per benchmark: its module and the benchmark modules it imports, not the others.
+    bench = tmp_path / "tests" / "bench"
+    bench.mkdir(parents=True)
+    (bench / "bench_a.py").write_text("from tests.bench.bench_b import helper\n")
+    (bench / "bench_b.py").write_text("def helper(): pass\n")
+    (bench / "bench_c.py").write_text("x = 1\n")
+    a, c = code_fingerprint(tmp_path, "bench_a"), code_fingerprint(tmp_path, "bench_c")
+    (bench / "bench_b.py").write_text("def helper(): return 1\n")
+    assert code_fingerprint(tmp_path, "bench_a") != a  # an imported helper changed
+    assert code_fingerprint(tmp_path, "bench_c") == c  # not imported: unchanged

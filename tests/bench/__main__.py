@@ -3,8 +3,9 @@
 Benchmarks measure; they never assert wall-clock times (that is for humans to read).
 
 The whole run takes hours on a 2-core machine, so it resumes: a benchmark whose
-``bench_*.json`` was written by the same code (a hash of every source file the pipeline
-and the benchmarks are made of) is not run again; ``--redo`` runs it anyway. A
+``bench_*.json`` was written by the same code (a hash of the pipeline's source files, the
+test fixtures, the benchmark's module and the benchmark modules it imports) is not run
+again; ``--redo`` runs it anyway. A
 benchmark that fails does not stop the others; the run then exits with status 1.
 """
 
@@ -16,16 +17,18 @@ import importlib
 import json
 import os
 import platform
+import re
 import sys
 import time
 import traceback
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-# What the figures depend on: the pipeline, the rigs, the benchmarks and their fixtures.
+# What every figure depends on: the pipeline, the rigs and the test fixtures (and, per
+# benchmark, its own module and the benchmark modules it imports).
 CODE_GLOBS = (
     "capture/**/*.py", "reconstruct/**/*.py", "estimate/**/*.py", "render/**/*",
-    "rigs/**/*", "tests/bench/*.py", "tests/conftest.py", "pyproject.toml",
+    "rigs/**/*", "tests/conftest.py", "tests/bench/__init__.py", "pyproject.toml",
 )  # fmt: skip
 
 BENCHMARKS = [
@@ -62,12 +65,24 @@ def machine() -> dict:
     return info
 
 
-def code_fingerprint(root: Path = ROOT) -> str:
+def code_fingerprint(root: Path = ROOT, benchmark: str | None = None) -> str:
     """sha256 (first 16 hex digits) over the paths and bytes of the files in
-    ``CODE_GLOBS``; any edit to the pipeline or a benchmark changes it."""
+    ``CODE_GLOBS`` and, for ``benchmark`` (``bench_estimate``), its module and every
+    ``tests.bench`` module it imports; any edit to one of them changes it."""
+    files = {p for pattern in CODE_GLOBS for p in root.glob(pattern) if p.is_file()}
+    if benchmark is not None:
+        todo = [root / "tests" / "bench" / f"{benchmark}.py"]
+        while todo:
+            module = todo.pop()
+            if module in files or not module.is_file():
+                continue
+            files.add(module)
+            if module.stem.startswith("_"):  # this runner and the report: not followed
+                continue
+            for name in re.findall(r"tests\.bench\.(\w+)", module.read_text()):
+                todo.append(root / "tests" / "bench" / f"{name}.py")
     digest = hashlib.sha256()
-    files = sorted({p for pattern in CODE_GLOBS for p in root.glob(pattern) if p.is_file()})
-    for path in files:
+    for path in sorted(files):
         if "__pycache__" in path.parts:
             continue
         digest.update(path.relative_to(root).as_posix().encode() + b"\0")
@@ -100,8 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     info = machine()
-    code = code_fingerprint()
-    print(f"machine: {info['cpu']}, {info['cores']} cores, Python {info['python']}; code {code}")
+    print(f"machine: {info['cpu']}, {info['cores']} cores, Python {info['python']}")
     started = time.perf_counter()
     failed = []
     for name in BENCHMARKS:
@@ -109,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.only and short not in args.only:
             continue
         path = out / f"{short}.json"
+        code = code_fingerprint(benchmark=short)
         before = None if args.redo else _done_before(path, code)
         if before is not None:
             run = before["run"]

@@ -12,6 +12,10 @@ BLAS thread, as ``make test``), so its peak resident memory is its own:
   and without the median-only path (``--diffuse-rms 0``);
 - memory: PFA q = 2 at grid spacing 2 px and 1 px (3.6 times the grid points).
 
+The method runs share one gather (``estimate/.gather/``, the first run stores it, the
+others reuse it; the field is the same to the bit); the diffuse and memory runs gather
+afresh (``--no-gather-cache``).
+
 Writes ``estimate.csv``, ``estimate.png`` (the Pareto plot), ``estimate_fig4.csv``,
 ``estimate_skip.csv``, ``estimate_memory.csv``. The sessions are captured once into
 ``bench-results/work/`` and reused (the simulator is deterministic). Times are wall
@@ -35,11 +39,13 @@ METHOD_RUNS = [
     ("fq 64", ["--method", "fq", "--codewords", "64"]),
     ("fq 256", ["--method", "fq", "--codewords", "256"]),
     ("fq 1024", ["--method", "fq", "--codewords", "1024"]),
+    ("fq 4096", ["--method", "fq", "--codewords", "4096"]),
     ("pfa q1", ["--method", "pfa", "--dim", "1"]),
     ("pfa q2", ["--method", "pfa", "--dim", "2"]),
     ("pfa q2 auto", ["--method", "pfa", "--dim", "2", "--lambda", "auto"]),
     ("pfa q3", ["--method", "pfa", "--dim", "3"]),
     ("pfa q5", ["--method", "pfa", "--dim", "5"]),
+    ("pfa q8", ["--method", "pfa", "--dim", "8"]),
     ("hybrid 4 x q2", ["--method", "hybrid", "--codewords", "4", "--dim", "2"]),
     ("hybrid 8 x q2", ["--method", "hybrid", "--codewords", "8", "--dim", "2"]),
     ("hybrid 8 x q1", ["--method", "hybrid", "--codewords", "8", "--dim", "1"]),
@@ -78,10 +84,13 @@ def _capture(folder: Path, **overrides: str) -> Path:
     return session
 
 
-def _estimate(session: Path, args: list[str]) -> dict:
-    """One ``slf-estimate --force`` run in a child process: its report and peak RSS."""
+def _estimate(session: Path, args: list[str], *, cache: bool = True) -> dict:
+    """One ``slf-estimate --force`` run in a child process: its report and peak RSS.
+    ``cache=False``: ``--no-gather-cache`` (the gather's time and memory are measured)."""
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     cmd = [sys.executable, "-c", _CHILD, str(session), "--geometry", "ground-truth", "--force"]
+    if not cache:
+        cmd.append("--no-gather-cache")
     done = subprocess.run(cmd + args, env=env, capture_output=True, text=True, cwd=ROOT)
     if done.returncode != 0:
         raise RuntimeError(f"slf-estimate {' '.join(args)} failed:\n{done.stderr[-2000:]}")
@@ -100,6 +109,7 @@ def _estimate(session: Path, args: list[str]) -> dict:
         "psnr_truth_db": report["psnr_truth_db"],
         "fit_s": report["seconds"]["fit_s"],
         "total_s": report["seconds"]["total_s"],
+        "gather": report.get("gather_cache", "off"),
         "peak_rss_mb": round(peak_kb / 1024),
     }
 
@@ -121,15 +131,18 @@ def _plot(rows: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(12, 5))
     for ax, key, name in (
         (axes[0], "bytes_color", "colour bytes as stored"),
-        (axes[1], "total_s", "stage wall time (s)"),
+        # The method's own time: the gather before it is the same for every method and
+        # shared (the first run stores it, the others reuse it).
+        (axes[1], "fit_s", "fit time (s; 0.1 shown for 0): the method's own work"),
     ):
         for r in rows:
             family = r["label"].split()[0]
             colour = {"median": "grey", "fair": "black", "fq": "tab:blue", "pfa": "tab:orange",
                       "hybrid": "tab:green"}[family]  # fmt: skip
-            ax.scatter(r[key], r["psnr_truth_db"], color=colour, s=40)
-            ax.scatter(r[key], r["psnr_heldout_db"], facecolors="none", edgecolors=colour, s=40)
-            ax.annotate(r["label"], (r[key], r["psnr_truth_db"]), xytext=(4, 3),
+            x = max(r[key], 0.1)
+            ax.scatter(x, r["psnr_truth_db"], color=colour, s=40)
+            ax.scatter(x, r["psnr_heldout_db"], facecolors="none", edgecolors=colour, s=40)
+            ax.annotate(r["label"], (x, r["psnr_truth_db"]), xytext=(4, 3),
                         textcoords="offset points", fontsize=7)  # fmt: skip
         ax.set_xscale("log")
         ax.set_xlabel(name)
@@ -150,6 +163,10 @@ def _print(title: str, rows: list[dict], keys: list[str]) -> None:
 
 
 def run(out: Path) -> dict:
+    import shutil
+
+    from estimate._gather_cache import FOLDER
+
     work = out / "work"
     gantry = _capture(work / "gantry")
     diffuse = _capture(
@@ -157,8 +174,12 @@ def run(out: Path) -> dict:
         width="320", height="240", fx="700.0", fy="700.0", cx="159.5", cy="119.5",
         num_shots="60", specular="0.0",
     )  # fmt: skip
+    # The first run of each geometry and photo set gathers (column gather: "stored"), the
+    # others reuse it ("reused"): their fit_s is the method's, their total_s without the
+    # gather. A cache left by an earlier bench is dropped, so that first run is cold.
+    shutil.rmtree(gantry / "estimate" / FOLDER, ignore_errors=True)
     keys = ["label", "bytes_color", "compression_ratio", "psnr_heldout_db", "psnr_truth_db",
-            "lambda", "fit_s", "total_s", "peak_rss_mb"]  # fmt: skip
+            "lambda", "fit_s", "total_s", "gather", "peak_rss_mb"]  # fmt: skip
 
     methods = []
     for label, args in METHOD_RUNS:
@@ -168,8 +189,8 @@ def run(out: Path) -> dict:
     _plot(methods, out / "estimate.png")
 
     fig4 = []
-    for method, dim in (("fair", "2"), ("pfa", "3")):
-        for cone in FIG4_CONES_DEG:
+    for cone in FIG4_CONES_DEG:  # cone by cone: both methods use the cone's gather
+        for method, dim in (("fair", "2"), ("pfa", "3")):
             args = ["--method", method, "--dim", dim, "--heldout-shots", str(FIG4_SHOT),
                     "--exclude-within", str(cone)]  # fmt: skip
             row = _estimate(gantry, args)
@@ -179,12 +200,16 @@ def run(out: Path) -> dict:
     skip = []
     for method in ("fair", "pfa"):
         for label, extra in (("skip", []), ("no skip", ["--diffuse-rms", "0"])):
-            row = _estimate(diffuse, ["--method", method, *extra])
+            # Cold runs: the skip's saving in the gather and the fit both show.
+            row = _estimate(diffuse, ["--method", method, *extra], cache=False)
             skip.append({"label": f"{method} {label}", **row})
     _csv(out / "estimate_skip.csv", skip)
 
-    memory = [{"label": "pfa q2 spacing 2 px", **_estimate(gantry, ["--spacing-px", "2"])}]
-    memory.append({**next(r for r in methods if r["label"] == "pfa q2"), "label": "pfa q2 1 px"})
+    # Cold runs: peak memory with the photos and the gather in it.
+    memory = [
+        {"label": "pfa q2 spacing 2 px", **_estimate(gantry, ["--spacing-px", "2"], cache=False)},
+        {"label": "pfa q2 1 px", **_estimate(gantry, ["--method", "pfa"], cache=False)},
+    ]
     _csv(out / "estimate_memory.csv", memory)
 
     _print("methods, simulated gantry, true geometry", methods, keys)

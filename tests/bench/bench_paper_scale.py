@@ -29,7 +29,7 @@ def run(out: Path) -> dict:
     fresh = not (folder / "session" / "ground_truth" / "cameras.json").is_file()
     session = _capture(folder, num_shots=str(SHOTS), object_triangles=str(TRIANGLES))
     capture_s = time.perf_counter() - t0 if fresh else None
-    result = _estimate(session, ARGS)
+    result = _estimate(session, ARGS, cache=False)  # every phase measured, nothing kept
     report = json.loads((session / "estimate" / result["run"] / "report.json").read_text())
     row = {
         "photos": SHOTS,

@@ -42,7 +42,7 @@ def _run(session: Path, extra: list[str], spacing: str) -> dict:
     if spacing != "1":
         args += ["--spacing-px", spacing]
     load = round(os.getloadavg()[0], 2)
-    row = _estimate(session, args)
+    row = _estimate(session, args, cache=False)  # every run gathers: that is what scales
     report = json.loads((session / "estimate" / row["run"] / "report.json").read_text())
     seconds = report["seconds"]
     executor = report["executor"]

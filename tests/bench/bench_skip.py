@@ -5,6 +5,10 @@ saved and that the result did not change.
   register, merge, basemesh and estimate (PFA q2, true geometry), then every stage again
   with nothing changed: each rerun is an up-to-date check, and every output file keeps
   its sha256;
+- reused gather: PFA q2 on the same small session gathering afresh
+  (``--no-gather-cache``), then storing its gather, then starting from it
+  (``estimate._gather_cache``, what a run with another method does); ``slf.npz`` is
+  compared by sha256;
 - culled cameras: the data lumispheres of the default gantry (``bench_estimate``'s
   session, 105 photos, true mesh) chunk by chunk with and without dropping the cameras
   that see a whole chunk from behind (:func:`estimate._gather.backfacing_cameras`); the
@@ -93,7 +97,9 @@ def _unchanged_stages(session_path: Path) -> list[dict]:
         ("basemesh", lambda force: run_basemesh(session, force=force)),
         (
             "estimate",
-            lambda force: run_estimate(session, geometry="ground-truth", force=force, workers=1),
+            lambda force: run_estimate(
+                session, geometry="ground-truth", force=force, workers=1, gather_cache=False
+            ),
         ),
     ]
     rows = []
@@ -115,6 +121,37 @@ def _unchanged_stages(session_path: Path) -> list[dict]:
         })  # fmt: skip
         print(rows[-1], flush=True)
     return rows
+
+
+def _reused_gather(session_path: Path) -> dict:
+    """PFA q2 gathering afresh, storing its gather, and reusing it: seconds and sha256."""
+    from capture import Session
+    from estimate._stages import run_estimate
+
+    session = Session.open(session_path)
+    runs = {}
+    for label, cache in (("fresh", False), ("store", True), ("reuse", True)):
+        result = run_estimate(
+            session, geometry="ground-truth", force=True, workers=1, gather_cache=cache
+        )
+        slf = session.path(f"estimate/{result.summary['run']}/slf.npz")
+        runs[label] = (result.seconds, _sha(slf), result.summary["gather_cache"])
+    if [r[2] for r in runs.values()] != ["off", "stored", "reused"]:
+        raise RuntimeError(f"reused gather: expected off, stored, reused; found {runs}")
+    same = len({r[1] for r in runs.values()}) == 1
+    row = {
+        "skip": "reused gather (another run, same geometry and photos)",
+        "status_rerun": runs["reuse"][2],
+        "run_s": round(runs["fresh"][0], 2),
+        "skipped_s": round(runs["reuse"][0], 2),
+        "saved_s": round(runs["fresh"][0] - runs["reuse"][0], 2),
+        "result_changed": not same,
+        "detail": f"slf.npz sha256 {'identical' if same else 'DIFFERENT'} in all three; "
+        f"storing the gather cost {runs['store'][0] - runs['fresh'][0]:+.2f} s",
+        "load_avg_1min": _load(),
+    }
+    print(row, flush=True)
+    return row
 
 
 def _culled_cameras(gantry: Path) -> tuple[dict, dict]:
@@ -275,6 +312,7 @@ def run(out: Path) -> dict:
     if not list((gantry / "estimate").glob("pfa-q2-*-gt/report.json")):
         _estimate(gantry, ["--method", "pfa", "--dim", "2"])
     rows = _unchanged_stages(small)
+    rows.append(_reused_gather(small))
     rows += list(_culled_cameras(gantry))
     rows += _diffuse(out)
     lod = _lod_small(small, out)

@@ -26,6 +26,8 @@ ESTIMATE = dict(
     spacing_px=2.0,
     training_size=1500,
     force=True,
+    # Every run gathers on its own executor (a reused gather would compare nothing).
+    gather_cache=False,
 )
 
 

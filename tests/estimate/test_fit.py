@@ -424,6 +424,43 @@ def test_projection_onto_the_hull_is_the_exact_minimum(basis):
         assert energies[i] >= brute.min() - 0.05 * brute.min()  # the grid is 0.01 fine
 
 
+@pytest.mark.parametrize("q", [2, 3, 5, 7, 9])
+def test_the_active_set_simplex_qp_finds_the_enumerated_minimum(q):
+    from estimate._fit import ENUMERATE_MAX_Q, _simplex_qp, _simplex_qp_active_set
+    from estimate._fit import _simplex_qp_enumerated as enumerated
+
+    rng = np.random.default_rng(q)
+    n = 400
+    a = rng.normal(size=(n, q, max(1, q // 2)))
+    h = a @ a.transpose(0, 2, 1)  # rank deficient: optima on faces of every size
+    h[: n // 3] += 0.1 * np.eye(q)
+    dup = slice(n // 3, n // 2)  # two identical prototypes
+    h[dup, :, 1], h[dup, 1, :] = h[dup, :, 0], h[dup, 0, :]
+    g = rng.normal(size=(n, q))
+    c0 = 50.0 + 10.0 * np.abs(rng.normal(size=n))
+
+    def objective(beta):
+        quad = np.einsum("ni,nij,nj->n", beta, h, beta)
+        return quad - 2.0 * np.einsum("ni,ni->n", beta, g) + c0
+
+    beta, value, done = _simplex_qp_active_set(h, g, c0)
+    reference, _ = enumerated(h, g, c0)
+    assert np.all(done)
+    assert np.all(beta >= 0) and np.allclose(beta.sum(axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(objective(beta), objective(reference), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(value, objective(beta), rtol=0, atol=1e-9)
+    # Interior optima too (every index in the support), and vertices: not only edges.
+    sizes = np.count_nonzero(reference > 1e-9, axis=1)
+    assert sizes.min() == 1 and (q == 2 or sizes.max() >= 3)
+    # Above the enumeration limit _simplex_qp takes this path; a point it leaves
+    # unconverged (here: no iterations at all) is enumerated, so the answer is the same.
+    if q > ENUMERATE_MAX_Q:
+        _, _, none_done = _simplex_qp_active_set(h, g, c0, max_iterations=0)
+        assert not np.any(none_done)
+        fast, _ = _simplex_qp(h, g, c0)
+        np.testing.assert_allclose(objective(fast), objective(reference), rtol=0, atol=1e-9)
+
+
 # --------------------------------------------------------------------------------------
 # Hybrid: a codebook of subspaces (Sec. 7)
 

@@ -368,7 +368,7 @@ def test_cameras_of_another_schema_stop_the_estimate(broken, before, capsys):
 
 
 def test_a_light_field_of_another_schema_stops_the_renderer(broken, before, capsys):
-    [run_dir] = (broken / "estimate").iterdir()
+    [run_dir] = [p.parent for p in (broken / "estimate").glob("*/slf.npz")]
     path = run_dir / "slf.npz"
     with np.load(path) as data:
         arrays = dict(data)
