@@ -13,6 +13,7 @@ compared with it, and on simulated sessions with the exact radiance too.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import pickle
@@ -242,17 +243,36 @@ class _Spill:
     def scratch_array(self, name: str, shape: tuple, dtype) -> np.ndarray:
         """A disk-backed array (a large output, such as the faired values). The mapping
         outlives the removal of the folder (POSIX), so the field may be used after it."""
-        return np.lib.format.open_memmap(self.folder / f"{name}.npy", "w+", dtype, shape)
+        path = self.folder / f"{name}.npy"
+        with _scratch_write(path):
+            return np.lib.format.open_memmap(path, "w+", dtype, shape)
+
+
+@contextlib.contextmanager
+def _scratch_write(path: Path):
+    """An OSError while writing scratch file ``path`` (a full disk) as an EstimateError
+    naming it (a plain message: it crosses process boundaries from pool workers)."""
+    try:
+        yield
+    except OSError as exc:
+        code = errno.errorcode.get(exc.errno, "") if exc.errno is not None else ""
+        why = (exc.strerror or str(exc) or type(exc).__name__) + (f" ({code})" if code else "")
+        raise EstimateError(
+            f"{path}: cannot write: {why}; this run's scratch folder is removed and "
+            "nothing in the session was changed"
+        ) from None
 
 
 def _spill_put(folder, chunk: int, lumis: DataLumispheres) -> None:
-    np.savez(
-        Path(folder) / f"{chunk:04d}.npz",
-        offsets=lumis.offsets,
-        directions=lumis.directions,
-        colors=lumis.colors,
-        photo_ids=lumis.photo_ids,
-    )
+    path = Path(folder) / f"{chunk:04d}.npz"
+    with _scratch_write(path):
+        np.savez(
+            path,
+            offsets=lumis.offsets,
+            directions=lumis.directions,
+            colors=lumis.colors,
+            photo_ids=lumis.photo_ids,
+        )
 
 
 def _spill_get(folder, chunk: int) -> DataLumispheres:
@@ -291,18 +311,24 @@ class _ChunkContext:
         """Write the context for workers (photos decoded one at a time); its reference."""
         ctx = Path(folder) / "context"
         ctx.mkdir()
-        np.save(ctx / "positions.npy", grid.positions)
-        np.save(ctx / "normals.npy", grid.normals)
+
+        def save(name: str, array: np.ndarray) -> None:
+            with _scratch_write(ctx / name):
+                np.save(ctx / name, array)
+
+        save("positions.npy", grid.positions)
+        save("normals.npy", grid.normals)
         for j, ((intrinsics, _), path) in enumerate(zip(cameras, photo_paths, strict=True)):
-            np.save(ctx / f"photo-{j:04d}.npy", load_photo(path, intrinsics))
-            np.save(ctx / f"depth-{j:04d}.npy", depths[j])
+            save(f"photo-{j:04d}.npy", load_photo(path, intrinsics))
+            save(f"depth-{j:04d}.npy", depths[j])
         meta = {
             "cameras": cameras,
             "tolerance": tolerance,
             "diffuse_rms": diffuse_rms,
             "basis": basis,
         }
-        (ctx / "meta.pkl").write_bytes(pickle.dumps(meta, protocol=pickle.HIGHEST_PROTOCOL))
+        with _scratch_write(ctx / "meta.pkl"):
+            (ctx / "meta.pkl").write_bytes(pickle.dumps(meta, protocol=pickle.HIGHEST_PROTOCOL))
         return str(folder)
 
     @staticmethod

@@ -121,3 +121,47 @@ def test_a_full_disk_in_the_middle_of_a_record_leaves_a_torn_line_that_resume_re
     assert code == 0, err
     _complete(session)
     assert json.loads((session / "session.json").read_text())["stages"]["capture"]["status"] == "ok"
+
+
+class _NumpyOnFullDisk:
+    """``np`` for ``estimate._stages`` on a disk that fills: ``savez`` to a scratch file
+    of chunk ``chunk`` or later raises ENOSPC; everything else is numpy's."""
+
+    def __init__(self, chunk: int) -> None:
+        import numpy
+
+        self.numpy, self.chunk, self.hits = numpy, chunk, 0
+
+    def __getattr__(self, name):
+        return getattr(self.numpy, name)
+
+    def savez(self, path, *args, **kw):
+        import errno
+        import os
+        from pathlib import Path
+
+        name = Path(path).name
+        if ".spill-" in str(path) and name[:4].isdigit() and int(name[:4]) >= self.chunk:
+            self.hits += 1
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self.numpy.savez(path, *args, **kw)
+
+
+def test_a_full_disk_during_the_scratch_samples_names_the_file(broken, monkeypatch, capsys):
+    """The data lumispheres stream through a scratch folder in estimate/: a full disk
+    there stops the run naming the scratch file, leaves no scratch folder behind and
+    changes nothing in the session (before: a bare ENOSPC without a file name)."""
+    import estimate._stages
+
+    state = snapshot(broken), manifest(broken)
+    fake = _NumpyOnFullDisk(chunk=3)
+    monkeypatch.setattr(estimate._stages, "np", fake)
+    args = [broken, *ESTIMATE_ARGS, "--workers", "1", "--no-gather-cache", "--force"]
+    code, err = run(estimate_main, args, capsys)
+    assert fake.hits == 1
+    assert code == 1 and "data lumispheres chunk 3: " in err, err
+    assert "estimate/.spill-" in err and "0003.npz: cannot write" in err and FULL in err, err
+    assert "nothing in the session was changed" in err
+    monkeypatch.undo()
+    assert not list((broken / "estimate").glob(".spill-*"))
+    assert_nothing_lost(broken, *state)
