@@ -201,12 +201,6 @@ def discard(tmp: Path | None, estimate_dir: Path) -> None:
         root.rmdir()  # only when empty
 
 
-def store(estimate_dir: Path, key: str, spill_folder: Path, gathered: Gathered) -> Path | None:
-    """:func:`prepare` and :func:`commit` at once."""
-    tmp = prepare(estimate_dir, key, spill_folder, gathered)
-    return None if tmp is None else commit(tmp, key)
-
-
 def _link(src: Path, dst: Path) -> None:
     """A hard link (both sides stay valid when the other is removed); a copy where the
     file system has none."""
