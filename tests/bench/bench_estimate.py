@@ -10,7 +10,11 @@ BLAS thread, as ``make test``), so its peak resident memory is its own:
   it removed as well; fairing and PFA q = 3 at that view;
 - the diffuse skip: a purely diffuse material (specular 0, 320 x 240, 60 photos) with
   and without the median-only path (``--diffuse-rms 0``);
-- memory: PFA q = 2 at grid spacing 2 px and 1 px (3.6 times the grid points).
+- memory: PFA q = 2 at grid spacing 2 px and 1 px (3.6 times the grid points), in one
+  process (``--workers 1``).
+
+``peak_rss_mb`` is the estimate process's own high-water mark (VmHWM); with the default
+pool its workers' memory is not in it.
 
 The method runs share one gather (``estimate/.gather/``, the first run stores it, the
 others reuse it; the field is the same to the bit); the diffuse and memory runs gather
@@ -60,13 +64,31 @@ METHOD_RUNS = [
 FIG4_SHOT = 52  # a mid-elevation view of the default plan
 FIG4_CONES_DEG = [0, 10, 20]
 PEAK = "PEAK_RSS_KB"
-_CHILD = (
-    "import resource, sys\n"
-    "from estimate._cli import main\n"
-    "rc = main(sys.argv[1:])\n"
-    f"print('{PEAK}', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
-    "sys.exit(rc)\n"
+# The child's own peak resident memory: VmHWM, the high-water mark of the address space
+# that exec gave it. Not getrusage's ru_maxrss: Linux carries that over from the parent
+# across fork (or vfork) and exec, so every child of a runner that once held 2 GB
+# reported at least 2 GB (measured: a child of a 1 GB parent, 13 MB resident, reported
+# 981 MB). ru_maxrss only where /proc is missing.
+PEAK_SNIPPET = (
+    "def _peak_rss_kb():\n"
+    "    try:\n"
+    "        with open('/proc/self/status') as f:\n"
+    "            for line in f:\n"
+    "                if line.startswith('VmHWM:'):\n"
+    "                    return int(line.split()[1])\n"
+    "    except OSError:\n"
+    "        pass\n"
+    "    import resource\n"
+    "    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
 )
+_CHILD = "\n".join([
+    "import sys",
+    PEAK_SNIPPET,
+    "from estimate._cli import main",
+    "rc = main(sys.argv[1:])",
+    f"print('{PEAK}', _peak_rss_kb())",
+    "sys.exit(rc)",
+])  # fmt: skip
 
 
 def _capture(folder: Path, **overrides: str) -> Path:
@@ -205,11 +227,14 @@ def run(out: Path) -> dict:
             skip.append({"label": f"{method} {label}", **row})
     _csv(out / "estimate_skip.csv", skip)
 
-    # Cold runs: peak memory with the photos and the gather in it.
+    # Cold runs in one process (--workers 1): the peak with the photos, the gather and
+    # the fit all in it (elsewhere the pool's workers hold the chunks and are not counted).
+    one = ["--method", "pfa", "--workers", "1"]
     memory = [
-        {"label": "pfa q2 spacing 2 px", **_estimate(gantry, ["--spacing-px", "2"], cache=False)},
-        {"label": "pfa q2 1 px", **_estimate(gantry, ["--method", "pfa"], cache=False)},
-    ]
+        {"label": "pfa q2 spacing 2 px", **_estimate(gantry, [*one, "--spacing-px", "2"],
+                                                     cache=False)},
+        {"label": "pfa q2 1 px", **_estimate(gantry, one, cache=False)},
+    ]  # fmt: skip
     _csv(out / "estimate_memory.csv", memory)
 
     _print("methods, simulated gantry, true geometry", methods, keys)
