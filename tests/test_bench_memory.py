@@ -21,9 +21,9 @@ def _child_peak_mb(body: str = "") -> float:
 
 def test_a_child_does_not_report_its_parents_peak_memory():
     held = np.ones(400 * 2**20 // 8)  # 400 MB resident in this process while it starts
-    parent_peak_mb = (
-        int(next(x for x in open("/proc/self/status") if x.startswith("VmHWM:")).split()[1]) / 1024
-    )
+    here: dict = {}
+    exec(PEAK_SNIPPET, here)  # the same reading, in this process
+    parent_peak_mb = here["_peak_rss_kb"]() / 1024
     assert parent_peak_mb >= 400  # so an inherited figure would show
     # A bare interpreter needs some 10-20 MB; the parent's 400 MB must not appear.
     assert _child_peak_mb() < 100
