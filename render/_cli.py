@@ -89,6 +89,18 @@ def _edit_parser() -> argparse.ArgumentParser:
         help="rotate the environment about the world's x, y, z axes (degrees)",
     )
     p.add_argument(
+        "--keep-median",
+        action="store_true",
+        help="with --rotate-environment: leave the medians as photographed (the paper's "
+        "edit; default: relight them by a fitted irradiance of the normal)",
+    )
+    p.add_argument(
+        "--match-normals",
+        action="store_true",
+        help="with --rotate-environment, for an object of one material: each point takes "
+        "the view-dependent part of the point whose normal is nearest R^T n",
+    )
+    p.add_argument(
         "--deform",
         metavar="bend:K|twist:K",
         help="bend or twist the geometry by K degrees over the object's height (z up)",
@@ -107,6 +119,8 @@ def _edit(argv: list[str]) -> int:
             run=args.slf,
             bias_b=args.bias,
             rotate_deg=args.rotate_environment,
+            relight_median=not args.keep_median,
+            match_normals=args.match_normals,
             deform=args.deform,
         )
     except (EstimateError, CaptureError, RigError) as exc:

@@ -1,6 +1,21 @@
 """Editing a stored surface light field (Wood et al. 2000, Sec. 6): Perlin's bias on the
 lumisphere values and rotation of the environment. Each edit returns a new field; the
 stage writes it as a new run, never over the original.
+
+Beyond the paper, rotating the environment also relights the median (the "diffuse"
+map), which the paper's edit leaves as photographed: :func:`relit_medians` fits an
+irradiance function of the normal to the medians (order-2 spherical harmonics, the
+model of Ramamoorthi and Hanrahan 2001 for distant lighting) and scales each median by
+E(R^T n) / E(n). The ratio keeps a textured albedo; what it cannot move are shadows
+cast by the object on itself (measured in ``tests/bench/bench_edit.py``).
+
+For an object of one material, :func:`normal_matched` goes further: the radiance of a
+point with normal n under the rotated lights, seen from v, is that of a point with
+normal R^T n under the original lights, seen from R^T v; so each point takes the
+view-dependent part of the point whose normal is nearest R^T n (looked up, as in the
+paper, at R^T w~). This corrects what the paper's lookup cannot, a lobe whose shape
+depends on the angle to the normal (a microfacet lobe times n.l), but it moves a
+texture's highlights with the normals, so it is for uniform materials only (opt-in).
 """
 
 from __future__ import annotations
@@ -14,6 +29,8 @@ from scipy.spatial.transform import Rotation
 from capture import Session
 from capture._atomic import atomic_write_bytes, atomic_write_json
 from estimate import SurfaceLightField, read_slf_npz
+from estimate._field import _PER_POINT
+from rigs._color import linear_to_srgb, srgb_to_linear
 
 from ._scene import RenderError
 from ._views import find_slf
@@ -25,6 +42,10 @@ __all__ = [
     "deformed",
     "edit_session",
     "environment_rotation",
+    "fit_irradiance",
+    "irradiance_basis",
+    "normal_matched",
+    "relit_medians",
     "rotated",
 ]
 
@@ -73,6 +94,135 @@ def rotated(field: SurfaceLightField, rotation: np.ndarray) -> SurfaceLightField
     before = np.asarray(field.arrays.get("environment_rotation", np.eye(3)), np.float64)
     out.arrays["environment_rotation"] = np.asarray(rotation, np.float64) @ before
     return out
+
+
+def irradiance_basis(normals: np.ndarray) -> np.ndarray:
+    """The order-2 real spherical harmonics (unnormalised) at unit normals.
+
+    Parameters
+    ----------
+    normals : (n, 3) float, unit
+
+    Returns
+    -------
+    (n, 9) float64: 1, x, y, z, xy, yz, xz, x^2 - y^2, 3 z^2 - 1
+    """
+    x, y, z = np.asarray(normals, np.float64).T
+    return np.stack(
+        [np.ones_like(x), x, y, z, x * y, y * z, x * z, x * x - y * y, 3 * z * z - 1], axis=1
+    )
+
+
+# Huber weights at this many robust standard deviations: a highlight left in a median,
+# a cast shadow or a texture edge weighs less in the irradiance fit.
+_HUBER_K = 1.5
+
+
+def fit_irradiance(
+    normals: np.ndarray, medians_linear: np.ndarray, *, iterations: int = 6
+) -> np.ndarray:
+    """Least-squares irradiance (times a mean albedo) as a function of the normal.
+
+    Iteratively reweighted (Huber) so that the points a function of the normal cannot
+    explain (cast shadows, left-over highlights, texture) pull the fit less.
+
+    Parameters
+    ----------
+    normals : (n, 3) float, unit, world frame
+    medians_linear : (n, 3) float, linear RGB
+
+    Returns
+    -------
+    (9, 3) float64, coefficients of :func:`irradiance_basis` per channel
+    """
+    a = irradiance_basis(normals)
+    y = np.asarray(medians_linear, np.float64)
+    if len(a) < 2 * a.shape[1]:
+        raise RenderError(f"relight: expected at least {2 * a.shape[1]} points, found {len(a)}")
+    coef = np.linalg.lstsq(a, y, rcond=None)[0]
+    for _ in range(iterations):
+        residual = y - a @ coef
+        scale = 1.4826 * np.median(np.abs(residual), axis=0) + 1e-12
+        w = np.minimum(1.0, _HUBER_K * scale / np.maximum(np.abs(residual), 1e-15)).mean(axis=1)
+        coef = np.linalg.lstsq(a * w[:, None], y * w[:, None], rcond=None)[0]
+    return coef
+
+
+# Both fits are clamped below at this fraction of E's 99th percentile (the ratio of two
+# near-zero fits is noise): a median the lights barely reached brightens at most by
+# E(R^T n) / floor, a lit one darkens at most to floor / E(n), and the identity
+# rotation changes nothing. (Measured on the test's textured sphere: 0.0105 RMS against
+# 0.0110 with only the denominator clamped, 0.0118 with the floor added to both.)
+_IRRADIANCE_FLOOR = 0.05
+
+
+def relit_medians(field: SurfaceLightField, rotation: np.ndarray) -> tuple[SurfaceLightField, dict]:
+    """The field with every median scaled by E(R^T n) / E(n) (see the module docstring).
+
+    Parameters
+    ----------
+    field : SurfaceLightField
+    rotation : (3, 3) float, the environment's rotation R
+
+    Returns
+    -------
+    (SurfaceLightField, dict)
+        The relit field (the other arrays shared) and the fit's summary:
+        ``fit_rms_rel`` (the fit's RMS residual over the mean median), ``points``.
+    """
+    normals = np.asarray(field.normals, np.float64)
+    normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    medians = srgb_to_linear(field.medians_srgb / 255.0)
+    coef = fit_irradiance(normals, medians)
+    before = irradiance_basis(normals) @ coef
+    after = irradiance_basis(normals @ np.asarray(rotation, np.float64)) @ coef  # E(R^T n)
+    floor = _IRRADIANCE_FLOOR * np.maximum(np.percentile(before, 99, axis=0), 1e-12)
+    relit = medians * np.maximum(after, floor) / np.maximum(before, floor)
+    out = copy.copy(field)
+    out.medians_srgb = np.round(np.clip(linear_to_srgb(np.clip(relit, 0, 1)), 0, 1) * 255).astype(
+        np.uint8
+    )
+    rms = float(np.sqrt(np.mean((medians - before) ** 2)))
+    summary = {"fit_rms_rel": round(rms / max(float(np.mean(medians)), 1e-12), 4),
+               "points": int(len(medians))}  # fmt: skip
+    return out, summary
+
+
+def normal_matched(
+    field: SurfaceLightField, rotation: np.ndarray
+) -> tuple[SurfaceLightField, dict]:
+    """Each point's view-dependent data taken from the point whose normal is nearest
+    R^T n (see the module docstring; medians and normals stay the point's own).
+
+    Parameters
+    ----------
+    field : SurfaceLightField
+    rotation : (3, 3) float, the environment's rotation R
+
+    Returns
+    -------
+    (SurfaceLightField, dict)
+        The field (its per-point rows and ``diffuse`` bits re-indexed) and the match
+        summary: ``median_deg``, ``p95_deg``, ``max_deg``, the angle between R^T n and
+        the normal found.
+    """
+    from scipy.spatial import cKDTree
+
+    normals = np.asarray(field.normals, np.float64)
+    normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    chord, source = cKDTree(normals).query(normals @ np.asarray(rotation, np.float64))
+    angle_deg = np.degrees(2 * np.arcsin(np.clip(chord / 2, 0, 1)))
+    diffuse = field.diffuse[source]
+    rows = field._row[source[~diffuse]]  # the source rows of the new active points
+    out = SurfaceLightField(
+        field.method, field.subdivision, field.normals, field.medians_srgb, diffuse,
+        {k: (v[rows] if k in _PER_POINT else v) for k, v in field.arrays.items()},
+        dict(field.settings),
+    )  # fmt: skip
+    summary = {"median_deg": round(float(np.median(angle_deg)), 3),
+               "p95_deg": round(float(np.percentile(angle_deg, 95)), 3),
+               "max_deg": round(float(angle_deg.max()), 3)}  # fmt: skip
+    return out, summary
 
 
 def parse_deformation(text: str) -> tuple[str, float]:
@@ -188,9 +338,15 @@ def edit_session(
     run: str | None = None,
     bias_b: float | None = None,
     rotate_deg=None,
+    relight_median: bool = True,
+    match_normals: bool = False,
     deform: str | None = None,
 ) -> str:
     """Apply the edits to ``estimate/RUN/slf.npz`` and write ``estimate/RUN-edit-.../``.
+
+    ``relight_median`` (with ``rotate_deg``): also relight the medians
+    (:func:`relit_medians`); False keeps them, as the paper's edit does.
+    ``match_normals`` (with ``rotate_deg``, uniform materials): :func:`normal_matched`.
 
     Returns
     -------
@@ -200,16 +356,26 @@ def edit_session(
         raise RenderError(
             "edit: nothing to do; give --bias B, --rotate-environment AX,AY,AZ or --deform"
         )
+    if match_normals and rotate_deg is None:
+        raise RenderError("edit: --match-normals needs --rotate-environment AX,AY,AZ")
     deformation = parse_deformation(deform) if deform is not None else None
     name, path = find_slf(session, run)
     field, geometry = read_slf_npz(path)
-    parts = []
+    parts, relight, matched = [], None, None
     if bias_b is not None:
         field = biased(field, float(bias_b))
         parts.append(f"bias{bias_b:g}")
     if rotate_deg is not None:
-        field = rotated(field, environment_rotation(rotate_deg))
+        turn = environment_rotation(rotate_deg)
+        field = rotated(field, turn)
         parts.append("rot" + "_".join(f"{a:g}" for a in rotate_deg))
+        if match_normals:
+            field, matched = normal_matched(field, turn)
+            parts.append("matched")
+        if relight_median:
+            field, relight = relit_medians(field, turn)
+        else:
+            parts.append("keepmedian")
     if deformation is not None:
         field, geometry = deformed(field, geometry, *deformation)
         parts.append(f"{deformation[0]}{deformation[1]:g}")
@@ -226,6 +392,8 @@ def edit_session(
         out_dir / "edit.json",
         {"schema": 1, "source": name, "bias": bias_b,
          "rotate_environment_deg": None if rotate_deg is None else list(rotate_deg),
+         "median_relit": relight,
+         "normals_matched": matched,
          "deform": deform,
          "settings": settings},
     )  # fmt: skip

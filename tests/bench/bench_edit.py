@@ -14,13 +14,23 @@ captures and estimates are run first. At each
 held-out pose of the run's report: the exact radiance of the rotated world (pixel
 centres, no noise) against the edited field's render, over the object's interior
 pixels, 8-bit sRGB, pooled; beside it the unedited field against the rotated world
-(what the edit gains) and against the original world (the field's own accuracy, the
-edit's ceiling). Writes ``edit.csv``.
+(what the edit gains) and against the original world (the field's own accuracy).
+
+The edit as ``slf-render edit`` makes it relights the medians (``render._edit.
+relit_medians``); the paper's edit keeps them (``--keep-median``); ``--match-normals``
+(``render._edit.normal_matched``, for one material) takes each point's view-dependent
+part from the point whose normal is nearest R^T n; all three are columns. Two
+bounds go beside them, with a perfect field in place of the estimate: the world's own
+radiance looked up at the rotated reflected direction (what the paper's edit gives at
+best: a GGX lobe is not a function of the reflected direction alone, and the diffuse
+shading and the cast shadows do not turn), and the same with the diffuse part exactly
+relit (what a perfect median relight could add). Writes ``edit.csv``.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from pathlib import Path
 
@@ -94,13 +104,41 @@ def _pooled(pairs) -> float:
     return round(float(10 * np.log10(255.0**2 / (sq / n))), 2)
 
 
+def _perfect_field(world, turned, intrinsics, pose, mask, gain, turn):
+    """sRGB (k, 3) at the ``mask`` pixels of a perfect field under the edit: the paper's
+    (the original world's radiance towards v', the view whose reflection is R^T w~) and
+    with the diffuse part exactly relit (``turned`` is the world with rotated lights)."""
+    from estimate._views import to_srgb8
+    from rigs.sim._camera import _cached_rays
+
+    rays = _cached_rays(intrinsics, 1, None).reshape(-1, 3) @ pose[:3, :3].T
+    sel = mask.reshape(-1)
+    rays = rays[sel]
+    hits = world.cast_rays(np.broadcast_to(pose[:3, 3], rays.shape), rays)
+    g, p, x = hits.geometry_ids, hits.primitive_ids, hits.points
+    n = world.normals(g, p, x)
+    v = -rays
+    w = 2 * np.einsum("ij,ij->i", n, v)[:, None] * n - v
+    w = w @ turn  # rows R^T w
+    v2 = 2 * np.einsum("ij,ij->i", n, w)[:, None] * n - w
+    paper = world.shade(g, p, x, v2)
+
+    def diffuse(wd):
+        out = copy.copy(wd)
+        out.material = dataclasses.replace(wd.material, specular=0.0)
+        return out.shade(g, p, x, v)
+
+    relit = paper - diffuse(world) + diffuse(turned)
+    return to_srgb8(paper * gain), to_srgb8(relit * gain)
+
+
 def run(out: Path) -> dict:
     from capture import Session
     from estimate import read_slf_npz
     from estimate._stages import GT_CAMERAS, _cameras, _interior, scene_occluders
     from estimate._views import to_srgb8
     from render import SlfScene
-    from render._edit import environment_rotation, rotated
+    from render._edit import environment_rotation, normal_matched, relit_medians, rotated
     from rigs import load_rig
     from rigs.sim import SimCamera, build_world
     from tests.bench.bench_estimate import _estimate
@@ -108,7 +146,9 @@ def run(out: Path) -> dict:
     turn = environment_rotation(ANGLES_DEG)
     rows = []
     print(f"\nedit --rotate-environment {ANGLES_DEG} against the world with rotated lights")
-    print("run | edited vs rotated | unedited vs rotated | unedited vs original")
+    print("run | edited | paper's edit | --match-normals | unedited vs rotated | "
+          "unedited vs original | "
+          "perfect field, paper's edit | perfect field, relit")  # fmt: skip
     for label, world_name, name, args in RUNS:
         session_path = _session(out, world_name)
         session = Session.open(session_path)
@@ -125,13 +165,18 @@ def run(out: Path) -> dict:
         field, geometry = read_slf_npz(session.path(f"estimate/{name}/slf.npz"))
         occluders = scene_occluders(session, "ground-truth", None)
         plain = SlfScene(field, geometry, occluders)
-        edited = SlfScene(rotated(field, turn), geometry, occluders)
+        paper_edit = SlfScene(rotated(field, turn), geometry, occluders)
+        relit = relit_medians(rotated(field, turn), turn)[0]
+        edited = SlfScene(relit, geometry, occluders)
+        matched = SlfScene(normal_matched(relit, turn)[0], geometry, occluders)
         centre, _ = plain.centre_and_radius()
         turned = copy.copy(world)  # the same world, its lights rotated about the centre
         turned._light_positions = (world._light_positions - centre) @ turn.T + centre
         report = json.loads(session.path(f"estimate/{name}/report.json").read_text())
-        acc = {"edited_vs_rotated_db": [], "unedited_vs_rotated_db": [],
-               "unedited_vs_original_db": []}  # fmt: skip
+        acc = {"edited_vs_rotated_db": [], "paper_edit_vs_rotated_db": [],
+               "matched_normals_vs_rotated_db": [],
+               "unedited_vs_rotated_db": [], "unedited_vs_original_db": [],
+               "perfect_field_paper_edit_db": [], "perfect_field_relit_db": []}  # fmt: skip
         for view in report["views"]:
             intrinsics, pose = cameras[shots.index(view["shot"])]
 
@@ -144,19 +189,26 @@ def run(out: Path) -> dict:
             rotated_truth, m1 = truth(turned)
             original_truth, m2 = truth(world)
             a, b = edited.render(intrinsics, pose), plain.render(intrinsics, pose)
+            c = paper_edit.render(intrinsics, pose)
+            m = matched.render(intrinsics, pose)
             mask = _interior(b.object_mask) & m1 & m2
-            for key, frame, target in (
-                ("edited_vs_rotated_db", a, rotated_truth),
-                ("unedited_vs_rotated_db", b, rotated_truth),
-                ("unedited_vs_original_db", b, original_truth),
+            bounds = _perfect_field(world, turned, intrinsics, truth_poses[view["shot"]],
+                                    mask, exposure, turn)  # fmt: skip
+            for key, values, target in (
+                ("edited_vs_rotated_db", to_srgb8(a.linear)[mask], rotated_truth),
+                ("paper_edit_vs_rotated_db", to_srgb8(c.linear)[mask], rotated_truth),
+                ("matched_normals_vs_rotated_db", to_srgb8(m.linear)[mask], rotated_truth),
+                ("unedited_vs_rotated_db", to_srgb8(b.linear)[mask], rotated_truth),
+                ("unedited_vs_original_db", to_srgb8(b.linear)[mask], original_truth),
+                ("perfect_field_paper_edit_db", bounds[0], rotated_truth),
+                ("perfect_field_relit_db", bounds[1], rotated_truth),
             ):
-                d = to_srgb8(frame.linear)[mask].astype(np.float64) - target[mask]
+                d = values.astype(np.float64) - target[mask]
                 acc[key].append((float(np.sum(d**2)) / 3.0, int(mask.sum())))
         row = {"label": label, "world": world_name, "run": name,
                **{k: _pooled(v) for k, v in acc.items()}}  # fmt: skip
         rows.append(row)
-        print(f"{label} | {row['edited_vs_rotated_db']} | {row['unedited_vs_rotated_db']} | "
-              f"{row['unedited_vs_original_db']}", flush=True)  # fmt: skip
+        print(label, "|", " | ".join(str(v) for v in list(row.values())[3:]), flush=True)
     keys = list(rows[0])
     (out / "edit.csv").write_text(
         "\n".join([",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]) + "\n"

@@ -92,3 +92,93 @@ def test_deformation_arguments_are_checked():
     for bad in ("bend", "wave:3", "twist:x"):
         with pytest.raises(RenderError, match="--deform: expected bend:K or twist:K"):
             parse_deformation(bad)
+
+
+def _lit_medians(normals, albedo, light_dirs, ambient=0.02):
+    """Lambertian radiance under distant lights (rows of ``light_dirs``, unit) plus
+    ambient: the exact medians of a textured diffuse object."""
+    cosines = np.maximum(normals @ np.asarray(light_dirs).T, 0.0).sum(axis=1, keepdims=True)
+    return albedo * (ambient + 0.3 * cosines)
+
+
+def test_relit_medians_follow_the_rotated_lights_and_keep_the_texture():
+    from estimate import SurfaceLightField
+    from render._edit import relit_medians
+    from rigs._color import linear_to_srgb, srgb_to_linear
+
+    rng = np.random.default_rng(11)
+    n = 20000
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    albedo = rng.uniform(0.2, 0.9, (n, 3))  # a texture the ratio must keep
+    lights = np.array([[0.5, -0.3, 0.81], [-0.7, 0.45, 0.55]])
+    lights /= np.linalg.norm(lights, axis=1, keepdims=True)
+    medians = _lit_medians(normals, albedo, lights)
+    # A tenth of the points carry a left-over highlight the robust fit must not follow.
+    spots = rng.random(n) < 0.1
+    photographed = medians + spots[:, None] * 0.3
+    srgb = np.round(linear_to_srgb(np.clip(photographed, 0, 1)) * 255).astype(np.uint8)
+    field = SurfaceLightField("pfa", 2, normals.astype(np.float32), srgb, np.ones(n, bool),
+                              {"prototypes": np.zeros((3, 162, 3), np.float16),
+                               "coefficients": np.zeros((0, 3), np.uint8)})  # fmt: skip
+    turn = environment_rotation([0.0, 0.0, 30.0])
+    relit, summary = relit_medians(field, turn)
+    truth = _lit_medians(normals, albedo, lights @ turn.T)  # lights at R l
+    got = srgb_to_linear(relit.medians_srgb / 255.0)
+    clean = ~spots
+    err_relit = np.sqrt(np.mean((got - truth)[clean] ** 2))
+    err_kept = np.sqrt(np.mean((medians - truth)[clean] ** 2))
+    # Measured: 0.0107 against 0.0254; the rest is order-2 harmonics missing the
+    # terminator's kink (the same with no highlights; 0.0129 with them and no
+    # reweighting).
+    assert err_relit < 0.5 * err_kept, (err_relit, err_kept)
+    assert summary["points"] == n and 0 < summary["fit_rms_rel"] < 1
+    assert field.medians_srgb is srgb and np.array_equal(field.medians_srgb, srgb)
+    # No rotation, no change (within the 8-bit step).
+    same, _ = relit_medians(field, np.eye(3))
+    assert np.abs(same.medians_srgb.astype(int) - srgb).max() <= 1
+
+
+def test_normal_matching_takes_the_rotated_normals_data_and_renders_it_exactly():
+    """On a ring of normals that a 30-degree turn about z maps onto itself, each point's
+    edited radiance towards v is the source point's (normal R^T n) towards R^T v."""
+    from estimate import LumisphereBasis, SurfaceLightField
+    from render._edit import normal_matched
+
+    rng = np.random.default_rng(5)
+    azimuth = np.radians(np.arange(0, 360, 10.0))
+    elevation = np.radians(25.0)
+    normals = np.stack([np.cos(azimuth) * np.cos(elevation),
+                        np.sin(azimuth) * np.cos(elevation),
+                        np.full_like(azimuth, np.sin(elevation))], axis=1)  # fmt: skip
+    n = len(normals)
+    diffuse = rng.random(n) < 0.3
+    a = int((~diffuse).sum())
+    basis = LumisphereBasis.build(2)
+    field = SurfaceLightField(
+        # Bright medians and small residuals: no radiance clipped at 0.
+        "pfa", 2, normals.astype(np.float32), rng.integers(230, 256, (n, 3)).astype(np.uint8),
+        diffuse, {"prototypes": rng.normal(0, 0.1, (3, basis.num_vertices, 3)).astype(np.float16),
+                  "coefficients": rng.integers(1, 256, (a, 3)).astype(np.uint8)},
+    )  # fmt: skip
+    turn = environment_rotation([0.0, 0.0, 30.0])
+    edited, summary = normal_matched(rotated(field, turn), turn)
+    assert summary["max_deg"] < 1e-3
+    source = (np.arange(n) - 3) % n  # R^T n_i: the normal 30 degrees back
+    np.testing.assert_array_equal(edited.diffuse, diffuse[source])
+    np.testing.assert_array_equal(edited.medians_srgb, field.medians_srgb)  # its own
+    # Radiance minus the median: the view-dependent part, the source point's.
+    view = rng.normal(size=(n, 3))
+    view = view / np.linalg.norm(view, axis=1, keepdims=True)
+    from rigs._color import srgb_to_linear
+
+    own = srgb_to_linear(field.medians_srgb / 255.0)
+    got = edited.evaluate(basis, np.arange(n), view) - own
+    expected = field.evaluate(basis, source, view @ turn) - own[source]  # rows R^T v
+    lit = ~diffuse[source]
+    np.testing.assert_allclose(got[lit], expected[lit], atol=2e-3)
+    assert np.abs(got[~lit]).max() < 1e-6  # a diffuse source: the median alone
+    with pytest.raises(RenderError, match="--match-normals needs --rotate-environment"):
+        from render._edit import edit_session
+
+        edit_session(None, match_normals=True, bias_b=0.6)

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from estimate import run_estimate
+from estimate import read_slf_npz, run_estimate
 from render._cli import main as render_main
 from rigs import load_rig
 
@@ -120,6 +120,25 @@ def test_edit_writes_a_new_run_and_never_touches_the_original(estimated, capsys)
     assert render_main(argv) == 1  # a second edit of the same name would overwrite
     assert "exists; an edit never overwrites a run" in capsys.readouterr().err
     assert hashlib.sha256(original.read_bytes()).hexdigest() == digest
+    # The medians were relit by default; --keep-median leaves them as photographed.
+    assert render_main(argv + ["--keep-median"]) == 0
+    kept = f"{run}-edit-rot0_0_30-keepmedian"
+    source, _ = read_slf_npz(original)
+    relit, _ = read_slf_npz(session.path(f"estimate/{new}/slf.npz"))
+    unlit, _ = read_slf_npz(session.path(f"estimate/{kept}/slf.npz"))
+    assert np.array_equal(unlit.medians_srgb, source.medians_srgb)
+    assert not np.array_equal(relit.medians_srgb, source.medians_srgb)
+    edit = json.loads(session.path(f"estimate/{new}/edit.json").read_text())
+    assert edit["median_relit"]["points"] == source.num_points
+    assert (
+        json.loads(session.path(f"estimate/{kept}/edit.json").read_text())["median_relit"] is None
+    )
+    # For one material: the view-dependent part from the point with the turned normal.
+    assert render_main(argv + ["--match-normals"]) == 0
+    matched = json.loads(
+        session.path(f"estimate/{run}-edit-rot0_0_30-matched/edit.json").read_text()
+    )["normals_matched"]
+    assert 0 <= matched["median_deg"] <= matched["p95_deg"] <= matched["max_deg"] < 180
     # The edited run renders, at the source report's held-out views.
     assert render_main([str(session.root), "--slf", new, "--heldout"]) == 0
     rendered = json.loads(session.path(f"render/{new}/render.json").read_text())
