@@ -49,8 +49,12 @@ lint: setup
 # anything else was running (measured: FQ training 88 s against 11 s).
 export OPENBLAS_NUM_THREADS ?= 1
 
+# Two test processes (pytest-xdist, whole files to a process so module fixtures are built
+# once), then the wall-clock tests alone, so that the other process's load cannot skew them.
+TEST_WORKERS ?= 2
 test: setup test-deps lint
-	$(PY) -m pytest -q tests --ignore=tests/bench
+	$(PY) -m pytest -q tests --ignore=tests/bench -m "not timing" -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -q tests --ignore=tests/bench -m timing
 
 bench: setup
 	$(PY) -m tests.bench

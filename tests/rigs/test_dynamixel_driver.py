@@ -30,6 +30,10 @@ from rigs.dynamixel import (
 )
 from rigs.dynamixel import control_table as ct
 
+# Wall-clock assertions (emulated baud rates, move times): `make test` runs these files
+# on their own after the parallel part, so another test's load cannot skew them.
+pytestmark = pytest.mark.timing
+
 BAUD = 1_000_000
 TICK_DEG = 360.0 / ct.TICKS_PER_REV
 

@@ -41,6 +41,10 @@ from rigs.dynamixel import (
 from rigs.dynamixel import control_table as ct
 from rigs.sim import move_duration_s
 
+# Wall-clock assertions (emulated baud rates, move times): `make test` runs these files
+# on their own after the parallel part, so another test's load cannot skew them.
+pytestmark = pytest.mark.timing
+
 BAUD = 1_000_000
 STUFFED_GOAL = -131073  # 0xFFFDFFFF: little-endian bytes FF FF FD FF
 

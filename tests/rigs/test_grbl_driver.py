@@ -25,6 +25,10 @@ from rigs.grbl import (
     open_grbl_axes,
 )
 
+# Wall-clock assertions (emulated baud rates, move times): `make test` runs these files
+# on their own after the parallel part, so another test's load cannot skew them.
+pytestmark = pytest.mark.timing
+
 # Azimuth on X, direct drive: the home switch at +180 deg, so the travel [-180, 180] deg is
 # motor [-360, 0]. Elevation on Y through a 3:1 reduction, home switch at +80 deg: [5, 80]
 # deg is motor [-225, 0]. Fast, so that the tests are short.

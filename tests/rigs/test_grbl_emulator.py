@@ -11,6 +11,10 @@ import serial
 from rigs.grbl import GrblEmulator, GrblFaults, block_duration_s, parse_status
 from rigs.grbl._emulator import _NOISE
 
+# Wall-clock assertions (emulated baud rates, move times): `make test` runs these files
+# on their own after the parallel part, so another test's load cannot skew them.
+pytestmark = pytest.mark.timing
+
 # X: 360 deg/s, 3600 deg/s^2; Y: 120 deg/s, 1200 deg/s^2; homing seek 120 deg/s (fast
 # moves keep the tests short).
 FAST = {110: 21600.0, 111: 7200.0, 120: 3600.0, 121: 1200.0, 25: 7200.0}

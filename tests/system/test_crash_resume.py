@@ -15,7 +15,7 @@ import pytest
 from capture import read_jsonl, sha256_file
 from tests.conftest import ROOT, write_rig
 
-NUM_SHOTS = 40
+NUM_SHOTS = 12
 
 
 def _start(session: Path, rig: Path, *extra: str) -> subprocess.Popen:

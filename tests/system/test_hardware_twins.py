@@ -19,6 +19,10 @@ from rigs.dynamixel import control_table as ct
 from rigs.grbl import GrblFaults
 from tests.conftest import SMALL, write_rig
 
+# Wall-clock assertions (emulated baud rates, move times): `make test` runs these files
+# on their own after the parallel part, so another test's load cannot skew them.
+pytestmark = pytest.mark.timing
+
 SMALL_NO_SCAN = {k: v for k, v in SMALL.items() if not k.startswith("grid")}
 
 
