@@ -99,6 +99,7 @@ from itertools import combinations
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
+import scipy.sparse.linalg
 
 from ._lumisphere import EstimateError, LumisphereBasis
 
@@ -1171,25 +1172,53 @@ def _update_prototypes(
                 gram_sum[:, kq, lq] += weighted_sum(inv * coef[:, kq] * coef[:, lq], gram_keep)
             rhs_sum[:, kq] += weighted_sum(inv * coef[:, kq], rhs_keep).reshape(nb, v, 3)
         np.add.at(outer_sum, slot[keep], coef[:, :, None] * coef[:, None, :])
-    thin = lam * basis.thin_gram.toarray()
-    spring = np.kron(np.eye(q) - 1.0 / q, np.eye(v)) * (mu / v)
+    # M is sparse: a vertex couples only to the vertices of its triangles (G) and of its
+    # 2-ring (the thin-plate term), so it is assembled and factorised sparse. At s = 4
+    # and Q = 3 (QV = 3078) that is milliseconds where a dense Cholesky is seconds.
+    thin = sp.csr_matrix(lam * basis.thin_gram)
+    spring = sp.kron(sp.csr_matrix(np.eye(q) - 1.0 / q), sp.identity(v), format="csr") * (mu / v)
+    rows, cols, half = _pair_layout(basis)
     for j, s in enumerate(which):
-        blocks = np.zeros((q, q, v, v))
+        grid = [[None] * q for _ in range(q)]
         for kq in range(q):
             for lq in range(kq, q):
-                blocks[kq, lq] = _pairs_to_dense(gram_sum[j, kq, lq], basis)
-                blocks[lq, kq] = blocks[kq, lq]
-        system = blocks.transpose(0, 2, 1, 3).reshape(dim, dim)
-        system += np.kron(outer_sum[j], thin) + member_count[s] * spring
+                data = np.concatenate([gram_sum[j, kq, lq], gram_sum[j, kq, lq][half]])
+                block = sp.csr_matrix((data * _pair_weight(basis), (rows, cols)), shape=(v, v))
+                grid[kq][lq] = block
+                grid[lq][kq] = block
+        system = sp.bmat(grid, format="csr")
+        system = system + sp.kron(sp.csr_matrix(outer_sum[j]), thin, format="csr")
+        system = system + member_count[s] * spring
         x_old = prototypes[s].reshape(dim, 3)
         residual = rhs_sum[j].reshape(dim, 3) - system @ x_old
-        system[np.diag_indices(dim)] += 1e-10 * np.trace(system) / dim + 1e-300
+        ridge = 1e-10 * system.diagonal().sum() / dim + 1e-300
+        system = (system + ridge * sp.identity(dim, format="csr")).tocsc()
         try:
-            step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(system), residual)
-        except np.linalg.LinAlgError:
-            step = scipy.linalg.lstsq(system, residual)[0]
+            step = scipy.sparse.linalg.splu(system, permc_spec="MMD_AT_PLUS_A").solve(residual)
+            if not np.all(np.isfinite(step)):
+                raise RuntimeError("non-finite step")
+        except RuntimeError:  # exactly singular: least squares, as the dense path did
+            step = scipy.linalg.lstsq(system.toarray(), residual)[0]
         new[s] = (x_old + step).reshape(q, v, 3)
     return new
+
+
+def _pair_layout(basis: LumisphereBasis) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows and columns of a symmetric (V, V) matrix stored on vertex pairs, as
+    :func:`_pairs_to_dense` lays it out: each pair (a, b) at (a, b), and the off-diagonal
+    ones again at (b, a) (``half`` selects those)."""
+    pairs = basis.vertex_pairs
+    half = np.flatnonzero(pairs[:, 0] != pairs[:, 1])
+    rows = np.concatenate([pairs[:, 0], pairs[half, 1]])
+    cols = np.concatenate([pairs[:, 1], pairs[half, 0]])
+    return rows, cols, half
+
+
+def _pair_weight(basis: LumisphereBasis) -> np.ndarray:
+    """The factor of each entry of :func:`_pair_layout`: 1 on the diagonal, 1/2 off it."""
+    pairs = basis.vertex_pairs
+    off = pairs[:, 0] != pairs[:, 1]
+    return np.concatenate([np.where(off, 0.5, 1.0), np.full(int(off.sum()), 0.5)])
 
 
 def _regular_simplex(q: int) -> np.ndarray:
