@@ -156,6 +156,12 @@ def fit_irradiance(
 _IRRADIANCE_FLOOR = 0.05
 
 
+def _unit_normals(field: SurfaceLightField) -> np.ndarray:
+    """(n, 3) float64, the field's grid normals (stored float32) renormalised."""
+    normals = np.asarray(field.normals, np.float64)
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+
+
 def relit_medians(field: SurfaceLightField, rotation: np.ndarray) -> tuple[SurfaceLightField, dict]:
     """The field with every median scaled by E(R^T n) / E(n) (see the module docstring).
 
@@ -170,8 +176,7 @@ def relit_medians(field: SurfaceLightField, rotation: np.ndarray) -> tuple[Surfa
         The relit field (the other arrays shared) and the fit's summary:
         ``fit_rms_rel`` (the fit's RMS residual over the mean median), ``points``.
     """
-    normals = np.asarray(field.normals, np.float64)
-    normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    normals = _unit_normals(field)
     medians = srgb_to_linear(field.medians_srgb / 255.0)
     coef = fit_irradiance(normals, medians)
     before = irradiance_basis(normals) @ coef
@@ -208,8 +213,7 @@ def normal_matched(
     """
     from scipy.spatial import cKDTree
 
-    normals = np.asarray(field.normals, np.float64)
-    normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    normals = _unit_normals(field)
     chord, source = cKDTree(normals).query(normals @ np.asarray(rotation, np.float64))
     angle_deg = np.degrees(2 * np.arcsin(np.clip(chord / 2, 0, 1)))
     diffuse = field.diffuse[source]
