@@ -434,17 +434,6 @@ def _pair_products(prototypes: np.ndarray, basis: LumisphereBasis) -> np.ndarray
     return 0.5 * (prod + prod.transpose(0, 1, 3, 2))
 
 
-def _pairs_to_dense(values: np.ndarray, basis: LumisphereBasis) -> np.ndarray:
-    """(..., P) Gram values on vertex pairs -> (..., V, V) symmetric dense matrices."""
-    pairs = basis.vertex_pairs
-    v = basis.num_vertices
-    half = np.where(pairs[:, 0] == pairs[:, 1], 1.0, 0.5)
-    out = np.zeros(values.shape[:-1] + (v, v))
-    out[..., pairs[:, 0], pairs[:, 1]] = values * half
-    out[..., pairs[:, 1], pairs[:, 0]] = values * half
-    return out
-
-
 def _point_chunks(offsets: np.ndarray, *, max_samples: int, max_points: int):
     """Contiguous point ranges with at most ``max_samples`` rows (at least one point)."""
     n = len(offsets) - 1
@@ -1177,13 +1166,13 @@ def _update_prototypes(
     # and Q = 3 (QV = 3078) that is milliseconds where a dense Cholesky is seconds.
     thin = sp.csr_matrix(lam * basis.thin_gram)
     spring = sp.kron(sp.csr_matrix(np.eye(q) - 1.0 / q), sp.identity(v), format="csr") * (mu / v)
-    rows, cols, half = _pair_layout(basis)
+    rows, cols, half, weight = _pair_layout(basis)
     for j, s in enumerate(which):
         grid = [[None] * q for _ in range(q)]
         for kq in range(q):
             for lq in range(kq, q):
                 data = np.concatenate([gram_sum[j, kq, lq], gram_sum[j, kq, lq][half]])
-                block = sp.csr_matrix((data * _pair_weight(basis), (rows, cols)), shape=(v, v))
+                block = sp.csr_matrix((data * weight, (rows, cols)), shape=(v, v))
                 grid[kq][lq] = block
                 grid[lq][kq] = block
         system = sp.bmat(grid, format="csr")
@@ -1203,22 +1192,22 @@ def _update_prototypes(
     return new
 
 
-def _pair_layout(basis: LumisphereBasis) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows and columns of a symmetric (V, V) matrix stored on vertex pairs, as
-    :func:`_pairs_to_dense` lays it out: each pair (a, b) at (a, b), and the off-diagonal
-    ones again at (b, a) (``half`` selects those)."""
+def _pair_layout(basis: LumisphereBasis):
+    """Where the Gram values stored on vertex pairs go in a symmetric (V, V) matrix.
+
+    Returns
+    -------
+    rows, cols : (P + E,) int, each pair (a, b) at (a, b), then the E off-diagonal pairs
+        again at (b, a)
+    half : (E,) int, the indices of the off-diagonal pairs (their values are repeated)
+    weight : (P + E,) float, the factor of each entry: 1 on the diagonal, 1/2 off it
+    """
     pairs = basis.vertex_pairs
     half = np.flatnonzero(pairs[:, 0] != pairs[:, 1])
     rows = np.concatenate([pairs[:, 0], pairs[half, 1]])
     cols = np.concatenate([pairs[:, 1], pairs[half, 0]])
-    return rows, cols, half
-
-
-def _pair_weight(basis: LumisphereBasis) -> np.ndarray:
-    """The factor of each entry of :func:`_pair_layout`: 1 on the diagonal, 1/2 off it."""
-    pairs = basis.vertex_pairs
-    off = pairs[:, 0] != pairs[:, 1]
-    return np.concatenate([np.where(off, 0.5, 1.0), np.full(int(off.sum()), 0.5)])
+    weight = np.where(rows == cols, 1.0, 0.5)
+    return rows, cols, half, weight
 
 
 def _regular_simplex(q: int) -> np.ndarray:

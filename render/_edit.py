@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 from capture import Session
 from capture._atomic import atomic_write_bytes, atomic_write_json
 from estimate import SurfaceLightField, read_slf_npz
-from estimate._field import _PER_POINT
+from estimate._field import _PER_POINT, _encode_unit
 from rigs._color import linear_to_srgb, srgb_to_linear
 
 from ._scene import RenderError
@@ -151,8 +151,9 @@ def fit_irradiance(
 # Both fits are clamped below at this fraction of E's 99th percentile (the ratio of two
 # near-zero fits is noise): a median the lights barely reached brightens at most by
 # E(R^T n) / floor, a lit one darkens at most to floor / E(n), and the identity
-# rotation changes nothing. (Measured on the test's textured sphere: 0.0105 RMS against
-# 0.0110 with only the denominator clamped, 0.0118 with the floor added to both.)
+# rotation changes nothing. (Measured on the test's textured sphere without its
+# highlights: 0.0105 RMS against 0.0110 with only the denominator clamped, 0.0118 with
+# the floor added to both.)
 _IRRADIANCE_FLOOR = 0.05
 
 
@@ -184,9 +185,7 @@ def relit_medians(field: SurfaceLightField, rotation: np.ndarray) -> tuple[Surfa
     floor = _IRRADIANCE_FLOOR * np.maximum(np.percentile(before, 99, axis=0), 1e-12)
     relit = medians * np.maximum(after, floor) / np.maximum(before, floor)
     out = copy.copy(field)
-    out.medians_srgb = np.round(np.clip(linear_to_srgb(np.clip(relit, 0, 1)), 0, 1) * 255).astype(
-        np.uint8
-    )
+    out.medians_srgb = _encode_unit(linear_to_srgb(np.clip(relit, 0.0, 1.0)))  # as stored
     rms = float(np.sqrt(np.mean((medians - before) ** 2)))
     summary = {"fit_rms_rel": round(rms / max(float(np.mean(medians)), 1e-12), 4),
                "points": int(len(medians))}  # fmt: skip

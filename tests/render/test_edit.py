@@ -143,7 +143,7 @@ def test_normal_matching_takes_the_rotated_normals_data_and_renders_it_exactly()
     """On a ring of normals that a 30-degree turn about z maps onto itself, each point's
     edited radiance towards v is the source point's (normal R^T n) towards R^T v."""
     from estimate import LumisphereBasis, SurfaceLightField
-    from render._edit import normal_matched
+    from render._edit import edit_session, normal_matched
 
     rng = np.random.default_rng(5)
     azimuth = np.radians(np.arange(0, 360, 10.0))
@@ -179,6 +179,4 @@ def test_normal_matching_takes_the_rotated_normals_data_and_renders_it_exactly()
     np.testing.assert_allclose(got[lit], expected[lit], atol=2e-3)
     assert np.abs(got[~lit]).max() < 1e-6  # a diffuse source: the median alone
     with pytest.raises(RenderError, match="--match-normals needs --rotate-environment"):
-        from render._edit import edit_session
-
         edit_session(None, match_normals=True, bias_b=0.6)
