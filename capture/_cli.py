@@ -168,11 +168,15 @@ class _StopOnInterrupt:
     (the engine's finally clauses still turn the motors off). Once the capture has
     returned (``finished``), further Ctrl-C are ignored until the handler is removed:
     there is nothing left to stop, and dying then would lose the exit code and the
-    resume hint."""
+    resume hint. ``restore=False`` (a process of its own) keeps the handler installed
+    after the ``with`` block too, up to the process's exit: restoring Python's default
+    there would let a Ctrl-C arriving between the report and the exit kill the process
+    (exit status -2 instead of 130; seen in make test)."""
 
-    def __init__(self):
+    def __init__(self, *, restore: bool = True):
         self.requested = False
         self.finished = False
+        self.restore = restore
         self._previous = None
 
     def __enter__(self):
@@ -181,7 +185,8 @@ class _StopOnInterrupt:
         return self
 
     def __exit__(self, *exc):
-        if self._previous is not None:
+        self.finished = True
+        if self._previous is not None and self.restore:
             signal.signal(signal.SIGINT, self._previous)
 
     def _handle(self, signum, frame):
@@ -200,9 +205,10 @@ class _StopOnInterrupt:
         return self.requested
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, *, own_process: bool = False) -> int:
     """Entry point; returns the exit code (0 ok, 1 error, 2 usage, 3 paused by a device
-    fault, 130 interrupted)."""
+    fault, 130 interrupted). ``own_process``: called by :func:`console`, which exits
+    right after (the Ctrl-C handler is then left installed)."""
     args = _parser().parse_args(argv)
     # Drivers log retried packets and other recoverable faults as warnings.
     logging.basicConfig(level=logging.WARNING, format="slf-capture: %(name)s: %(message)s")
@@ -221,7 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not args.rig:
         print("slf-capture: --rig is required for a capture run", file=sys.stderr)
         return 2
-    stop = _StopOnInterrupt()
+    stop = _StopOnInterrupt(restore=not own_process)
     # The handler stays installed while the outcome is reported, so a late second
     # Ctrl-C cannot kill the process between the stop and its message.
     with stop:
@@ -272,5 +278,10 @@ def _run_capture(args: argparse.Namespace, stop: _StopOnInterrupt) -> int:
     return 0
 
 
+def console() -> None:
+    """The ``slf-capture`` command: :func:`main` in a process of its own."""
+    sys.exit(main(own_process=True))
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

@@ -141,3 +141,23 @@ def test_late_second_interrupt_after_the_capture_returned_is_ignored():
         stop._handle(signal.SIGINT, None)  # second, mid-capture: stop at once
     stop.finished = True
     stop._handle(signal.SIGINT, None)  # after the capture returned: nothing to stop
+
+
+def test_the_commands_handler_stays_until_the_process_exits():
+    """In ``slf-capture``'s own process the handler is not swapped back for Python's
+    default after the capture (a Ctrl-C in that gap killed it with -2 in make test);
+    called in-process, as the tests do, it is restored."""
+    from capture._cli import _StopOnInterrupt
+
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        with _StopOnInterrupt(restore=False) as stop:
+            pass
+        assert signal.getsignal(signal.SIGINT) == stop._handle
+        stop._handle(signal.SIGINT, None)  # ignored: finished
+        assert not stop.requested
+    finally:
+        signal.signal(signal.SIGINT, before)
+    with _StopOnInterrupt():
+        pass
+    assert signal.getsignal(signal.SIGINT) == before
