@@ -109,6 +109,13 @@ class RegistrationOptions:
         fine (one entry: a single scale).
     fine_iterations : int
         Most Gauss-Newton steps of the final fit per entry of ``fine_schedule``.
+    fine_weight_power : float
+        Weights of the final fit's residuals: ``(c_s c_t) ** fine_weight_power``, with
+        ``c`` the cosine between a sample's normal and its line of sight (Curless-Levoy
+        confidence, grazing edge ramp left out) at both ends of the pair; 0 (default):
+        every trusted pair alike. On the real bunny, 2 moves the fit nearer to
+        ``bun.conf``, but on the simulator, whose range noise does not grow at grazing
+        incidence, further from the truth (README, "Benchmarks: registration").
     normal_cells : int
         Side of the grid windows the fine fit's normals are fitted over (odd).
     edge_cells : float
@@ -151,6 +158,7 @@ class RegistrationOptions:
     fine_method: str = "point-to-plane"
     fine_schedule: tuple = (4.0, 2.0)
     fine_iterations: int = 30
+    fine_weight_power: float = 0.0
     normal_cells: int = 7
     edge_cells: float = 3.0
     hole_cells: int = 2
@@ -214,6 +222,9 @@ class PreparedScan:
         Of planes fitted over ``RegistrationOptions.shape_cells`` cells (the conditioning
         test); NaN where a window is not full (those samples do not take part in it).
     trusted : (n,) bool
+    confidence : (n,) float64
+        Cosine between each sample's normal (``normals``) and its line of sight, clipped
+        to [0, 1] (``RegistrationOptions.fine_weight_power``).
     tree : scipy.spatial.cKDTree
         Of ``smooth``.
     sight : _SightIndex
@@ -232,6 +243,7 @@ class PreparedScan:
     smooth: np.ndarray
     shape_normals: np.ndarray
     trusted: np.ndarray
+    confidence: np.ndarray
     tree: cKDTree
     sight: _SightIndex
     probe: np.ndarray
@@ -425,6 +437,7 @@ def prepare_scan(scan: RangeGrid, options: RegistrationOptions) -> PreparedScan:
         smooth=smooth,
         shape_normals=np.ascontiguousarray(shape[good]),
         trusted=trusted[good],
+        confidence=np.ascontiguousarray(cos[good]),
         tree=cKDTree(smooth),
         sight=_sight_index(scan, solid),
         probe=np.asarray(probe.voxel_down_sample(voxel).points),
@@ -545,6 +558,11 @@ def register_scans(
         raise ValueError(
             f"RegistrationOptions.fine_method: expected 'point-to-point' or 'point-to-plane', "
             f"found {options.fine_method!r}"
+        )
+    if not (np.isfinite(options.fine_weight_power) and options.fine_weight_power >= 0):
+        raise ValueError(
+            "RegistrationOptions.fine_weight_power: expected a finite number >= 0, found "
+            f"{options.fine_weight_power!r}"
         )
     if not options.fine_schedule or min(options.fine_schedule) <= 0:
         raise ValueError(
@@ -707,10 +725,14 @@ def _correspondences(source: PreparedScan, target: PreparedScan, target_from_sou
     return rows[keep], index[keep]
 
 
-def _normal_equations(prepared, pairs, poses, column, centre, distance, plane, shape=False):
+def _normal_equations(
+    prepared, pairs, poses, column, centre, distance, plane, shape=False, power=0.0
+):
     """Gauss-Newton normal equations ``h delta = b`` of every pair's residuals, both ways,
     over the free poses (``column``: scan -> first of its 6 columns, omega then shift);
-    ``shape``: point-to-plane with the wide windows' normals (the conditioning test)."""
+    ``shape``: point-to-plane with the wide windows' normals (the conditioning test);
+    ``power``: residuals weighted by the pair's confidences to that power
+    (``RegistrationOptions.fine_weight_power``; not in the conditioning test)."""
     h = np.zeros((6 * len(column), 6 * len(column)))
     b = np.zeros(6 * len(column))
     for i, j in pairs:
@@ -743,6 +765,10 @@ def _normal_equations(prepared, pairs, poses, column, centre, distance, plane, s
                 skew -= skew.transpose(0, 2, 1)
                 jac = np.concatenate([-skew, np.broadcast_to(np.eye(3), skew.shape)], 2)
                 res = p - q
+            if power > 0 and not shape:
+                weight = (src.confidence[rows] * tgt.confidence[index]) ** power
+                jac = jac * np.sqrt(weight)[:, None, None]
+                res = res * np.sqrt(weight)[:, None]
             jtj = np.einsum("nki,nkj->ij", jac, jac)
             jtr = np.einsum("nki,nk->i", jac, res)
             # The residual moves with s's pose (+) and against t's (-).
@@ -914,7 +940,10 @@ def _refine_jointly(
         strong /= cond.scale[:, None]
     for step in options.fine_schedule:
         for _ in range(options.fine_iterations):
-            h, b = _normal_equations(prepared, pairs, poses, column, centre, step * spacing, plane)
+            h, b = _normal_equations(
+                prepared, pairs, poses, column, centre, step * spacing, plane,
+                power=options.fine_weight_power,
+            )  # fmt: skip
             # A scan without pairs (or a part of the graph cut off from the anchor) has
             # no information: a touch of damping keeps it where the join put it.
             if strong is not None:

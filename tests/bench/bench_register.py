@@ -5,16 +5,23 @@ and ``fine_schedule``) from priors perturbed by 10 degrees and 10 mm (all but bu
 as in ``tests/reconstruct/test_bunny.py``); errors against the published alignment
 (``bun.conf``) over the 9 non-anchor scans.
 
+Registration weights: the default point-to-plane fit with Curless-Levoy confidence
+weights (``RegistrationOptions.fine_weight_power``), against ``bun.conf`` on the bunny
+and against the truth on the simulated gantry's ten scans (``register_sim.csv``), where
+the pose errors are known: ``bun.conf`` is not ground truth at the 0.2 degree level.
+
 Merge: voxel sizes of the Curless-Levoy merge plus the mesh clean-up, at the PUBLISHED
 alignment (so the merge's error is not mixed with registration's); error is the distance
 from the vertices of Stanford's zippered mesh (``bun_zipper.ply``) to the merged surface.
 
-Writes ``register.csv``, ``register.png``, ``merge.csv``, ``merge.png``. Times are wall
-seconds of one run each (they vary by some 10-30 % between runs on a shared machine).
+Writes ``register.csv``, ``register.png``, ``register_sim.csv``, ``merge.csv``,
+``merge.png``. Times are wall seconds of one run each (they vary by some 10-30 % between
+runs on a shared machine).
 """
 
 from __future__ import annotations
 
+import json
 import subprocess
 import tempfile
 import time
@@ -25,16 +32,23 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 BUNNY = ROOT.parent / "shared" / "data" / "stanford-bunny-scans"
 
-# (label, fine_method, fine_schedule in sample spacings)
+# (label, fine_method, fine_schedule in sample spacings, other RegistrationOptions)
 VARIANTS = [
-    ("point-to-point single", "point-to-point", (1.0,)),
-    ("point-to-point multi", "point-to-point", (2.0, 1.0)),
-    ("point-to-point 3-level", "point-to-point", (4.0, 2.0, 1.0)),
-    ("point-to-plane single", "point-to-plane", (1.0,)),
-    ("point-to-plane multi", "point-to-plane", (2.0, 1.0)),
-    ("point-to-plane (4, 2) (default)", "point-to-plane", (4.0, 2.0)),
-    ("point-to-plane 3-level", "point-to-plane", (4.0, 2.0, 1.0)),
+    ("point-to-point single", "point-to-point", (1.0,), {}),
+    ("point-to-point multi", "point-to-point", (2.0, 1.0), {}),
+    ("point-to-point 3-level", "point-to-point", (4.0, 2.0, 1.0), {}),
+    ("point-to-plane single", "point-to-plane", (1.0,), {}),
+    ("point-to-plane multi", "point-to-plane", (2.0, 1.0), {}),
+    ("point-to-plane (4, 2) (default)", "point-to-plane", (4.0, 2.0), {}),
+    ("point-to-plane 3-level", "point-to-plane", (4.0, 2.0, 1.0), {}),
 ]
+# The default fit with confidence weights, on the bunny and on the simulator.
+WEIGHTED = [
+    ("point-to-plane, weights c^2", "point-to-plane", (4.0, 2.0), {"fine_weight_power": 2.0}),
+    ("point-to-plane, weights c^2, min_cos 0.1", "point-to-plane", (4.0, 2.0),
+     {"fine_weight_power": 2.0, "min_cos": 0.1}),
+]  # fmt: skip
+VARIANTS += WEIGHTED
 VOXELS_MM = [0.5, 0.7, 1.0, 1.5, 2.0, None]  # None: the merge's default (sample spacing)
 
 
@@ -83,11 +97,11 @@ def _session(tmp: Path):
     return Session.open(tmp / "session"), conf
 
 
-def _register_row(scans, published, label, method, schedule) -> dict:
+def _register_row(scans, published, label, method, schedule, extra) -> dict:
     from reconstruct._register import RegistrationOptions, register_scans
     from rigs import rotation_angle_deg
 
-    options = RegistrationOptions(fine_method=method, fine_schedule=schedule)
+    options = RegistrationOptions(fine_method=method, fine_schedule=schedule, **extra)
     start = time.perf_counter()
     results = register_scans(scans, anchor=0, options=options)
     seconds = time.perf_counter() - start
@@ -105,6 +119,8 @@ def _register_row(scans, published, label, method, schedule) -> dict:
         "variant": label,
         "fine_method": method,
         "fine_schedule": list(schedule),
+        "fine_weight_power": options.fine_weight_power,
+        "min_cos": options.min_cos,
         "seconds": round(seconds, 1),
         "registered": placed,
         "of": len(results) - 1,
@@ -115,6 +131,57 @@ def _register_row(scans, published, label, method, schedule) -> dict:
         "per_scan_rotation_deg": [round(x, 4) for x in rotation],
         "per_scan_translation_mm": [round(x, 4) for x in translation],
     }
+
+
+def _sim_rows(folder: Path) -> list[dict]:
+    """The shipped gantry's ten scans (small photos, 4 shots: only the scans count),
+    registered by the default fit and by the weighted ones; each scan's pose relative to
+    the anchor against the truth's, the shift at its samples' centroid (as in
+    ``tests/system/test_sim_reconstruct.py``)."""
+    from capture import CaptureOptions, Session, run_capture
+    from reconstruct._register import RegistrationOptions, register_scans
+    from reconstruct._scans import load_scans
+    from rigs import load_rig, rotation_angle_deg
+    from tests.conftest import SMALL, write_rig
+
+    session = folder / "session"
+    if not (session / "ground_truth" / "scans.json").is_file():
+        photos = {k: SMALL[k] for k in ("width", "height", "cx", "cy")}
+        rig = write_rig(folder / "rigs", "sim.toml", **photos, num_shots="4")
+        run_capture(session, load_rig(rig), CaptureOptions())
+    opened = Session.open(session)
+    scans = load_scans(opened)
+    truth = json.loads(opened.path("ground_truth/scans.json").read_text())["scans"]
+    truth = [np.array(e["world_from_scan"]) for e in truth]
+    rows = []
+    default = [v for v in VARIANTS if "(default)" in v[0]]
+    for label, method, schedule, extra in default + WEIGHTED:
+        options = RegistrationOptions(fine_method=method, fine_schedule=schedule, **extra)
+        start = time.perf_counter()
+        results = register_scans(scans, anchor=0, options=options)
+        seconds = time.perf_counter() - start
+        correction = truth[0] @ np.linalg.inv(results[0].world_from_scan)
+        rotation, shift = [], []
+        for k, r in enumerate(results[1:], start=1):
+            if r.world_from_scan is None:
+                continue
+            error = correction @ r.world_from_scan - truth[k]
+            centroid = scans[k].points_scan.mean(axis=0)
+            shift.append(1000 * float(np.linalg.norm(error[:3, :3] @ centroid + error[:3, 3])))
+            rotation.append(rotation_angle_deg(correction @ r.world_from_scan, truth[k]))
+        rows.append({
+            "variant": label,
+            "fine_weight_power": options.fine_weight_power,
+            "min_cos": options.min_cos,
+            "seconds": round(seconds, 1),
+            "registered": len(rotation),
+            "of": len(results) - 1,
+            "max_rotation_deg": round(max(rotation), 4),
+            "median_rotation_deg": round(float(np.median(rotation)), 4),
+            "max_shift_mm": round(max(shift), 4),
+            "median_shift_mm": round(float(np.median(shift)), 4),
+        })  # fmt: skip
+    return rows
 
 
 def _merge_row(scans, published, zipper_vertices, voxel_mm) -> dict:
@@ -163,6 +230,8 @@ def _plot_register(rows, path: Path) -> None:
     for ax, (worst, median, name) in zip(axes, panels, strict=True):
         for r in rows:
             colour = "tab:blue" if r["fine_method"] == "point-to-point" else "tab:orange"
+            if r["fine_weight_power"] > 0:
+                colour = "tab:green"
             marker = {1: "o", 2: "s", 3: "^"}[len(r["fine_schedule"])]
             ax.scatter(
                 r["seconds"], r[worst], color=colour, marker=marker, s=50,
@@ -249,8 +318,8 @@ def run(out: Path) -> dict:
     print(f"{'variant':<32} {'s':>6} {'ok':>4} {'max deg':>8} {'med deg':>8} {'max mm':>7} "
           f"{'med mm':>7}")  # fmt: skip
     register = []
-    for label, method, schedule in VARIANTS:
-        r = _register_row(scans, published, label, method, schedule)
+    for label, method, schedule, extra in VARIANTS:
+        r = _register_row(scans, published, label, method, schedule, extra)
         register.append(r)
         print(
             f"{r['variant']:<32} {r['seconds']:>6.1f} {r['registered']:>2}/{r['of']} "
@@ -258,6 +327,11 @@ def run(out: Path) -> dict:
             f"{r['max_translation_mm']:>7.3f} {r['median_translation_mm']:>7.3f}",
             flush=True,
         )
+
+    print("\nsimulated gantry (10 scans), errors against the truth relative to the anchor")
+    register_sim = _sim_rows(out / "work" / "register-sim")
+    for r in register_sim:
+        print(" | ".join(f"{k} {v}" for k, v in r.items()), flush=True)
 
     print("\nbunny merge at the published alignment, bun_zipper vertices to merged surface")
     print(f"{'voxel mm':>9} {'s':>6} {'faces':>8} {'median mm':>10} {'p90 mm':>7}")
@@ -276,10 +350,12 @@ def run(out: Path) -> dict:
     _csv(
         out / "register.csv",
         register,
-        ["variant", "fine_method", "fine_schedule", "seconds", "registered", "of",
+        ["variant", "fine_method", "fine_schedule", "fine_weight_power", "min_cos", "seconds",
+         "registered", "of",
          "max_rotation_deg", "median_rotation_deg", "max_translation_mm",
          "median_translation_mm"],
     )  # fmt: skip
+    _csv(out / "register_sim.csv", register_sim, list(register_sim[0]))
     _csv(
         out / "merge.csv",
         merge,
@@ -293,5 +369,6 @@ def run(out: Path) -> dict:
         "priors": {"rotation_deg": 10.0, "translation_m": 0.01, "seed": 7, "keep": [0]},
         "code": code,
         "register": register,
+        "register_sim": register_sim,
         "merge": merge,
     }

@@ -96,6 +96,44 @@ def test_a_surface_without_symmetry_is_well_posed_and_accurate(registered):
         assert degrees < 0.2 and metres < 0.0001, (degrees, metres)
 
 
+def test_confidence_weights_discount_biased_grazing_samples_and_keep_a_clean_fit(registered):
+    """``fine_weight_power`` weights the final fit's residuals by the pair's confidences
+    (cosine between normal and line of sight), as a scanner whose range error grows at
+    grazing incidence would want. One scan's samples at a cosine below 0.93 (41 % of
+    them, on the bumps' flanks) are moved 0.3 mm along the line of sight: unweighted,
+    the fit follows them (measured 0.45 mm off); with a steep power (20) it is pulled
+    much less (0.11 mm). On the clean scans, power 2 stays as accurate as unweighted.
+    (The rotations here are at their noise, 0.1-0.15 degrees either way.)"""
+    import dataclasses
+
+    from reconstruct._register import RegistrationOptions
+    from reconstruct._scans import grid_normals, sample_weights
+
+    plain, truth, grids = registered["bumps"]
+    weighted = register_scans(grids, options=RegistrationOptions(fine_weight_power=2.0))
+    for b, true in zip(weighted, truth, strict=True):
+        assert b.status == "ok", b.status
+        degrees, metres = pose_error(b.world_from_scan, true)
+        assert degrees < 0.2 and metres < 0.0001, (degrees, metres)
+
+    scan = grids[1]
+    cos = sample_weights(scan, np.nan_to_num(grid_normals(scan)), edge_cells=0.0)
+    grazing = cos < 0.93
+    assert 0.2 < grazing.mean() < 0.6, grazing.mean()  # the test has something to discount
+    points = scan.points_scan.copy()
+    points[grazing] += 0.0003 * scan.sensor_scan
+    biased = [grids[0], dataclasses.replace(scan, points_scan=points), *grids[2:]]
+    metres = {}
+    for power in (0.0, 20.0):
+        result = register_scans(biased, options=RegistrationOptions(fine_weight_power=power))
+        metres[power] = pose_error(result[1].world_from_scan, truth[1])[1]
+    assert metres[0.0] > 0.0003 and metres[20.0] < metres[0.0] / 3, metres
+
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="fine_weight_power: expected a finite number"):
+            register_scans(grids, options=RegistrationOptions(fine_weight_power=bad))
+
+
 @pytest.mark.parametrize("kind", ["plane", "bumps"])
 def test_millimetres_give_the_same_poses_and_statuses_as_metres(registered, kind):
     """Every length scaled by 1000: the same fit, the same statuses, translations x 1000
