@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from rigs import CameraIntrinsics
@@ -293,6 +294,66 @@ class PoseModel:
 # -- coarse placement -----------------------------------------------------------------------
 
 
+def _icp_point_to_plane(
+    source: np.ndarray,
+    target: np.ndarray,
+    normals: np.ndarray,
+    tree: cKDTree,
+    distance: float,
+    start: np.ndarray,
+    max_iterations: int = 50,
+) -> np.ndarray:
+    """Point-to-plane ICP with Tukey weights (scale ``distance``), deterministic.
+
+    open3d 0.20's ``registration_icp`` returns slightly different transforms on identical
+    inputs from run to run (parallel reductions), which made the whole cameras stage
+    irreproducible; this is the same fit with single-threaded correspondences and a
+    fixed summation order.
+
+    Parameters
+    ----------
+    source : (n, 3) points moved by the transform
+    target, normals : (m, 3) target points and their unit normals; ``tree`` is over them
+    distance : correspondences farther than this are left out
+    start : (4, 4) initial transform
+
+    Returns
+    -------
+    (4, 4) target_from_source
+    """
+    transform = np.array(start, dtype=float)
+    previous = None
+    for _ in range(max_iterations):
+        moved = source @ transform[:3, :3].T + transform[:3, 3]
+        d, index = tree.query(moved, distance_upper_bound=distance)
+        keep = np.isfinite(d)
+        if keep.sum() < 6:
+            break
+        p, q, n = moved[keep], target[index[keep]], normals[index[keep]]
+        residual = np.einsum("ij,ij->i", p - q, n)
+        weight = np.clip(1.0 - (residual / distance) ** 2, 0.0, None) ** 2
+        jac = np.hstack([np.cross(p, n), n])
+        h = (jac * weight[:, None]).T @ jac
+        b = -(jac * weight[:, None]).T @ residual
+        try:
+            x = np.linalg.solve(h, b)
+        except np.linalg.LinAlgError:
+            break
+        step = np.eye(4)
+        step[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+        step[:3, 3] = x[3:]
+        transform = step @ transform
+        # open3d's default convergence test: fitness and RMSE both change by < 1e-6.
+        fitness = keep.mean()
+        rmse = float(np.sqrt(np.mean(residual**2)))
+        if previous is not None and (
+            abs(fitness - previous[0]) < 1e-6 and abs(rmse - previous[1]) < 1e-6 * max(rmse, 1e-30)
+        ):
+            break
+        previous = (fitness, rmse)
+    return transform
+
+
 def coarse_placement(
     points_rig: np.ndarray,
     surface: MeshSurface,
@@ -317,9 +378,11 @@ def coarse_placement(
     fitness : float
         Fraction of points within 1 % of the object's size of the mesh.
     """
-    reg = o3d.pipelines.registration
-    target = surface.sample(100_000, seed=seed)
-    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_rig))
+    sample = surface.sample(100_000, seed=seed)
+    target = np.asarray(sample.points, dtype=float)
+    normals = np.asarray(sample.normals, dtype=float)
+    tree = cKDTree(target)
+    source = np.asarray(points_rig, dtype=float)
     size = surface.size_m
     mesh_centre = surface.vertices.mean(axis=0)
     cloud_centre = np.median(points_rig, axis=0)
@@ -331,18 +394,14 @@ def coarse_placement(
         start[:3, 3] = mesh_centre - start[:3, :3] @ cloud_centre
         transform = start
         for distance in (0.1 * size, 0.04 * size, 0.015 * size, 0.006 * size):
-            result = reg.registration_icp(
-                source,
-                target,
-                distance,
-                transform,
-                reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=distance)),
-                reg.ICPConvergenceCriteria(max_iteration=50),
-            )
-            transform = result.transformation
-        ev = reg.evaluate_registration(source, target, 0.01 * size, transform)
-        if (ev.fitness, -ev.inlier_rmse) > (best[0], -best[1]):
-            best = (ev.fitness, ev.inlier_rmse, np.array(transform))
+            transform = _icp_point_to_plane(source, target, normals, tree, distance, transform)
+        moved = source @ transform[:3, :3].T + transform[:3, 3]
+        d, _ = tree.query(moved, distance_upper_bound=0.01 * size)
+        inlier = np.isfinite(d)
+        fitness = float(inlier.mean())
+        rmse = float(np.sqrt(np.mean(d[inlier] ** 2))) if inlier.any() else np.inf
+        if (fitness, -rmse) > (best[0], -best[1]):
+            best = (fitness, rmse, transform)
     return best[2], float(best[0])
 
 

@@ -97,6 +97,10 @@ def test_coarse_placement_finds_the_yaw(world):
     rotation, centre = _errors(world_from_rig @ priors, truth)
     assert fitness > 0.5
     assert rotation < 1.0 and centre < 0.01  # the nominal kinematics are 0.2 deg off
+    # Reproducible to the bit: open3d's ICP, used here before, was not (a different
+    # transform on every call), and the refinement carried that to 0.003 degrees.
+    again, _ = coarse_placement(points[ok], surface)
+    np.testing.assert_array_equal(again, world_from_rig)
 
 
 def test_rig_refinement_from_the_coarse_placement_reaches_the_truth(world):
