@@ -52,14 +52,15 @@ def _session(folder: Path) -> Path:
 
 
 def _anchor_correction(session) -> np.ndarray:
-    """Registered world -> true world: the truth's world_from_anchor times the inverse of
-    the registered one."""
+    """Registered world -> true world (the simulator test's correction, through the
+    anchor scan)."""
+    from tests.system.test_sim_reconstruct import _anchor_correction as correction
+
     registration = json.loads(session.path("reconstruct/registration.json").read_text())
     truth = json.loads(session.path("ground_truth/scans.json").read_text())
-    truth = {e["file"]: np.array(e["world_from_scan"]) for e in truth["scans"]}
-    estimate = {e["file"]: np.array(e["world_from_scan"]) for e in registration["scans"]}
-    anchor = registration["anchor"]
-    return truth[anchor] @ np.linalg.inv(estimate[anchor])
+    return correction(
+        registration, {e["file"]: np.array(e["world_from_scan"]) for e in truth["scans"]}
+    )
 
 
 def _similarity_rotation(estimate: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, float]:
