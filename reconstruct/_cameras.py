@@ -359,6 +359,8 @@ def coarse_placement(
     surface: MeshSurface,
     *,
     yaw_steps: int = 24,
+    keep_starts: int = 3,
+    coarse_points: int = 600,
     seed: int = 0,
 ) -> tuple[np.ndarray, float]:
     """``world_from_rig`` that puts triangulated points onto the mesh.
@@ -371,6 +373,12 @@ def coarse_placement(
     yaw_steps : int
         ICP starts: yaw angles about the rig's z axis, each with the point cloud's centre
         moved onto the mesh's.
+    keep_starts : int
+        The starts that fit best after the coarse ICP (10 % and 4 % of the object's size)
+        go on to the fine ICP (1.5 % and 0.6 %); the others are dropped.
+    coarse_points : int
+        The coarse ICP uses an even subsample of this many points (every k-th): it only
+        has to find the basin, and it was 90 % of the placement's time on all of them.
 
     Returns
     -------
@@ -383,23 +391,34 @@ def coarse_placement(
     normals = np.asarray(sample.normals, dtype=float)
     tree = cKDTree(target)
     source = np.asarray(points_rig, dtype=float)
+    coarse = source[:: max(1, len(source) // coarse_points)]
     size = surface.size_m
     mesh_centre = surface.vertices.mean(axis=0)
     cloud_centre = np.median(points_rig, axis=0)
-    best = (-1.0, np.inf, np.eye(4))
-    for k in range(yaw_steps):
-        yaw = 2 * np.pi * k / yaw_steps
-        start = np.eye(4)
-        start[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
-        start[:3, 3] = mesh_centre - start[:3, :3] @ cloud_centre
-        transform = start
-        for distance in (0.1 * size, 0.04 * size, 0.015 * size, 0.006 * size):
-            transform = _icp_point_to_plane(source, target, normals, tree, distance, transform)
+
+    def score(transform):
         moved = source @ transform[:3, :3].T + transform[:3, 3]
         d, _ = tree.query(moved, distance_upper_bound=0.01 * size)
         inlier = np.isfinite(d)
-        fitness = float(inlier.mean())
         rmse = float(np.sqrt(np.mean(d[inlier] ** 2))) if inlier.any() else np.inf
+        return float(inlier.mean()), rmse
+
+    starts = []
+    for k in range(yaw_steps):
+        yaw = 2 * np.pi * k / yaw_steps
+        transform = np.eye(4)
+        transform[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
+        transform[:3, 3] = mesh_centre - transform[:3, :3] @ cloud_centre
+        for distance in (0.1 * size, 0.04 * size):
+            transform = _icp_point_to_plane(coarse, target, normals, tree, distance, transform)
+        fitness, rmse = score(transform)
+        starts.append((-fitness, rmse, k, transform))
+    best = (-1.0, np.inf, np.eye(4))
+    # Sorted by fitness, then RMSE, then yaw index: a fixed order, so ties break alike.
+    for _, _, _, transform in sorted(starts, key=lambda s: s[:3])[:keep_starts]:
+        for distance in (0.015 * size, 0.006 * size):
+            transform = _icp_point_to_plane(source, target, normals, tree, distance, transform)
+        fitness, rmse = score(transform)
         if (fitness, -rmse) > (best[0], -best[1]):
             best = (fitness, rmse, transform)
     return best[2], float(best[0])

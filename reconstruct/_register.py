@@ -4,8 +4,9 @@
    finding the alignment, and its full-resolution samples for the final fit, with normals
    of planes fitted over 7 x 7 cells and a flag: trusted (away from grid edges, not
    grazing) or not.
-2. Scans join the registered set one at a time, the anchor first: each round, the
-   pending scan that ICP (from its prior) fits best to the registered union joins it.
+2. Scans join the registered set in rounds, the anchor first: each round, the pending
+   scan that ICP (from its prior) fits best to the registered union joins it, and with
+   it every other that fits convincingly (``accept_prior_fitness``).
    When no prior fits, FPFH features + RANSAC find a coarse pose first. A candidate must
    also leave free the space the scanners saw through (below); a scan that still does not
    fit is reported as failed, never placed.
@@ -651,13 +652,29 @@ def register_scans(
                     "scanner saw through)"
                 )
             break
-        fitness, rmse, i, transform, method = best
-        poses[i] = transform
-        how[i] = method
-        pending.remove(i)
-        done += 1
-        if progress is not None:
-            progress(done, n, f"placed {scans[i].name}")
+        accepted = [best]
+        # Other scans that fit as convincingly join in the same round: every round runs
+        # ICP (and RANSAC when no prior fits) for every pending scan again, so one scan a
+        # round cost the bunny without priors 246 ICP runs, 76 % of its registration
+        # time. Each must fit at accept_prior_fitness after the discount for seen-through
+        # points, counted against the registered scans and those accepted before it.
+        for candidate in sorted(candidates, key=lambda c: (-c[0], c[2])):
+            fitness, _, i, transform, _ = candidate
+            if fitness < options.accept_prior_fitness:
+                break
+            if any(i == a[2] for a in accepted):
+                continue
+            ahead = {**poses, **{a[2]: a[3] for a in accepted}}
+            seen = _seen_through(prepared, i, transform, list(ahead), ahead, margin)
+            if fitness * (1.0 - seen / options.max_free_space) >= options.accept_prior_fitness:
+                accepted.append(candidate)
+        for _, _, i, transform, method in accepted:
+            poses[i] = transform
+            how[i] = method
+            pending.remove(i)
+            done += 1
+            if progress is not None:
+                progress(done, n, f"placed {scans[i].name}")
 
     placed = sorted(poses)
     refined, ill_posed = _refine_jointly(prepared, placed, poses, priors, anchor, spacing, options)
