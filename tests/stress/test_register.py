@@ -96,6 +96,20 @@ def test_a_surface_without_symmetry_is_well_posed_and_accurate(registered):
         assert degrees < 0.2 and metres < 0.0001, (degrees, metres)
 
 
+def test_scans_that_fit_convincingly_join_in_the_same_round(registered):
+    # Both non-anchor scans fit the anchor from their priors: they join together, in one
+    # round of ICP runs instead of two, and land where the one-a-round registration put
+    # them (the bounds of the test above).
+    grids, truth = scans("bumps")
+    rounds: list = []
+    results = register_scans(grids, debug=rounds)
+    assert len(rounds) == 1 and len(rounds[0]) == len(grids) - 1, rounds
+    assert [r.how for r in results] == ["anchor", "prior", "prior"]
+    for result, true in zip(results, truth, strict=True):
+        degrees, metres = pose_error(result.world_from_scan, true)
+        assert degrees < 0.2 and metres < 0.0001, (degrees, metres)
+
+
 def test_confidence_weights_discount_biased_grazing_samples_and_keep_a_clean_fit(registered):
     """``fine_weight_power`` weights the final fit's residuals by the pair's confidences
     (cosine between normal and line of sight), as a scanner whose range error grows at
