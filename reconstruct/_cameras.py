@@ -413,15 +413,15 @@ def coarse_placement(
             transform = _icp_point_to_plane(coarse, target, normals, tree, distance, transform)
         fitness, rmse = score(transform)
         starts.append((-fitness, rmse, k, transform))
-    best = (-1.0, np.inf, np.eye(4))
-    # Sorted by fitness, then RMSE, then yaw index: a fixed order, so ties break alike.
+    refined = []
+    # Sorted by fitness, then RMSE, then yaw index: a fixed order, so ties break alike
+    # (max keeps the first of equals).
     for _, _, _, transform in sorted(starts, key=lambda s: s[:3])[:keep_starts]:
         for distance in (0.015 * size, 0.006 * size):
             transform = _icp_point_to_plane(source, target, normals, tree, distance, transform)
-        fitness, rmse = score(transform)
-        if (fitness, -rmse) > (best[0], -best[1]):
-            best = (fitness, rmse, transform)
-    return best[2], float(best[0])
+        refined.append((*score(transform), transform))
+    fitness, _, transform = max(refined, key=lambda r: (r[0], -r[1]))
+    return transform, fitness
 
 
 # -- refinement ------------------------------------------------------------------------------

@@ -64,11 +64,14 @@ def _anchor_correction(session) -> np.ndarray:
 
 
 def _similarity_rotation(estimate: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, float]:
-    """Rotation and scale of the similarity (Umeyama on the centres, (n, 3))."""
+    """Rotation and scale of the similarity that best maps the centres ``estimate`` onto
+    ``truth`` (n, 3): the rotation is bench_photos_only's Umeyama; the scale is then the
+    least-squares one, which is Umeyama's."""
+    from tests.bench.bench_photos_only import _umeyama_rotation
+
+    rotation = _umeyama_rotation(estimate, truth)
     a, b = estimate - estimate.mean(0), truth - truth.mean(0)
-    u, s, vt = np.linalg.svd(a.T @ b)
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
-    return vt.T @ d @ u.T, float(np.trace(np.diag(s) @ d) / np.sum(a**2))
+    return rotation, float(np.sum(b * (a @ rotation.T)) / np.sum(a**2))
 
 
 def _errors(solved: dict, truth: dict, correction: np.ndarray | None) -> dict:
