@@ -189,11 +189,30 @@ class MeshSurface:
     ----------
     vertices : (n, 3) float64, world frame, metres
     faces : (m, 3) int64
+        Faces of (nearly) zero area are left out: open3d gives them NaN normals, and
+        a track whose closest point lands on one would stop the refinement with
+        non-finite residuals. Clean-ups that split non-manifold vertices and then
+        close holes leave such faces (two corners at one position), and Taubin
+        smoothing makes more.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         self.vertices = np.asarray(vertices, np.float64)
-        self.faces = np.asarray(faces, np.int64)
+        faces = np.asarray(faces, np.int64)
+        self.num_degenerate_faces = 0
+        if len(faces):
+            # Areas as open3d sees them (float32 corners): a sliver of a millionth of
+            # the median area covers nothing and has no reliable normal.
+            corners = self.vertices.astype(np.float32).astype(np.float64)[faces]
+            area = 0.5 * np.linalg.norm(
+                np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1
+            )
+            keep = area > 1e-6 * np.median(area)
+            self.num_degenerate_faces = int(np.count_nonzero(~keep))
+            faces = faces[keep]
+        if len(faces) == 0:
+            raise ValueError("MeshSurface: the mesh has no face of non-zero area")
+        self.faces = faces
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(
             o3d.core.Tensor(self.vertices.astype(np.float32)),

@@ -80,11 +80,16 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, *, max_hole_edges: int =
         ms.meshing_close_holes(maxholesize=max_hole_edges)
     except pymeshlab.PyMeshLabException:  # nothing to close, or a hole it cannot close
         pass
+    added = ms.current_mesh().face_number() - before
+    # Splitting non-manifold vertices leaves coincident copies, and closing holes can
+    # then make faces between a vertex and its copy: zero area, no normal.
+    ms.meshing_remove_null_faces()
+    ms.meshing_remove_unreferenced_vertices()
     mesh = ms.current_mesh()
     report = {
         "components_removed": int(count - 1),
         "faces_in_other_components": int(len(faces) - len(kept)),
-        "faces_added_closing_holes": int(mesh.face_number() - before),
+        "faces_added_closing_holes": int(added),
     }
     return (
         np.asarray(mesh.vertex_matrix(), dtype=np.float64),

@@ -595,6 +595,19 @@ def run_cameras(
         started = time.perf_counter()
         timings = {}
         n = len(records)
+        surface = None
+        if mesh_path is not None:
+            # Read before the minutes of feature matching, so a bad mesh fails at once.
+            try:
+                data = read_ply(mesh_path)
+            except PlyError as exc:
+                raise ReconstructError(str(exc)) from None
+            if data.faces is None or len(data.faces) == 0:
+                raise ReconstructError(f"{mesh_path}: expected a mesh, found no faces")
+            try:
+                surface = MeshSurface(data.vertices, np.asarray(data.faces, np.int64))
+            except ValueError as exc:
+                raise ReconstructError(f"{mesh_path}: {exc}") from None
         features = []
         grey = np.zeros((n, intrinsics.height, intrinsics.width), np.float32)
         for k, record in enumerate(records):
@@ -619,18 +632,10 @@ def run_cameras(
         timings["matching_s"] = round(time.perf_counter() - t0, 1)
         if tracks.num_tracks == 0:
             raise ReconstructError(f"{session.path(SHOTS)}: no feature matched between photos")
-        surface = None
         world_from_rig = np.eye(4)
         placement_fitness = None
         t0 = time.perf_counter()
-        if mesh_path is not None:
-            try:
-                data = read_ply(mesh_path)
-            except PlyError as exc:
-                raise ReconstructError(str(exc)) from None
-            if data.faces is None or len(data.faces) == 0:
-                raise ReconstructError(f"{mesh_path}: expected a mesh, found no faces")
-            surface = MeshSurface(data.vertices, np.asarray(data.faces, np.int64))
+        if surface is not None:
             points, angle = triangulate(tracks, _inv(priors), intrinsics)
             ok = np.isfinite(points).all(axis=1) & (angle >= 2.0)
             if has_axes:

@@ -27,6 +27,7 @@ from reconstruct._cameras import (
 from reconstruct._features import SIFT_OFFSET_PX, Tracks, extract_features
 from rigs import CameraIntrinsics, load_rig, rotation_angle_deg
 from rigs._kinematics import RigKinematics
+from rigs._ply import encode_ply
 from rigs.sim._shapes import make_shape
 from tests.conftest import RIGS
 
@@ -154,6 +155,34 @@ def test_cameras_stage_names_what_is_missing(tmp_path, small_rig_path):
         run_cameras(session)
     with pytest.raises(ReconstructError, match="--no-mesh is photos-only"):
         run_cameras(session, mode="rig", no_mesh=True)
+    # A mesh of nothing but zero-area faces is refused, naming the file, before the
+    # photos' features (minutes on a real session) are computed.
+    flat = session.path("flat.ply")
+    flat.write_bytes(
+        encode_ply(np.array([[0, 0, 0], [1, 0, 0], [1, 0, 0.0]]), faces=np.array([[0, 1, 2]]))
+    )
+    reported = []
+    with pytest.raises(ReconstructError, match=r"flat.ply: MeshSurface: .*no face of non-zero"):
+        run_cameras(session, mesh=str(flat), progress=lambda *a: reported.append(a))
+    assert not any("features" in str(a) for a in reported), reported
+
+
+def test_mesh_surface_leaves_out_zero_area_faces():
+    """A face with two corners at one position (what splitting a non-manifold vertex and
+    then closing a hole leaves) has no normal: open3d gives NaN, which would stop the
+    refinement with non-finite residuals. The surface drops it and answers from the
+    real faces."""
+    square = np.array([[0, 0, 0], [0.01, 0, 0], [0.01, 0.01, 0], [0, 0.01, 0]], float)
+    sliver = np.array([[0, 0, 0.005], [0.01, 0, 0.005], [0.01, 0, 0.005]])
+    vertices = np.concatenate([square, sliver])
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6]])
+    surface = MeshSurface(vertices, faces)
+    assert surface.num_degenerate_faces == 1
+    on_sliver = np.array([[0.005, 0.0, 0.005], [0.002, 0.0, 0.005]])
+    closest, normals, distance = surface.closest(on_sliver)
+    assert np.all(np.isfinite(normals))
+    np.testing.assert_allclose(np.abs(normals[:, 2]), 1.0, atol=1e-6)
+    np.testing.assert_allclose(distance, 0.005, atol=1e-7)
 
 
 def _look_at(centre, eye):

@@ -99,3 +99,10 @@ def test_merged_mesh_lies_within_half_a_voxel_of_the_true_surface(registered):
     )
     d = scene.compute_distance(o3d.core.Tensor(vertices.astype(np.float32))).numpy()
     assert np.median(d) <= voxel_m / 2, (float(np.median(d)), voxel_m)
+    # No face of zero area (two corners at one position): such a face has no normal,
+    # and the clean-up's hole closing made some before they were removed after it.
+    corners = merged.vertices[merged.faces]
+    area = 0.5 * np.linalg.norm(
+        np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1
+    )
+    assert np.count_nonzero(area == 0) == 0
