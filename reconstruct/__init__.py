@@ -4,7 +4,15 @@ from ._errors import ReconstructError
 from ._merge import MergeResult, merge_scans, range_surface
 from ._mesh import SubdivisionMesh, build_base_mesh, clean_mesh, read_subdivision_npz
 from ._register import PreparedScan, RegistrationOptions, ScanPose, prepare_scan, register_scans
-from ._scans import RangeGrid, grid_normals, load_scans, sample_weights, sight_directions
+from ._scans import (
+    DEFAULT_SMOOTH_CELLS,
+    RangeGrid,
+    grid_normals,
+    load_scans,
+    sample_weights,
+    sight_directions,
+    smooth_ranges,
+)
 from ._stages import BASE, MERGED, REGISTRATION, SUBDIV, run_basemesh, run_merge, run_register
 
 __all__ = [
@@ -33,4 +41,6 @@ __all__ = [
     "register_scans",
     "sample_weights",
     "sight_directions",
+    "smooth_ranges",
+    "DEFAULT_SMOOTH_CELLS",
 ]

@@ -15,6 +15,7 @@ from capture._progress import ProgressPrinter
 from rigs import RigError
 
 from ._errors import ReconstructError
+from ._scans import DEFAULT_SMOOTH_CELLS
 from ._stages import run_basemesh, run_cameras, run_merge, run_register
 
 __all__ = ["main"]
@@ -28,6 +29,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("stage", nargs="?", choices=STAGES, help="one stage (default: all, in order)")
     p.add_argument("--anchor", help="register: the scan that keeps its prior pose (file name)")
     p.add_argument("--voxel-mm", type=float, help="merge: voxel size (default: sample spacing)")
+    p.add_argument(
+        "--smooth-cells",
+        type=int,
+        default=DEFAULT_SMOOTH_CELLS,
+        help="merge: half-width in grid cells of the quadric fit that averages each scan's "
+        f"range noise before merging; 0 merges the raw ranges (default {DEFAULT_SMOOTH_CELLS})",
+    )
     p.add_argument(
         "--base-faces", type=int, default=1000, help="basemesh: faces of K0 (default 1000)"
     )
@@ -60,6 +68,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.voxel_mm is not None and args.voxel_mm <= 0:
         print(f"slf-reconstruct: --voxel-mm: expected > 0, found {args.voxel_mm}", file=sys.stderr)
         return 2
+    if args.smooth_cells < 0:
+        print(
+            f"slf-reconstruct: --smooth-cells: expected >= 0, found {args.smooth_cells}",
+            file=sys.stderr,
+        )
+        return 2
     if args.base_faces < 4:
         print(
             f"slf-reconstruct: --base-faces: expected >= 4, found {args.base_faces}",
@@ -90,7 +104,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 )
             elif stage == "merge":
                 voxel = None if args.voxel_mm is None else args.voxel_mm / 1000
-                result = run_merge(session, voxel_m=voxel, force=args.force, progress=progress)
+                result = run_merge(
+                    session,
+                    voxel_m=voxel,
+                    smooth_cells=args.smooth_cells,
+                    force=args.force,
+                    progress=progress,
+                )
             elif stage == "cameras":
                 result = run_cameras(
                     session,

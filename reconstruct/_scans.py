@@ -18,13 +18,18 @@ from rigs._ply import read_ply
 
 from ._errors import ReconstructError
 
+#: Half-width (grid cells) of ``smooth_ranges``'s window in the merge: 7 x 7 cells.
+DEFAULT_SMOOTH_CELLS = 3
+
 __all__ = [
+    "DEFAULT_SMOOTH_CELLS",
     "RangeGrid",
     "edge_distance",
     "grid_normals",
     "load_scans",
     "sample_weights",
     "sight_directions",
+    "smooth_ranges",
 ]
 
 
@@ -125,6 +130,103 @@ def edge_distance(scan: RangeGrid) -> np.ndarray:
     out = np.zeros(len(scan.points_scan))
     out[g[g >= 0]] = distance[g >= 0]
     return out
+
+
+def smooth_ranges(
+    scan: RangeGrid, radius_cells: int, *, min_support: int = 10
+) -> tuple[RangeGrid, float]:
+    """Each sample moved along its line of sight onto a quadric fitted to its grid
+    neighbourhood: the range noise averaged down before the merge.
+
+    The range r(i, j) over the (2 radius + 1)^2 cells around a sample is fitted by
+    least squares with 1, i, j, i^2, ij, j^2, and the sample takes the fit's value at
+    its own cell. A quadric follows a smooth surface's curvature, so unlike a mean it
+    does not pull the surface inwards on convex parts; detail narrower than the window
+    is smoothed. Samples seen at more than 66 degrees from the surface normal keep
+    their range (the fit is eased out from 60 degrees). Neighbours across a depth step
+    (a range more than 4 sample spacings per cell away) are not used, so silhouettes
+    are not blurred into the background.
+
+    Parameters
+    ----------
+    scan : RangeGrid
+    radius_cells : int
+        Half-width of the window in grid cells; 0 returns the scan unchanged.
+    min_support : int
+        Samples with fewer usable neighbours (themselves included) are left as they are.
+
+    Returns
+    -------
+    RangeGrid
+        The same grid with moved ``points_scan`` (n, 3), scanner frame, metres.
+    float
+        RMS distance the samples moved, metres.
+    """
+    if radius_cells <= 0:
+        return scan, 0.0
+    g = scan.grid()
+    valid = g >= 0
+    points = scan.points_scan
+    if scan.sensor_model == "orthographic":
+        direction = scan.sensor_scan / np.linalg.norm(scan.sensor_scan)
+        ranges = points @ direction
+        origins = points - ranges[:, None] * direction
+        directions = np.broadcast_to(direction, points.shape)
+    else:
+        ray = points - scan.sensor_scan
+        ranges = np.linalg.norm(ray, axis=1)
+        directions = ray / ranges[:, None]
+        origins = np.broadcast_to(scan.sensor_scan, points.shape)
+    pairs = valid[:, :-1] & valid[:, 1:]
+    if not pairs.any():
+        return scan, 0.0
+    spacing = float(
+        np.median(np.linalg.norm(points[g[:, :-1][pairs]] - points[g[:, 1:][pairs]], axis=1))
+    )
+    r = radius_cells
+    grid_ranges = np.full((g.shape[0] + 2 * r, g.shape[1] + 2 * r), np.nan)
+    grid_ranges[r:-r, r:-r][valid] = ranges[g[valid]]
+    rows, cols = np.nonzero(valid)
+    centre = ranges[g[rows, cols]]
+    normal = np.zeros((len(rows), 6, 6))
+    rhs = np.zeros((len(rows), 6))
+    support = np.zeros(len(rows), np.int64)
+    for i in range(-r, r + 1):
+        for j in range(-r, r + 1):
+            basis = np.array([1.0, i, j, i * i, i * j, j * j])
+            other = grid_ranges[rows + r + i, cols + r + j]
+            with np.errstate(invalid="ignore"):
+                use = np.abs(other - centre) <= 4 * spacing * max(abs(i), abs(j), 1)
+            normal[use] += np.outer(basis, basis)
+            rhs[use] += basis * other[use, None]
+            support += use
+    # Enough neighbours, and spread over both grid directions (a fit along one row
+    # alone cannot find the i^2 or j^2 term).
+    fit = np.flatnonzero(support >= min_support)
+    fit = fit[np.linalg.cond(normal[fit]) < 1e8]
+    new_ranges = ranges.copy()
+    if len(fit):
+        coefficients = np.linalg.solve(normal[fit], rhs[fit][..., None])[..., 0]
+        # Towards the limb the range is no quadric of the grid position (it grows like
+        # a square root), so the fit is eased out between 60 and 66 degrees from the
+        # line of sight: the incidence from the fit's own slope, range change per cell
+        # against the sample spacing.
+        slope = np.hypot(coefficients[:, 1], coefficients[:, 2]) / spacing
+        cos = 1.0 / np.sqrt(1.0 + slope**2)
+        ease = np.clip((cos - 0.4) / 0.1, 0.0, 1.0)
+        cells = g[rows[fit], cols[fit]]
+        new_ranges[cells] += ease * (coefficients[:, 0] - ranges[cells])
+    moved = new_ranges - ranges
+    smoothed = RangeGrid(
+        name=scan.name,
+        points_scan=origins + new_ranges[:, None] * directions,
+        grid_index=scan.grid_index,
+        grid_shape=scan.grid_shape,
+        world_from_scan_prior=scan.world_from_scan_prior,
+        sensor_model=scan.sensor_model,
+        sensor_scan=scan.sensor_scan,
+    )
+    return smoothed, float(np.sqrt(np.mean(moved**2)))
 
 
 def load_scans(session: Session, *, records_file: str = "capture/scans.jsonl") -> list[RangeGrid]:

@@ -25,7 +25,7 @@ from ._errors import ReconstructError
 from ._merge import merge_scans
 from ._mesh import base_mesh_quality, build_base_mesh, clean_mesh, encode_subdivision_npz
 from ._register import RegistrationOptions, register_scans
-from ._scans import load_scans
+from ._scans import DEFAULT_SMOOTH_CELLS, load_scans, smooth_ranges
 
 __all__ = ["BASE", "MERGED", "REGISTRATION", "SUBDIV", "run_basemesh", "run_merge", "run_register"]
 
@@ -128,21 +128,26 @@ def run_merge(
     session: Session,
     *,
     voxel_m: float | None = None,
+    smooth_cells: int = DEFAULT_SMOOTH_CELLS,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
-    """Merge the registered scans volumetrically; writes ``reconstruct/merged.ply``."""
+    """Merge the registered scans volumetrically; writes ``reconstruct/merged.ply``.
+
+    ``smooth_cells``: each scan's ranges are first fitted by a local quadric over
+    (2 smooth_cells + 1)^2 grid cells (``smooth_ranges``), 0 for the raw ranges."""
     if not session.path(REGISTRATION).exists():
         raise ReconstructError(
             f"{session.path(REGISTRATION)}: not registered yet (run slf-reconstruct SESSION "
             "register)"
         )
     inputs = _scan_inputs(session) + [REGISTRATION]
-    config = {"voxel_m": voxel_m}
+    config = {"voxel_m": voxel_m, "smooth_cells": int(smooth_cells)}
 
     def body() -> StageOutput:
         started = time.perf_counter()
         poses = _read_registration(session.path(REGISTRATION))
+        moved = []
         scans, transforms, left_out, ill_posed = [], [], [], []
         for scan in load_scans(session):
             entry = poses.get(scan.name)
@@ -153,6 +158,8 @@ def run_merge(
             # unfixed, moving it does not move its surface (it slides within itself).
             if entry[1].startswith("ill-posed"):
                 ill_posed.append(scan.name)
+            scan, moved_m = smooth_ranges(scan, smooth_cells)
+            moved.append(moved_m)
             scans.append(scan)
             transforms.append(entry[0])
         if not scans:
@@ -168,6 +175,8 @@ def run_merge(
             "scans_left_out": left_out,
             "scans_ill_posed": ill_posed,
             "voxel_mm": round(1000 * merged.voxel_m, 4),
+            "smooth_cells": int(smooth_cells),
+            "smoothing_moved_rms_mm": round(1000 * float(np.sqrt(np.mean(np.square(moved)))), 4),
             "voxels_observed": merged.num_voxels_observed,
             "vertices": int(len(vertices)),
             "faces": int(len(faces)),

@@ -14,9 +14,13 @@ Merge: voxel sizes of the Curless-Levoy merge plus the mesh clean-up, at the PUB
 alignment (so the merge's error is not mixed with registration's); error is the distance
 from the vertices of Stanford's zippered mesh (``bun_zipper.ply``) to the merged surface.
 
+Range smoothing (``smooth_ranges``, the merge's default 7 x 7 cells) against the raw
+ranges: on the bunny against ``bun_zipper.ply``, and on the simulated gantry's scans
+merged at their true poses against the true mesh (``merge_sim.csv``).
+
 Writes ``register.csv``, ``register.png``, ``register_sim.csv``, ``merge.csv``,
-``merge.png``. Times are wall seconds of one run each (they vary by some 10-30 % between
-runs on a shared machine).
+``merge.png``, ``merge_sim.csv``. Times are wall seconds of one run each (they vary by
+some 10-30 % between runs on a shared machine).
 """
 
 from __future__ import annotations
@@ -50,6 +54,53 @@ WEIGHTED = [
 ]  # fmt: skip
 VARIANTS += WEIGHTED
 VOXELS_MM = [0.5, 0.7, 1.0, 1.5, 2.0, None]  # None: the merge's default (sample spacing)
+# Range smoothing before the merge (``smooth_ranges``' half-width in cells); 0 = raw.
+SMOOTH_CELLS = [0, 2, 3, 4, 6]
+DEFAULT_SMOOTH_CELLS = 3  # reconstruct._scans.DEFAULT_SMOOTH_CELLS, checked in run()
+
+
+def _merge_sim_rows(folder: Path) -> list[dict]:
+    """The simulated gantry's ten scans merged at their TRUE poses (relative to the
+    anchor), with each range smoothing: the merged object's vertices against the true
+    mesh, where the truth is known (``bun_zipper.ply`` keeps the Cyberware's noise)."""
+    import open3d as o3d
+
+    from capture import Session
+    from reconstruct._merge import merge_scans
+    from reconstruct._mesh import clean_mesh
+    from reconstruct._scans import load_scans, smooth_ranges
+    from rigs._ply import read_ply
+
+    opened = Session.open(folder / "session")
+    scans = load_scans(opened)
+    truth = json.loads(opened.path("ground_truth/scans.json").read_text())["scans"]
+    truth = [np.array(e["world_from_scan"]) for e in truth]
+    mesh = read_ply(opened.path("ground_truth/mesh.ply"))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+        o3d.core.Tensor(mesh.faces.astype(np.uint32)),
+    )
+    rows = []
+    for cells in SMOOTH_CELLS:
+        start = time.perf_counter()
+        smoothed = [smooth_ranges(scan, cells) for scan in scans]
+        merged = merge_scans([a for a, _ in smoothed], truth)
+        vertices, faces, _ = clean_mesh(merged.vertices, merged.faces)
+        seconds = time.perf_counter() - start
+        obj = vertices[vertices[:, 2] > 0.003]  # the object, not the platform's rim
+        d = scene.compute_distance(o3d.core.Tensor(obj.astype(np.float32))).numpy()
+        rows.append({
+            "smooth_cells": cells,
+            "default": cells == DEFAULT_SMOOTH_CELLS,
+            "moved_rms_mm": round(1000 * float(np.sqrt(np.mean([m**2 for _, m in smoothed]))), 4),
+            "voxel_mm": round(1000 * merged.voxel_m, 4),
+            "seconds": round(seconds, 1),
+            "faces": int(len(faces)),
+            "median_mm": round(1000 * float(np.median(d)), 4),
+            "p90_mm": round(1000 * float(np.percentile(d, 90)), 4),
+        })  # fmt: skip
+    return rows
 
 
 def _code_version() -> dict:
@@ -184,13 +235,15 @@ def _sim_rows(folder: Path) -> list[dict]:
     return rows
 
 
-def _merge_row(scans, published, zipper_vertices, voxel_mm) -> dict:
+def _merge_row(scans, published, zipper_vertices, voxel_mm, smooth_cells) -> dict:
     import open3d as o3d
 
     from reconstruct._merge import merge_scans
     from reconstruct._mesh import clean_mesh
+    from reconstruct._scans import smooth_ranges
 
     start = time.perf_counter()
+    scans = [smooth_ranges(scan, smooth_cells)[0] for scan in scans]
     merged = merge_scans(scans, published, voxel_m=None if voxel_mm is None else voxel_mm / 1000)
     vertices, faces, _ = clean_mesh(merged.vertices, merged.faces)
     seconds = time.perf_counter() - start
@@ -201,7 +254,8 @@ def _merge_row(scans, published, zipper_vertices, voxel_mm) -> dict:
     d = scene.compute_distance(o3d.core.Tensor(zipper_vertices.astype(np.float32))).numpy()
     return {
         "voxel_mm": round(1000 * merged.voxel_m, 4),
-        "default": voxel_mm is None,
+        "smooth_cells": smooth_cells,
+        "default": voxel_mm is None and smooth_cells == DEFAULT_SMOOTH_CELLS,
         "seconds": round(seconds, 1),
         "faces": int(len(faces)),
         "median_mm": round(1000 * float(np.median(d)), 4),
@@ -258,7 +312,9 @@ def _plot_merge(rows, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = sorted(rows, key=lambda r: r["voxel_mm"])
+    rows = sorted(
+        (r for r in rows if r["smooth_cells"] == DEFAULT_SMOOTH_CELLS), key=lambda r: r["voxel_mm"]
+    )
     v = [r["voxel_mm"] for r in rows]
     default = next(r for r in rows if r["default"])
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
@@ -335,17 +391,27 @@ def run(out: Path) -> dict:
 
     print("\nbunny merge at the published alignment, bun_zipper vertices to merged surface")
     print(f"{'voxel mm':>9} {'s':>6} {'faces':>8} {'median mm':>10} {'p90 mm':>7}")
+    from reconstruct._scans import DEFAULT_SMOOTH_CELLS as SHIPPED
+
+    assert SHIPPED == DEFAULT_SMOOTH_CELLS, (SHIPPED, DEFAULT_SMOOTH_CELLS)
     merge = []
-    for voxel_mm in VOXELS_MM:
-        r = _merge_row(scans, published, zipper, voxel_mm)
+    cases = [(v, DEFAULT_SMOOTH_CELLS) for v in VOXELS_MM] + [(None, 0)]
+    for voxel_mm, cells in cases:
+        r = _merge_row(scans, published, zipper, voxel_mm, cells)
         merge.append(r)
         print(
             f"{r['voxel_mm']:>9.3f}{'*' if r['default'] else ' '}{r['seconds']:>5.1f} "
-            f"{r['faces']:>8} {r['median_mm']:>10.4f} {r['p90_mm']:>7.4f}",
+            f"{r['faces']:>8} {r['median_mm']:>10.4f} {r['p90_mm']:>7.4f}"
+            + ("  (raw ranges)" if cells == 0 else ""),
             flush=True,
         )
-    print("(* the default voxel: the median sample spacing)")
+    print("(* the default: voxel the median sample spacing, ranges smoothed over 7 x 7 cells)")
     merge.sort(key=lambda r: r["voxel_mm"])
+
+    print("\nsimulated gantry merged at the true poses, object vertices to the true mesh")
+    merge_sim = _merge_sim_rows(out / "work" / "register-sim")
+    for r in merge_sim:
+        print(" | ".join(f"{k} {v}" for k, v in r.items()), flush=True)
 
     _csv(
         out / "register.csv",
@@ -359,8 +425,9 @@ def run(out: Path) -> dict:
     _csv(
         out / "merge.csv",
         merge,
-        ["voxel_mm", "default", "seconds", "faces", "median_mm", "p90_mm"],
+        ["voxel_mm", "smooth_cells", "default", "seconds", "faces", "median_mm", "p90_mm"],
     )
+    _csv(out / "merge_sim.csv", merge_sim, list(merge_sim[0]))
     _plot_register(register, out / "register.png")
     _plot_merge(merge, out / "merge.png")
     return {
@@ -371,4 +438,5 @@ def run(out: Path) -> dict:
         "register": register,
         "register_sim": register_sim,
         "merge": merge,
+        "merge_sim": merge_sim,
     }

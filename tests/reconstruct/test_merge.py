@@ -52,3 +52,75 @@ def test_a_hole_in_the_observations_stays_a_hole():
     verts, faces, _, _ = marching_cubes(filled, 0.0, mask=cube_mask(observed))
     assert verts[:, 2].max() <= 16.0
     assert _boundary_edges(faces) > 0
+
+
+def _sphere_grid(noise_m: float, seed: int = 0, *, step_m: float = 0.0):
+    """A perspective range grid of a sphere (radius 50 mm, centre 0.4 m ahead), 0.2 mm
+    noise along the lines of sight; with ``step_m``, the left half of the image sees a
+    plane that far behind the sphere's centre instead (a depth step at the middle
+    column)."""
+    from reconstruct._scans import RangeGrid
+
+    rows, cols, f = 120, 160, 600.0
+    v, u = np.mgrid[0:rows, 0:cols]
+    d = np.stack([(u - cols / 2 + 0.5) / f, (v - rows / 2 + 0.5) / f, np.ones_like(u, float)], -1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    centre, radius = np.array([0, 0, 0.4]), 0.05
+    b = d @ centre
+    disc = b**2 - (centre @ centre - radius**2)
+    t = np.where(disc > 0, b - np.sqrt(np.maximum(disc, 0)), np.nan)
+    if step_m:
+        t[:, : cols // 2] = (0.4 + step_m) / d[:, : cols // 2, 2]
+    hit = np.isfinite(t)
+    t = t + np.random.default_rng(seed).normal(0, noise_m, t.shape)
+    index = np.full(rows * cols, -1, np.int64)
+    index[hit.ravel()] = np.arange(hit.sum())
+    points = (d * t[..., None])[hit]
+    grid = RangeGrid("s.ply", points, index, (rows, cols), None, "perspective", np.zeros(3))
+    return grid, centre, radius
+
+
+def test_smoothing_the_ranges_averages_noise_without_shrinking_the_surface():
+    from reconstruct._scans import smooth_ranges
+
+    noisy, centre, radius = _sphere_grid(0.0002)
+    clean, _, _ = _sphere_grid(0.0)
+
+    def off_sphere(grid):
+        return np.linalg.norm(grid.points_scan - centre, axis=1) - radius
+
+    smoothed, moved_m = smooth_ranges(noisy, 3)
+    before, after = off_sphere(noisy), off_sphere(smoothed)
+    # 0.2 mm noise, 49 cells and 6 coefficients: the centre value's noise falls about 3x.
+    assert np.sqrt(np.mean(after**2)) < 0.4 * np.sqrt(np.mean(before**2))
+    assert 0.00015 < moved_m < 0.00025
+    # No shrinkage: the quadric follows the curvature (a window mean would move the
+    # surface of a 50 mm sphere by some microns inwards).
+    assert abs(np.mean(after)) < 5e-6
+    # Noise-free, the fit moves no sample by more than a few microns, the limb included
+    # (where the fit is eased out: about 1 micron at 60 degrees incidence, 3.7 where
+    # the easing ends; without it, 68).
+    exact, _ = smooth_ranges(clean, 3)
+    assert np.max(np.abs(off_sphere(exact))) < 5e-6
+    assert smooth_ranges(noisy, 0)[0] is noisy
+
+
+def test_smoothing_the_ranges_keeps_a_depth_step():
+    from reconstruct._scans import smooth_ranges
+
+    grid, centre, radius = _sphere_grid(0.0, step_m=0.03)
+    smoothed, _ = smooth_ranges(grid, 3)
+    # Both sides of the step keep their own surface: the plane's samples stay on the
+    # plane, the sphere's on the sphere, right up to the step.
+    z = smoothed.points_scan[:, 2]
+    on_plane = np.abs(grid.points_scan[:, 2] - 0.43) < 1e-9
+    np.testing.assert_allclose(z[on_plane], 0.43, atol=1e-9)
+    off = np.linalg.norm(smoothed.points_scan[~on_plane] - centre, axis=1) - radius
+    assert np.max(np.abs(off)) < 5e-6
+
+
+def test_cli_refuses_a_negative_smoothing_window(capsys):
+    from reconstruct._cli import main
+
+    assert main(["no-such-session", "merge", "--smooth-cells", "-1"]) == 2
+    assert "--smooth-cells: expected >= 0, found -1" in capsys.readouterr().err

@@ -99,6 +99,10 @@ def test_merged_mesh_lies_within_half_a_voxel_of_the_true_surface(registered):
     )
     d = scene.compute_distance(o3d.core.Tensor(vertices.astype(np.float32))).numpy()
     assert np.median(d) <= voxel_m / 2, (float(np.median(d)), voxel_m)
+    # The bound is loose; what the range smoothing buys is held here: 0.019 mm
+    # with the default 7 x 7 cells, 0.040 from the raw ranges (the scanner's 0.2 mm
+    # noise), which the cameras stage feels as 0.05 against 0.10 degrees.
+    assert np.median(d) <= 0.000025, float(np.median(d))
     # No face of zero area (two corners at one position): such a face has no normal,
     # and the clean-up's hole closing made some before they were removed after it.
     corners = merged.vertices[merged.faces]
