@@ -32,6 +32,14 @@ from dynamixel_sdk import (
     PortHandler,
 )
 from dynamixel_sdk.port_handler import LATENCY_TIMER
+from dynamixel_sdk.protocol2_packet_handler import (
+    PKT_ERROR,
+    PKT_ID,
+    PKT_INSTRUCTION,
+    PKT_LENGTH_H,
+    PKT_LENGTH_L,
+    PKT_PARAMETER0,
+)
 
 from .._config import AxisConfig, SafetyConfig
 from .._errors import RigError
@@ -264,6 +272,9 @@ class DynamixelBus:
         self._lock = threading.RLock()
         self._depth = 0
         self._closed = False
+        # How long a retried transaction waits for a straggling reply of an earlier
+        # attempt: the SDK's status timeout for a short packet (two latency timers).
+        self._late_reply_s = (2.0 * LATENCY_TIMER + 2.0) / 1000.0
         if baud not in SDK_BAUD_RATES:
             raise RigError(
                 f"DYNAMIXEL bus {self.label}: baud {baud} is not one the SDK can set "
@@ -386,6 +397,12 @@ class DynamixelBus:
                     instruction=what,
                     error=error,
                 )
+            if attempt:
+                # An earlier attempt's reply may still be on its way; it would be taken
+                # for the answer to the next instruction (clearPort runs before each
+                # send, so it only drops what has already arrived). Let it land, drop it.
+                time.sleep(self._late_reply_s)
+                self._port.clearPort()
             return value
         raise DynamixelCommError(
             f"{self._servo_label(dxl_id)}: no valid status for {what} after {attempts} "
@@ -470,11 +487,25 @@ class DynamixelBus:
         """READ ``size`` bytes from ``address``."""
 
         def once():
-            data, result, error = self._ph.readTxRx(self._port, dxl_id, address, size)
-            if result == COMM_SUCCESS and not (error & ~ERRBIT_ALERT) and len(data) != size:
+            # The SDK's readTxRx, but checking the status's own LENGTH field: readTxRx
+            # slices ``size`` bytes from wherever the parameters start, so a shorter
+            # stale status (a 2-byte READ's reply arriving late) passes as ``size``
+            # bytes with its CRC read as data (seen: a position of 808,108 radians).
+            tx = [0] * 14
+            tx[PKT_ID], tx[PKT_LENGTH_L], tx[PKT_LENGTH_H], tx[PKT_INSTRUCTION] = dxl_id, 7, 0, READ
+            tx[PKT_PARAMETER0 : PKT_PARAMETER0 + 4] = [*ct.encode_value(address, 2)] + [
+                *ct.encode_value(size, 2)
+            ]
+            rx, result, _ = self._ph.txRxPacket(self._port, tx)
+            if result != COMM_SUCCESS:
+                return result, 0, b""
+            error = rx[PKT_ERROR]
+            if error & ~ERRBIT_ALERT:
+                return result, error, b""
+            if rx[PKT_LENGTH_L] | rx[PKT_LENGTH_H] << 8 != size + 4:
                 # A status of the wrong length (a stale reply): not the answer to this READ.
                 return COMM_RX_CORRUPT, 0, b""
-            return result, error, bytes(data)
+            return result, error, bytes(rx[PKT_PARAMETER0 + 1 : PKT_PARAMETER0 + 1 + size])
 
         return self._retrying(dxl_id, _what(READ, address=address), once, alert_ok=alert_ok)
 

@@ -219,6 +219,10 @@ class EmulatorFaults:
         ``{id: (after_packets, hardware_error_bits)}``: from its ``after_packets``-th
         packet on, the servo reports a hardware error (alert bit in every status, bits in
         Hardware Error Status) and, for the bits its Shutdown register selects, torque off.
+    late_rate : float
+        Fraction of replies held back by ``late_s`` (past the host's status timeout: the
+        host retries, and the retry's reply follows the late one).
+    late_s : float
     overheat : mapping of int to float
         ``{id: temperature_c}``: Present Temperature; above Temperature Limit (31) the
         servo raises the overheating error.
@@ -236,12 +240,14 @@ class EmulatorFaults:
     overheat: Mapping = field(default_factory=dict)
     voltage: Mapping = field(default_factory=dict)
     seed: int = 0
+    late_rate: float = 0.0
+    late_s: float = 0.05
 
     def __post_init__(self):
         object.__setattr__(self, "dead_ids", frozenset(self.dead_ids))
         for name in ("dead_after_packets", "alert", "overheat", "voltage"):
             object.__setattr__(self, name, _frozen_map(getattr(self, name)))
-        for name in ("drop_rate", "corrupt_rate"):
+        for name in ("drop_rate", "corrupt_rate", "late_rate"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"EmulatorFaults.{name} must be in [0, 1]")
 
@@ -255,6 +261,7 @@ class EmulatorStats:
     replies_sent: int = 0
     replies_dropped: int = 0
     replies_corrupted: int = 0
+    replies_late: int = 0
     baud_mismatches: int = 0
     instructions: collections.Counter = field(default_factory=collections.Counter)
 
@@ -752,6 +759,9 @@ class DynamixelBusEmulator:
             self._sleep_until(t)
             with self._lock:
                 data = self._apply_reply_faults(data)
+            if data is not None and self._late():
+                time.sleep(self._faults.late_s)
+                t = time.monotonic()
             if data is not None:
                 try:
                     os.write(self._master, data)
@@ -760,6 +770,17 @@ class DynamixelBusEmulator:
             t += self._wire_s(len(data) if data else 0)
         if replies:
             self._sleep_until(t)  # the bus is busy until the last byte is out
+
+    def _late(self) -> bool:
+        """Whether to hold this reply back (a draw only when late replies are asked for,
+        so the seeded fates of the other faults stay as they were)."""
+        if self._faults.late_rate <= 0.0:
+            return False
+        with self._lock:
+            if self._rng.random() >= self._faults.late_rate:
+                return False
+            self.stats.replies_late += 1
+            return True
 
     def _apply_reply_faults(self, data: bytes) -> bytes | None:
         # Two draws for every reply, so a seed gives the same fates in the same order.

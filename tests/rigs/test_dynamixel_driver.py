@@ -357,6 +357,27 @@ def test_dropped_and_corrupted_replies_are_retried_and_the_moves_complete():
         axis_set.close()
 
 
+def test_a_late_reply_is_not_taken_for_the_next_reads_answer():
+    """A reply held past the status timeout: the host retries, gets the late reply, and
+    the retry's own reply follows. That straggler must not answer the next READ (before
+    the fix a 2-byte Moving status answered a 4-byte Present Position READ, its CRC read
+    as data: 808,108 radians)."""
+    config = _config(
+        4, gear_ratio=3.0, homing_offset_deg=10.0, min_deg=-50.0, max_deg=90.0, max_speed_deg_s=60.0
+    )
+    faults = EmulatorFaults(late_rate=0.25, late_s=0.05, seed=3)
+    with DynamixelBusEmulator({4: 1020}, baud=BAUD, faults=faults) as emu:
+        with DynamixelBus(emu.port, BAUD, retries=4, allow_reboot=False) as bus:
+            axis = DynamixelAxis(bus, "tilt", config)
+            axis.move_to(math.radians(50.0))
+            _wait_settled([axis])
+            for _ in range(40):
+                axis.is_settled()  # a 2-byte READ (Moving, Moving Status)
+                assert abs(axis.position() - math.radians(50.0)) <= _tick_rad(config)
+            assert emu.stats_snapshot().replies_late > 0
+            assert bus.stats.retries > 0  # the late replies did make the host retry
+
+
 def test_a_servo_dead_at_start_up_raises_comm_error_naming_it():
     faults = EmulatorFaults(dead_ids={2})
     with pytest.raises(DynamixelCommError) as info:
