@@ -188,18 +188,30 @@ def smooth_ranges(
     grid_ranges[r:-r, r:-r][valid] = ranges[g[valid]]
     rows, cols = np.nonzero(valid)
     centre = ranges[g[rows, cols]]
-    normal = np.zeros((len(rows), 6, 6))
-    rhs = np.zeros((len(rows), 6))
-    support = np.zeros(len(rows), np.int64)
+    # The normal equations of the basis 1, i, j, i^2, ij, j^2 need only the moments
+    # sum(i^a j^b) over the neighbours used (a + b <= 4) and sum(r i^a j^b) (a + b <= 2):
+    # 15 + 6 running sums instead of a 6 x 6 matrix per sample and offset.
+    exponents = [(0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2)]
+    moments = {(a, b): np.zeros(len(rows)) for a in range(5) for b in range(5 - a)}
+    weighted = {e: np.zeros(len(rows)) for e in exponents}
     for i in range(-r, r + 1):
         for j in range(-r, r + 1):
-            basis = np.array([1.0, i, j, i * i, i * j, j * j])
             other = grid_ranges[rows + r + i, cols + r + j]
             with np.errstate(invalid="ignore"):
                 use = np.abs(other - centre) <= 4 * spacing * max(abs(i), abs(j), 1)
-            normal[use] += np.outer(basis, basis)
-            rhs[use] += basis * other[use, None]
-            support += use
+            used = use.astype(np.float64)
+            # Ranges relative to the sample's own: the sums stay small (no cancellation).
+            value = np.where(use, other - centre, 0.0)
+            for (a, b), total in moments.items():
+                total += used * float(i**a * j**b)
+            for (a, b), total in weighted.items():
+                total += value * float(i**a * j**b)
+    support = moments[(0, 0)]
+    normal = np.empty((len(rows), 6, 6))
+    for p, (a, b) in enumerate(exponents):
+        for q, (c, d) in enumerate(exponents):
+            normal[:, p, q] = moments[(a + c, b + d)]
+    rhs = np.stack([weighted[e] for e in exponents], axis=1)
     # Enough neighbours, and spread over both grid directions (a fit along one row
     # alone cannot find the i^2 or j^2 term).
     fit = np.flatnonzero(support >= min_support)
@@ -207,6 +219,7 @@ def smooth_ranges(
     new_ranges = ranges.copy()
     if len(fit):
         coefficients = np.linalg.solve(normal[fit], rhs[fit][..., None])[..., 0]
+        coefficients[:, 0] += centre[fit]
         # Towards the limb the range is no quadric of the grid position (it grows like
         # a square root), so the fit is eased out between 60 and 66 degrees from the
         # line of sight: the incidence from the fit's own slope, range change per cell
