@@ -51,9 +51,11 @@ export OPENBLAS_NUM_THREADS ?= 1
 
 # Two test processes (pytest-xdist, whole files to a process so module fixtures are built
 # once), then the wall-clock tests alone, so that the other process's load cannot skew them.
+# The 15 slowest tests are listed, to see where the 15 minutes go.
 TEST_WORKERS ?= 2
 test: setup test-deps lint
-	$(PY) -m pytest -q tests --ignore=tests/bench -m "not timing" -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -q tests --ignore=tests/bench -m "not timing" -n $(TEST_WORKERS) --dist loadfile \
+		--durations=15
 	$(PY) -m pytest -q tests --ignore=tests/bench -m timing
 
 bench: setup
