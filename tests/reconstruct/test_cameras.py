@@ -89,27 +89,35 @@ def _errors(estimate, truth):
     return float(np.median(rotation)), float(np.median(centre))
 
 
-def test_coarse_placement_finds_the_yaw(world):
+@pytest.fixture(scope="module")
+def placement(world):
+    """The coarse placement of the world's triangulated tracks: (points used, (m, 3);
+    world_from_rig, (4, 4); fitness). Computed once for the module (about 20 s)."""
     intrinsics, nominal, axes, surface, tracks, truth = world
     priors = np.stack([nominal.rig_from_cam(a, e) for a, e in axes])
     points, angle = triangulate(tracks, _inv(priors), intrinsics)
     ok = np.isfinite(points).all(axis=1) & (angle > 2)
     world_from_rig, fitness = coarse_placement(points[ok], surface)
+    return points[ok], world_from_rig, fitness
+
+
+def test_coarse_placement_finds_the_yaw(world, placement):
+    intrinsics, nominal, axes, surface, tracks, truth = world
+    priors = np.stack([nominal.rig_from_cam(a, e) for a, e in axes])
+    points, world_from_rig, fitness = placement
     rotation, centre = _errors(world_from_rig @ priors, truth)
     assert fitness > 0.5
     assert rotation < 1.0 and centre < 0.01  # the nominal kinematics are 0.2 deg off
     # Reproducible to the bit: open3d's ICP, used here before, was not (a different
     # transform on every call), and the refinement carried that to 0.003 degrees.
-    again, _ = coarse_placement(points[ok], surface)
+    again, _ = coarse_placement(points, surface)
     np.testing.assert_array_equal(again, world_from_rig)
 
 
-def test_rig_refinement_from_the_coarse_placement_reaches_the_truth(world):
+def test_rig_refinement_from_the_coarse_placement_reaches_the_truth(world, placement):
     intrinsics, nominal, axes, surface, tracks, truth = world
     priors = np.stack([nominal.rig_from_cam(a, e) for a, e in axes])
-    points, angle = triangulate(tracks, _inv(priors), intrinsics)
-    ok = np.isfinite(points).all(axis=1) & (angle > 2)
-    world_from_rig, _ = coarse_placement(points[ok], surface)
+    _, world_from_rig, _ = placement
     model = PoseModel("rig", nominal, axes)
     result = refine_poses(
         tracks,
