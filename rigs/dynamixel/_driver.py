@@ -493,9 +493,9 @@ class DynamixelBus:
             # bytes with its CRC read as data (seen: a position of 808,108 radians).
             tx = [0] * 14
             tx[PKT_ID], tx[PKT_LENGTH_L], tx[PKT_LENGTH_H], tx[PKT_INSTRUCTION] = dxl_id, 7, 0, READ
-            tx[PKT_PARAMETER0 : PKT_PARAMETER0 + 4] = [*ct.encode_value(address, 2)] + [
-                *ct.encode_value(size, 2)
-            ]
+            tx[PKT_PARAMETER0 : PKT_PARAMETER0 + 4] = ct.encode_value(address, 2) + ct.encode_value(
+                size, 2
+            )
             rx, result, _ = self._ph.txRxPacket(self._port, tx)
             if result != COMM_SUCCESS:
                 return result, 0, b""

@@ -56,7 +56,6 @@ VARIANTS += WEIGHTED
 VOXELS_MM = [0.5, 0.7, 1.0, 1.5, 2.0, None]  # None: the merge's default (sample spacing)
 # Range smoothing before the merge (``smooth_ranges``' half-width in cells); 0 = raw.
 SMOOTH_CELLS = [0, 2, 3, 4, 6]
-DEFAULT_SMOOTH_CELLS = 3  # reconstruct._scans.DEFAULT_SMOOTH_CELLS, checked in run()
 
 
 def _merge_sim_rows(folder: Path) -> list[dict]:
@@ -68,7 +67,7 @@ def _merge_sim_rows(folder: Path) -> list[dict]:
     from capture import Session
     from reconstruct._merge import merge_scans
     from reconstruct._mesh import clean_mesh
-    from reconstruct._scans import load_scans, smooth_ranges
+    from reconstruct._scans import DEFAULT_SMOOTH_CELLS, load_scans, smooth_ranges
     from rigs._ply import read_ply
 
     opened = Session.open(folder / "session")
@@ -240,7 +239,7 @@ def _merge_row(scans, published, zipper_vertices, voxel_mm, smooth_cells) -> dic
 
     from reconstruct._merge import merge_scans
     from reconstruct._mesh import clean_mesh
-    from reconstruct._scans import smooth_ranges
+    from reconstruct._scans import DEFAULT_SMOOTH_CELLS, smooth_ranges
 
     start = time.perf_counter()
     scans = [smooth_ranges(scan, smooth_cells)[0] for scan in scans]
@@ -312,11 +311,12 @@ def _plot_merge(rows, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    default = next(r for r in rows if r["default"])
     rows = sorted(
-        (r for r in rows if r["smooth_cells"] == DEFAULT_SMOOTH_CELLS), key=lambda r: r["voxel_mm"]
+        (r for r in rows if r["smooth_cells"] == default["smooth_cells"]),
+        key=lambda r: r["voxel_mm"],
     )
     v = [r["voxel_mm"] for r in rows]
-    default = next(r for r in rows if r["default"])
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.8))
     axes[0].plot(v, [r["seconds"] for r in rows], "o-", color="tab:blue")
     axes[0].set_ylabel("merge + clean-up wall time (s)")
@@ -391,9 +391,8 @@ def run(out: Path) -> dict:
 
     print("\nbunny merge at the published alignment, bun_zipper vertices to merged surface")
     print(f"{'voxel mm':>9} {'s':>6} {'faces':>8} {'median mm':>10} {'p90 mm':>7}")
-    from reconstruct._scans import DEFAULT_SMOOTH_CELLS as SHIPPED
+    from reconstruct._scans import DEFAULT_SMOOTH_CELLS
 
-    assert SHIPPED == DEFAULT_SMOOTH_CELLS, (SHIPPED, DEFAULT_SMOOTH_CELLS)
     merge = []
     cases = [(v, DEFAULT_SMOOTH_CELLS) for v in VOXELS_MM] + [(None, 0)]
     for voxel_mm, cells in cases:
