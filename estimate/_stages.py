@@ -36,7 +36,7 @@ from capture import (
 )
 from capture import code_version as _code_version
 from rigs import CameraIntrinsics, load_rig
-from rigs._ply import PlyError, read_ply
+from rigs._ply import PlyError, read_mesh
 
 from . import _gather_cache
 from ._executor import ChunkExecutor, open_executor
@@ -197,12 +197,9 @@ def _platform_disc(world_from_rig: np.ndarray, radius_m: float, segments: int = 
 
 def _read_mesh(path: Path):
     try:
-        mesh = read_ply(path)
+        return read_mesh(path)
     except PlyError as exc:
         raise EstimateError(str(exc)) from None
-    if mesh.faces is None or len(mesh.faces) == 0:
-        raise EstimateError(f"{path}: expected a mesh, found no faces")
-    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
 
 
 def _concat(parts: list[DataLumispheres]) -> DataLumispheres:

@@ -254,7 +254,7 @@ def run_basemesh(
     levels : int
         r, levels of 4-to-1 subdivision snapped onto the merged surface.
     """
-    from rigs._ply import PlyError, read_ply
+    from rigs._ply import PlyError, read_mesh
 
     if not session.path(MERGED).exists():
         raise ReconstructError(
@@ -265,18 +265,15 @@ def run_basemesh(
     def body() -> StageOutput:
         started = time.perf_counter()
         try:
-            merged = read_ply(session.path(MERGED))
+            merged_vertices, faces = read_mesh(session.path(MERGED))
         except PlyError as exc:
             raise ReconstructError(str(exc)) from None
-        if merged.faces is None or len(merged.faces) == 0:
-            raise ReconstructError(f"{session.path(MERGED)}: expected a mesh, found no faces")
-        faces = np.asarray(merged.faces, np.int64)
         if progress is not None:
             progress(0, 3, "step: decimate and subdivide")
-        mesh = build_base_mesh(merged.vertices, faces, base_faces=base_faces, levels=levels)
+        mesh = build_base_mesh(merged_vertices, faces, base_faces=base_faces, levels=levels)
         if progress is not None:
             progress(2, 3, "step: measure against the merged mesh")
-        quality = base_mesh_quality(mesh, merged.vertices, faces)
+        quality = base_mesh_quality(mesh, merged_vertices, faces)
         # Together: a new K0 must never sit beside the old subdivision (a full disk).
         atomic_write_files(
             [
@@ -490,7 +487,7 @@ def run_cameras(
 
     from rigs import CameraIntrinsics, load_rig
     from rigs._kinematics import RigKinematics
-    from rigs._ply import PlyError, read_ply
+    from rigs._ply import PlyError, read_mesh
 
     from ._cameras import (
         MeshSurface,
@@ -608,14 +605,10 @@ def run_cameras(
         if mesh_path is not None:
             # Read before the minutes of feature matching, so a bad mesh fails at once.
             try:
-                data = read_ply(mesh_path)
+                surface = MeshSurface(*read_mesh(mesh_path))
             except PlyError as exc:
                 raise ReconstructError(str(exc)) from None
-            if data.faces is None or len(data.faces) == 0:
-                raise ReconstructError(f"{mesh_path}: expected a mesh, found no faces")
-            try:
-                surface = MeshSurface(data.vertices, np.asarray(data.faces, np.int64))
-            except ValueError as exc:
+            except ValueError as exc:  # MeshSurface: nothing left once degenerate faces go
                 raise ReconstructError(f"{mesh_path}: {exc}") from None
         features = []
         grey = np.zeros((n, intrinsics.height, intrinsics.width), np.float32)

@@ -326,6 +326,26 @@ def read_ply(path: str | Path) -> PlyData:
     return PlyData(vertices, faces, normals, colors, grid_shape, grid_index, obj_info)
 
 
+def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a triangle mesh from a PLY file, refusing one without faces.
+
+    Returns
+    -------
+    vertices : (n, 3) float64
+    faces : (m, 3) int64, m > 0
+
+    Raises
+    ------
+    PlyError
+        As :func:`read_ply`, or naming the file when it holds no faces (a point cloud
+        or an empty mesh where a surface is needed).
+    """
+    mesh = read_ply(path)
+    if mesh.faces is None or len(mesh.faces) == 0:
+        raise PlyError(f"{path}: expected a mesh, found no faces")
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+
+
 def _triangles(column, path: str) -> np.ndarray:
     if isinstance(column, np.ndarray):
         return column.astype(np.int64).reshape(-1, 3)

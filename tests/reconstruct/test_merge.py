@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from skimage.measure import marching_cubes
 
-from reconstruct._merge import cube_mask
+from reconstruct._merge import _band_voxels, cube_mask
 
 
 def _sphere_field(n=24, radius=7.0):
@@ -124,3 +124,19 @@ def test_cli_refuses_a_negative_smoothing_window(capsys):
 
     assert main(["no-such-session", "merge", "--smooth-cells", "-1"]) == 2
     assert "--smooth-cells: expected >= 0, found -1" in capsys.readouterr().err
+
+
+def test_band_voxels_are_the_samples_and_their_face_neighbours_once_in_order():
+    rng = np.random.default_rng(4)
+    shape = (30, 20, 25)
+    # Clustered samples (repeats, neighbours touching) and some at the grid's faces.
+    ijk = np.concatenate([rng.integers(0, 6, (500, 3)) + [10, 5, 8], [[0, 0, 0], [29, 19, 24]]])
+    cross = np.array(
+        [[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]
+    )
+    want = np.unique((ijk[:, None, :] + cross[None]).reshape(-1, 3), axis=0)
+    want = want[np.all((want >= 0) & (want < np.array(shape)), axis=1)]
+    got = _band_voxels(ijk, shape)
+    assert got.dtype == np.int64
+    np.testing.assert_array_equal(got, want)
+    assert _band_voxels(np.zeros((0, 3), np.int64), shape).shape == (0, 3)

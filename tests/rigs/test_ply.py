@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rigs import RigError
-from rigs._ply import PlyError, encode_ply, read_ply
+from rigs._ply import PlyError, encode_ply, read_mesh, read_ply
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 BUNNY = DATA / "stanford-bunny-scans"
@@ -363,3 +363,17 @@ def test_no_vertex_element(tmp_path):
         encoding="ascii",
     )
     _expect_ply_error(path, "'vertex' element")
+
+
+def test_read_mesh_returns_the_triangles_and_refuses_a_point_cloud(tmp_path):
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float64)
+    mesh_path = tmp_path / "tri.ply"
+    mesh_path.write_bytes(encode_ply(vertices, faces=np.array([[0, 1, 2]])))
+    got_vertices, got_faces = read_mesh(mesh_path)
+    assert got_vertices.dtype == np.float64 and got_faces.dtype == np.int64
+    np.testing.assert_array_equal(got_faces, [[0, 1, 2]])
+    np.testing.assert_allclose(got_vertices, vertices)
+    cloud = tmp_path / "cloud.ply"
+    cloud.write_bytes(encode_ply(vertices))
+    with pytest.raises(PlyError, match=r"cloud\.ply: expected a mesh, found no faces"):
+        read_mesh(cloud)
