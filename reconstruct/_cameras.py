@@ -126,9 +126,55 @@ def neighbour_pairs(
     return sorted(out)
 
 
+def _sum_by(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Sums of the rows of ``values`` (k, ...) per ``index`` (k,) in [0, n): (n, ...).
+
+    The same sums as ``np.add.at`` (each bin adds its rows in their order, from zero),
+    by one ``np.bincount`` per component: ``np.add.at`` took 23 of the 77 s of a rig
+    refinement on the unit test's world.
+    """
+    flat = values.reshape(len(values), -1)
+    out = np.empty((n, flat.shape[1]))
+    for c in range(flat.shape[1]):
+        out[:, c] = np.bincount(index, weights=flat[:, c], minlength=n)
+    return out.reshape((n,) + values.shape[1:])
+
+
+def _sum_outer_by(index: np.ndarray, rows: np.ndarray, n: int) -> np.ndarray:
+    """Per ``index`` (k,) in [0, n), the sum of R^T R over the observations' row blocks
+    ``rows`` (k, r, d): (n, d, d), symmetric.
+
+    The same sums as ``np.add.at`` of ``einsum("kri,krj->kij")``: each entry is that
+    product summed over the r rows in order, then over the observations in order; only
+    the upper triangle is summed (the lower is the same numbers).
+    """
+    d = rows.shape[2]
+    out = np.empty((n, d, d))
+    for i in range(d):
+        for j in range(i, d):
+            products = rows[:, 0, i] * rows[:, 0, j]
+            for r in range(1, rows.shape[1]):
+                products = products + rows[:, r, i] * rows[:, r, j]
+            out[:, i, j] = out[:, j, i] = np.bincount(index, weights=products, minlength=n)
+    return out
+
+
+def normalised_coordinates(intrinsics: CameraIntrinsics, pixels: np.ndarray) -> np.ndarray:
+    """Undistorted normalised image coordinates (x/z, y/z) of pixels (k, 2), as the
+    triangulations use them: computed once per set of observations, since undistorting
+    (iterative) is the costly part and the pixels do not change with the poses."""
+    rays = intrinsics.pixel_rays(pixels)
+    return rays[:, :2] / rays[:, 2:]
+
+
 def triangulate(
-    tracks: Tracks, cam_from_world: np.ndarray, intrinsics: CameraIntrinsics
-) -> tuple[np.ndarray, np.ndarray]:
+    tracks: Tracks,
+    cam_from_world: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    *,
+    xy: np.ndarray | None = None,
+    with_angle: bool = True,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Linear (DLT) triangulation of every track.
 
     Parameters
@@ -136,25 +182,27 @@ def triangulate(
     tracks : Tracks
     cam_from_world : (n_photos, 4, 4)
     intrinsics : CameraIntrinsics
+    xy : (k, 2), optional
+        The observations' :func:`normalised_coordinates`, when already known.
+    with_angle : bool
+        Also the ray angles (the refinement's evaluations need only the points).
 
     Returns
     -------
     points : (num_tracks, 3) float64
         World frame; NaN where a track has fewer than two usable views or lies behind a
         camera.
-    angle_deg : (num_tracks,) float64
+    angle_deg : (num_tracks,) float64, or None without ``with_angle``
         Largest angle between the track's rays (small: depth is poorly determined).
     """
-    rays = intrinsics.pixel_rays(tracks.pixel)  # undistorted
-    xy = rays[:, :2] / rays[:, 2:]
+    if xy is None:
+        xy = normalised_coordinates(intrinsics, tracks.pixel)
     P = cam_from_world[tracks.photo, :3, :]  # (k, 3, 4)
     rows = np.concatenate(
         [xy[:, 0:1] * P[:, 2] - P[:, 0], xy[:, 1:2] * P[:, 2] - P[:, 1]], axis=1
     ).reshape(-1, 2, 4)
     # Normal equations per track: sum of A^T A (4x4), smallest eigenvector.
-    ata = np.einsum("kri,krj->kij", rows, rows)
-    M = np.zeros((tracks.num_tracks, 4, 4))
-    np.add.at(M, tracks.track, ata)
+    M = _sum_outer_by(tracks.track, rows, tracks.num_tracks)
     _, vectors = np.linalg.eigh(M)
     h = vectors[:, :, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -162,14 +210,15 @@ def triangulate(
     # Depth must be positive in every view.
     cam = np.einsum("kij,kj->ki", cam_from_world[tracks.photo, :3, :3], points[tracks.track])
     cam += cam_from_world[tracks.photo, :3, 3]
-    behind = np.zeros(tracks.num_tracks, bool)
-    np.logical_or.at(behind, tracks.track, ~(cam[:, 2] > 0))
+    behind = np.bincount(tracks.track, ~(cam[:, 2] > 0), minlength=tracks.num_tracks) > 0
+    if not with_angle:
+        points[behind | (tracks.lengths() < 2)] = np.nan
+        return points, None
     # Ray angles: largest angle between any view's ray and the track's mean ray.
     centres = _inv(cam_from_world)[tracks.photo, :3, 3]
     rays = points[tracks.track] - centres
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    mean = np.zeros((tracks.num_tracks, 3))
-    np.add.at(mean, tracks.track, rays)
+    mean = _sum_by(tracks.track, rays, tracks.num_tracks)
     mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
     cos = np.einsum("ij,ij->i", rays, mean[tracks.track])
     min_cos = np.ones(tracks.num_tracks)
@@ -596,6 +645,7 @@ def _on_mesh_points(
     intrinsics: CameraIntrinsics,
     plan: _Plan,
     mesh_sigma_m: float,
+    xy: np.ndarray | None = None,
 ) -> np.ndarray:
     """Points of the on-mesh tracks: the least-squares point of all their rays and of
     their tangent plane, (t, 3), NaN for the other tracks.
@@ -611,18 +661,16 @@ def _on_mesh_points(
     """
     use = plan.on_mesh[tracks.track]
     photo, track = tracks.photo[use], tracks.track[use]
-    rays = intrinsics.pixel_rays(tracks.pixel[use])
-    xy = rays[:, :2] / rays[:, 2:]
+    xy = normalised_coordinates(intrinsics, tracks.pixel[use]) if xy is None else xy[use]
     P = cam_from_world[photo, :3, :]  # (k, 3, 4)
     depth = np.einsum("ki,ki->k", P[:, 2, :3], plan.plane_points[track]) + P[:, 2, 3]
     scale = (intrinsics.fx / depth)[:, None]
-    M = np.zeros((tracks.num_tracks, 3, 3))
-    v = np.zeros((tracks.num_tracks, 3))
-    for axis in (0, 1):
-        row = (xy[:, axis : axis + 1] * P[:, 2] - P[:, axis]) * scale
-        A, b = row[:, :3], -row[:, 3]
-        np.add.at(M, track, A[:, :, None] * A[:, None, :])
-        np.add.at(v, track, A * b[:, None])
+    # Both rows of every view, the x rows first (the order the sums were taken in).
+    rows = np.concatenate([(xy[:, a : a + 1] * P[:, 2] - P[:, a]) * scale for a in (0, 1)])
+    A, b = rows[:, :3], -rows[:, 3]
+    both = np.concatenate([track, track])
+    M = _sum_outer_by(both, A[:, None, :], tracks.num_tracks)
+    v = _sum_by(both, A * b[:, None], tracks.num_tracks)
     n, p0 = plan.plane_normals, plan.plane_points
     w2 = 1.0 / mesh_sigma_m**2
     M += w2 * n[:, :, None] * n[:, None, :]
@@ -639,6 +687,7 @@ def _track_points(
     intrinsics: CameraIntrinsics,
     plan: _Plan,
     mesh_sigma_m: float,
+    xy: np.ndarray | None = None,
 ) -> np.ndarray:
     """Track points for the given poses: free tracks triangulated, on-mesh tracks by
     :func:`_on_mesh_points` (the depth from the mesh, not from the small baselines
@@ -648,10 +697,12 @@ def _track_points(
     -------
     (t, 3) float64, NaN for tracks that are neither
     """
-    points, _ = triangulate(tracks, cam_from_world, intrinsics)
+    if xy is None:
+        xy = normalised_coordinates(intrinsics, tracks.pixel)
+    points, _ = triangulate(tracks, cam_from_world, intrinsics, xy=xy, with_angle=False)
     points[~plan.free] = np.nan
     if np.any(plan.on_mesh):
-        on_mesh = _on_mesh_points(tracks, cam_from_world, intrinsics, plan, mesh_sigma_m)
+        on_mesh = _on_mesh_points(tracks, cam_from_world, intrinsics, plan, mesh_sigma_m, xy)
         points[plan.on_mesh] = on_mesh[plan.on_mesh]
     return points
 
@@ -716,11 +767,12 @@ def refine_poses(
         cfw0 = _inv(model.world_from_cams(params, num_photos))
         plan = _plan_round(sub, cfw0, intrinsics, surface, near, previous)
         use = plan.used_observations(sub)
+        xy = normalised_coordinates(intrinsics, sub.pixel)  # fixed while the poses move
         if model.mode == "rig":
 
-            def residuals(p, sub=sub, plan=plan, use=use):
+            def residuals(p, sub=sub, plan=plan, use=use, xy=xy):
                 cfw = _inv(model.world_from_cams(p, num_photos))
-                pts = _track_points(sub, cfw, intrinsics, plan, sigma)
+                pts = _track_points(sub, cfw, intrinsics, plan, sigma, xy)
                 uv, _ = _project(intrinsics, cfw, sub.photo[use], pts[sub.track[use]])
                 reprojection = np.nan_to_num(uv - sub.pixel[use], nan=10.0).ravel()
                 return np.concatenate([reprojection, _plane_residuals(pts, plan, sigma)])
@@ -743,7 +795,7 @@ def refine_poses(
             moved = np.max(np.abs(fit.x - params))
             params = fit.x
         else:
-            pts = _track_points(sub, cfw0, intrinsics, plan, sigma)
+            pts = _track_points(sub, cfw0, intrinsics, plan, sigma, xy)
             use = use & np.isfinite(pts[sub.track]).all(axis=1)
             photo, pixel, X = sub.photo[use], sub.pixel[use], pts[sub.track[use]]
             problem = _Resection(intrinsics, num_photos, photo, pixel, X)
@@ -762,7 +814,7 @@ def refine_poses(
             params = fit.x
         # Residuals at the new poses; drop outliers for the next round.
         cfw = _inv(model.world_from_cams(params, num_photos))
-        pts = _track_points(sub, cfw, intrinsics, plan, sigma)
+        pts = _track_points(sub, cfw, intrinsics, plan, sigma, xy)
         use = plan.used_observations(sub) & np.isfinite(pts[sub.track]).all(axis=1)
         uv, depth = _project(intrinsics, cfw, sub.photo[use], pts[sub.track[use]])
         err = np.full(len(sub.photo), np.inf)
