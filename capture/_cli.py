@@ -279,8 +279,17 @@ def _run_capture(args: argparse.Namespace, stop: _StopOnInterrupt) -> int:
 
 
 def console() -> None:
-    """The ``slf-capture`` command: :func:`main` in a process of its own."""
-    sys.exit(main(own_process=True))
+    """The ``slf-capture`` command: :func:`main` in a process of its own.
+
+    Ctrl-C is ignored from the moment main returns: at its exit the interpreter puts
+    back the default SIGINT action for every signal that has a Python handler, so a
+    late second Ctrl-C, arriving while the interpreter shuts down, killed the process
+    with -2 instead of 130 (a loaded make test, 2026-12-21). The ignore disposition is
+    the one the interpreter leaves in place.
+    """
+    code = main(own_process=True)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,8 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
+from rigs._arrays import unique_pairs
+
 __all__ = [
     "EstimateError",
     "LumisphereBasis",
@@ -266,7 +268,7 @@ class LumisphereBasis:
         """
         f = self.faces.astype(np.int64)
         edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        edges = np.unique(np.sort(edges, axis=1), axis=0)
+        edges = unique_pairs(np.sort(edges, axis=1))[0]
         diagonal = np.repeat(np.arange(self.num_vertices)[:, None], 2, axis=1)
         return np.concatenate([diagonal, edges]).astype(np.int32)
 

@@ -23,6 +23,7 @@ from estimate import EstimateError, LumisphereBasis, SurfaceLightField, grid_wei
 from estimate._grid import finest_face_parameters
 from estimate._views import blend_grid_points
 from rigs import CameraIntrinsics
+from rigs._arrays import unique_pairs
 
 from ._lod import LodHierarchy, LodMesh, LodOptions, LodState
 from ._raster import Fragments, camera_rays, rasterize
@@ -73,7 +74,7 @@ def subdivision_faces(base_faces: np.ndarray, parents: list, path: Path | str = 
     for level, edge_parents in enumerate(parents, start=1):
         f = faces[-1]
         key = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-        unique, inverse = np.unique(key, axis=0, return_inverse=True)
+        unique, inverse = unique_pairs(key)
         if unique.shape != np.shape(edge_parents) or not np.array_equal(unique, edge_parents):
             raise RenderError(
                 f"{path}: geometry_parents_{level}: expected the {len(unique)} edges of level "

@@ -161,3 +161,21 @@ def test_the_commands_handler_stays_until_the_process_exits():
     with _StopOnInterrupt():
         pass
     assert signal.getsignal(signal.SIGINT) == before
+
+
+def test_the_command_ignores_ctrl_c_once_main_has_returned(monkeypatch):
+    """Python restores the default SIGINT action at interpreter exit for signals with a
+    Python handler, so a Ctrl-C during the shutdown killed slf-capture with -2 (make
+    test, 2026-12-21, the sigint-twice case above). ``console`` ignores SIGINT before
+    it exits, the one disposition the interpreter keeps."""
+    import capture._cli as cli
+
+    monkeypatch.setattr(cli, "main", lambda **kw: 130)
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        with pytest.raises(SystemExit) as exited:
+            cli.console()
+        assert exited.value.code == 130
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
