@@ -63,6 +63,75 @@ def _anchor_correction(session) -> np.ndarray:
     )
 
 
+def fit_mesh_frame(
+    source_m: np.ndarray,
+    target_m: np.ndarray,
+    target_faces: np.ndarray,
+    start: np.ndarray,
+    *,
+    reach_m: float = 1e-3,
+    max_iterations: int = 100,
+) -> np.ndarray:
+    """target_from_source (4, 4) that best lays the points ``source_m`` (n, 3) on the
+    mesh ``target_m`` (m, 3), ``target_faces`` (f, 3), from ``start`` (4, 4).
+
+    Gauss-Newton on the distances to the closest points of the mesh's faces (not of its
+    vertices: on a 20,000-face ellipsoid, tangent planes at the vertices biased the fit
+    by 0.007 degrees, started at the answer), Tukey-weighted over ``reach_m``, rotations
+    about the source's centroid; stops when a step turns less than 1e-9 rad and moves
+    less than 1e-10 m.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from reconstruct._cameras import MeshSurface
+
+    surface = MeshSurface(target_m, target_faces)
+    transform = np.array(start, dtype=float)
+    for _ in range(max_iterations):
+        moved = source_m @ transform[:3, :3].T + transform[:3, 3]
+        closest, normals, distance = surface.closest(moved)
+        keep = distance < reach_m
+        if keep.sum() < 6:
+            raise ValueError(f"fit_mesh_frame: {int(keep.sum())} points within {reach_m} m")
+        centre = moved[keep].mean(axis=0)
+        p, n = moved[keep] - centre, normals[keep]
+        residual = np.einsum("ij,ij->i", moved[keep] - closest[keep], n)
+        weight = (1.0 - (residual / reach_m) ** 2) ** 2
+        jac = np.hstack([np.cross(p, n), n])
+        step = np.linalg.solve(
+            (jac * weight[:, None]).T @ jac, -(jac * weight[:, None]).T @ residual
+        )
+        turn = np.eye(4)
+        turn[:3, :3] = Rotation.from_rotvec(step[:3]).as_matrix()
+        turn[:3, 3] = centre + step[3:] - turn[:3, :3] @ centre  # about the centroid
+        transform = turn @ transform
+        if np.linalg.norm(step[:3]) < 1e-9 and np.linalg.norm(step[3:]) < 1e-10:
+            break
+    return transform
+
+
+def _mesh_fit_correction(session, correction: np.ndarray) -> tuple[np.ndarray, float]:
+    """Registered world -> true world that best lays the merged mesh on the true one.
+
+    The anchor's correction puts the merged mesh where the anchor scan's registration
+    puts it; the merged mesh averages every scan, so it sits a little turned against the
+    truth even in that frame. :func:`fit_mesh_frame` of the merged mesh's vertices (60,000
+    of them) onto the true mesh, from the anchor's correction, takes that turn out:
+    cameras compared in this frame are judged against the mesh they were refined on,
+    which is what the lumispheres see. Returns the correction and the angle (degrees)
+    between the two frames.
+    """
+    from reconstruct._stages import MERGED
+    from rigs import rotation_angle_deg
+    from rigs._ply import read_mesh
+
+    true_v, true_f = read_mesh(session.path("ground_truth/mesh.ply"))
+    merged_v, _ = read_mesh(session.path(MERGED))
+    source = merged_v[np.random.default_rng(0).permutation(len(merged_v))[:60000]]
+    fitted = fit_mesh_frame(source, true_v, true_f, correction)
+    return fitted, float(rotation_angle_deg(fitted, correction))
+
+
 def _similarity_rotation(estimate: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, float]:
     """Rotation and scale of the similarity that best maps the centres ``estimate`` onto
     ``truth`` (n, 3): the rotation is bench_photos_only's Umeyama; the scale is then the
@@ -109,6 +178,8 @@ def run(out: Path) -> dict:
     session = Session.open(_session(out / "work" / "gantry-scans"))
     truth = json.loads(session.path("ground_truth/cameras.json").read_text())
     correction = _anchor_correction(session)
+    mesh_fit, mesh_turn_deg = _mesh_fit_correction(session, correction)
+    print(f"merged mesh against the truth in the anchor's frame: turned {mesh_turn_deg:.4f} deg")
     rows = []
     print("\ncameras on the simulated gantry (120 photos), errors against the true poses")
     for label, mesh, mode, features in RUNS:
@@ -127,6 +198,10 @@ def run(out: Path) -> dict:
         row = {"label": label, "mesh": mesh, "mode": mode or "photos-only",
                "features": features, **_errors(solved, truth, frame),
                "seconds": round(seconds, 1)}  # fmt: skip
+        if mesh == "merged":  # the same poses judged in the merged mesh's best frame
+            fit = _errors(solved, truth, mesh_fit)
+            row["mesh_frame_median_deg"] = fit["median_deg"]
+            row["mesh_frame_median_mm"] = fit["median_mm"]
         for key in ("features_s", "matching_s"):
             if key in result.summary:
                 row[key] = result.summary[key]
