@@ -27,6 +27,7 @@ import numpy as np
 
 from reconstruct._mesh import SubdivisionMesh, vertex_normals
 from rigs import CameraIntrinsics
+from rigs._arrays import unique_edges
 
 __all__ = [
     "GridPoints",
@@ -403,9 +404,8 @@ def grid_resolution(
     centroids = tri.mean(axis=1)
     normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     offset = np.einsum("ij,ij->i", normals, centroids)  # front: normals . c > offset
-    pairs = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    keys, face_edges = np.unique(pairs[:, 0] * len(v) + pairs[:, 1], return_inverse=True)
-    edge_a, edge_b = keys // len(v), keys % len(v)
+    edges, face_edges = unique_edges(f)
+    edge_a, edge_b = np.ascontiguousarray(edges[:, 0]), np.ascontiguousarray(edges[:, 1])
     face_edges = np.ascontiguousarray(face_edges.reshape(3, -1).T)
     f0, f1, f2 = (np.ascontiguousarray(f[:, k]) for k in range(3))
     best = np.zeros(len(f))

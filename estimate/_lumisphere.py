@@ -25,7 +25,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from rigs._arrays import unique_pairs
+from rigs._arrays import unique_edges
 
 __all__ = [
     "EstimateError",
@@ -266,9 +266,7 @@ class LumisphereBasis:
         Two lumispheres' products at a sample only ever couple vertices of one triangle,
         so a data lumisphere's Gram matrix A^T A lives on these pairs.
         """
-        f = self.faces.astype(np.int64)
-        edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        edges = unique_pairs(np.sort(edges, axis=1))[0]
+        edges = unique_edges(self.faces.astype(np.int64))[0]
         diagonal = np.repeat(np.arange(self.num_vertices)[:, None], 2, axis=1)
         return np.concatenate([diagonal, edges]).astype(np.int32)
 

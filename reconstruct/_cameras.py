@@ -211,10 +211,14 @@ def triangulate(
     cam = np.einsum("kij,kj->ki", cam_from_world[tracks.photo, :3, :3], points[tracks.track])
     cam += cam_from_world[tracks.photo, :3, 3]
     behind = np.bincount(tracks.track, ~(cam[:, 2] > 0), minlength=tracks.num_tracks) > 0
-    if not with_angle:
-        points[behind | (tracks.lengths() < 2)] = np.nan
-        return points, None
-    # Ray angles: largest angle between any view's ray and the track's mean ray.
+    angle = _ray_angles_deg(tracks, cam_from_world, points) if with_angle else None
+    points[behind | (tracks.lengths() < 2)] = np.nan
+    return points, angle
+
+
+def _ray_angles_deg(tracks: Tracks, cam_from_world: np.ndarray, points: np.ndarray):
+    """(num_tracks,) twice the largest angle between a view's ray to the track's point
+    (t, 3) and the track's mean ray, degrees."""
     centres = _inv(cam_from_world)[tracks.photo, :3, 3]
     rays = points[tracks.track] - centres
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
@@ -223,9 +227,7 @@ def triangulate(
     cos = np.einsum("ij,ij->i", rays, mean[tracks.track])
     min_cos = np.ones(tracks.num_tracks)
     np.minimum.at(min_cos, tracks.track, cos)
-    angle = 2 * np.degrees(np.arccos(np.clip(min_cos, -1, 1)))
-    points[behind | (tracks.lengths() < 2)] = np.nan
-    return points, angle
+    return 2 * np.degrees(np.arccos(np.clip(min_cos, -1, 1)))
 
 
 # -- the mesh ------------------------------------------------------------------------------

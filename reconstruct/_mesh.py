@@ -18,7 +18,7 @@ import open3d as o3d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from rigs._arrays import unique_pairs
+from rigs._arrays import unique_edges
 
 from ._errors import ReconstructError
 
@@ -197,9 +197,7 @@ def subdivide_snapped(
     by_ray = by_closest = 0
     for _level in range(levels):
         v, f = vertices[-1], faces[-1]
-        edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        key = np.sort(edges, axis=1)
-        unique, inverse = unique_pairs(key)
+        unique, inverse = unique_edges(f)
         inverse = inverse.reshape(3, -1).T  # (m, 3): new vertex of edges (01, 12, 20)
         n = len(v)
         new_ids = n + np.arange(len(unique))

@@ -23,7 +23,7 @@ from estimate import EstimateError, LumisphereBasis, SurfaceLightField, grid_wei
 from estimate._grid import finest_face_parameters
 from estimate._views import blend_grid_points
 from rigs import CameraIntrinsics
-from rigs._arrays import unique_pairs
+from rigs._arrays import unique_edges
 
 from ._lod import LodHierarchy, LodMesh, LodOptions, LodState
 from ._raster import Fragments, camera_rays, rasterize
@@ -73,8 +73,7 @@ def subdivision_faces(base_faces: np.ndarray, parents: list, path: Path | str = 
     first_new = int(faces[0].max()) + 1 if len(faces[0]) else 0
     for level, edge_parents in enumerate(parents, start=1):
         f = faces[-1]
-        key = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-        unique, inverse = unique_pairs(key)
+        unique, inverse = unique_edges(f)
         if unique.shape != np.shape(edge_parents) or not np.array_equal(unique, edge_parents):
             raise RenderError(
                 f"{path}: geometry_parents_{level}: expected the {len(unique)} edges of level "

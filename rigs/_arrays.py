@@ -36,3 +36,23 @@ def unique_pairs(pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     keys, inverse = np.unique(pairs[:, 0] * base + pairs[:, 1], return_inverse=True)
     unique = np.stack([keys // base, keys % base], axis=1)
     return unique, inverse.reshape(-1).astype(np.int64, copy=False)
+
+
+def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct edges of a triangle mesh and each face corner's edge.
+
+    Parameters
+    ----------
+    faces : (m, 3) non-negative integer array
+
+    Returns
+    -------
+    edges : (u, 2) int64
+        Vertex pairs (a < b), in lexicographic order.
+    inverse : (3m,) int64
+        The edge of every face's sides, all sides 01 first, then 12, then 20:
+        ``inverse.reshape(3, -1).T`` is (m, 3) per face.
+    """
+    f = np.asarray(faces)
+    sides = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    return unique_pairs(np.sort(sides, axis=1))

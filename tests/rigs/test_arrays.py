@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rigs._arrays import unique_pairs
+from rigs._arrays import unique_edges, unique_pairs
 
 
 def test_unique_pairs_is_numpys_unique_rows_with_the_inverse():
@@ -18,6 +18,9 @@ def test_unique_pairs_is_numpys_unique_rows_with_the_inverse():
     np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(inverse, want_inverse.reshape(-1))
     np.testing.assert_array_equal(got[inverse], edges)
+    got_edges, edge_inverse = unique_edges(faces)  # the same sides, in the same order
+    np.testing.assert_array_equal(got_edges, want)
+    np.testing.assert_array_equal(edge_inverse, want_inverse.reshape(-1))
 
 
 def test_unique_pairs_empty_and_bad_input():
