@@ -149,6 +149,12 @@ class RegistrationOptions:
         and keeps its prior along that direction.
         Rotations are measured as the arc at the placed samples' RMS radius, so the test
         does not depend on the unit of length.
+    recheck_through : float or None
+        After the joint fit, a scan whose pose puts at least this fraction more of the
+        points it and the other scans show each other in space a scanner saw through
+        than a fresh ICP from its prior against all the others does (at no worse
+        fitness) takes that pose, and the joint fit runs again (``_recheck_placements``;
+        None: no check).
     shape_cells : int
         Side of the grid windows of the normals that test the poses' conditioning (odd;
         wide, so that range noise, which tilts small windows' normals at random and so
@@ -170,6 +176,7 @@ class RegistrationOptions:
     max_free_space: float = 0.1
     min_overlap: float = 0.2
     min_constraint: float = 3e-5
+    recheck_through: float | None = 0.02
     shape_cells: int = 21
 
 
@@ -678,6 +685,15 @@ def register_scans(
 
     placed = sorted(poses)
     refined, ill_posed = _refine_jointly(prepared, placed, poses, priors, anchor, spacing, options)
+    replaced = _recheck_placements(
+        prepared, placed, refined, priors, anchor, spacing, schedule, margin, options
+    )
+    if replaced:
+        for i in replaced:
+            how[i] = f"{how[i]}, re-placed"
+        refined, ill_posed = _refine_jointly(
+            prepared, placed, refined, priors, anchor, spacing, options
+        )
     results = []
     for i in range(n):
         if i not in refined:
@@ -697,6 +713,65 @@ def register_scans(
             )
         )
     return results
+
+
+def _recheck_placements(
+    prepared, placed, poses, priors, anchor, spacing, schedule, margin, options
+) -> list[int]:
+    """Re-place, in ``poses`` (changed in place), the scans the others now contradict.
+
+    Scans join one by one against the few placed before them, and on a smooth, nearly
+    round object ICP against a small overlap can slide a scan a long way along the
+    surface to where it overlaps more (the simulated gantry with seed 13: a scan slid
+    33 degrees, which put the next scan's ICP 108 degrees off, so RANSAC's answer,
+    turned 180 degrees, joined with 83 % fitness; the joint fit then pulled the slid
+    scan back, but not the turned one). With every other scan placed and refined, each
+    scan is fitted again from its prior against all the others, and the new pose
+    replaces the old one only where the old one puts at least
+    ``RegistrationOptions.recheck_through`` more of the points it and the others show
+    each other in space a scanner saw through, and the new one fits no worse (fitness
+    within 0.05). Fitness alone cannot decide: a slid pose can overlap the others more
+    than the right one does (there, 0.885 against 0.745), but it cannot avoid the space
+    they saw through. A right pose (a few per cent seen through at most) is never
+    replaced. Scans are checked worst first, each against the others' current poses.
+
+    Returns
+    -------
+    list of int
+        The scans re-placed, in the order they were.
+    """
+    free = [i for i in placed if i != anchor]
+    if not free or options.recheck_through is None:
+        return []
+
+    def judged(i, transform, others, union_fine):
+        fitness = _reg.evaluate_registration(
+            prepared[i].coarse, union_fine, 2 * spacing, transform
+        ).fitness
+        return fitness, _seen_through(prepared, i, transform, others, poses, margin)
+
+    def state(i):
+        others = [j for j in placed if j != i]
+        union_fine = _union([prepared[j].fine for j in others], [poses[j] for j in others])
+        return others, union_fine
+
+    now = {}
+    for i in free:
+        others, union_fine = state(i)
+        now[i] = judged(i, poses[i], others, union_fine)
+    replaced = []
+    for i in sorted(free, key=lambda i: (-now[i][1], i)):
+        others, union_fine = state(i)
+        fitness, through = judged(i, poses[i], others, union_fine)
+        if through < options.recheck_through:
+            continue  # nothing could undercut it by the margin
+        union = _union([prepared[j].coarse for j in others], [poses[j] for j in others])
+        transform, _ = _icp(prepared[i].coarse, union, priors[i], schedule)
+        new_fitness, new_through = judged(i, transform, others, union_fine)
+        if new_through <= through - options.recheck_through and new_fitness >= fitness - 0.05:
+            poses[i] = transform
+            replaced.append(i)
+    return replaced
 
 
 def _overlapping_pairs(prepared, placed, poses, spacing, min_overlap) -> list[tuple[int, int]]:

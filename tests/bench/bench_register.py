@@ -18,8 +18,11 @@ Range smoothing (``smooth_ranges``, the merge's default 7 x 7 cells) against the
 ranges: on the bunny against ``bun_zipper.ply``, and on the simulated gantry's scans
 merged at their true poses against the true mesh (``merge_sim.csv``).
 
-Writes ``register.csv``, ``register.png``, ``register_sim.csv``, ``merge.csv``,
-``merge.png``, ``merge_sim.csv``. Times are wall seconds of one run each (they vary by
+Other simulated worlds: the shipped gantry with seeds 7 and 11-16, with and without the
+re-check of every scan after the joint fit (``register_seeds.csv``).
+
+Writes ``register.csv``, ``register.png``, ``register_sim.csv``, ``register_seeds.csv``,
+``merge.csv``, ``merge.png``, ``merge_sim.csv``. Times are wall seconds of one run each (they vary by
 some 10-30 % between runs on a shared machine).
 """
 
@@ -234,6 +237,56 @@ def _sim_rows(folder: Path) -> list[dict]:
     return rows
 
 
+# Other simulated worlds (the seed draws the blob, the prior errors and the noise).
+SEEDS = [7, 11, 12, 13, 14, 15, 16]
+
+
+def _seed_rows(folder: Path) -> list[dict]:
+    """The shipped gantry's scans for each of ``SEEDS``, registered by the default fit
+    with and without the re-check after the joint fit
+    (``RegistrationOptions.recheck_through``); errors against the truth relative to
+    the anchor. Seed 13 is the case the re-check is for."""
+    from capture import CaptureOptions, Session, run_capture
+    from reconstruct._register import RegistrationOptions, register_scans
+    from reconstruct._scans import load_scans
+    from rigs import load_rig, rotation_angle_deg
+    from tests.conftest import SMALL, write_rig
+
+    photos = {k: SMALL[k] for k in ("width", "height", "cx", "cy")}
+    rows = []
+    for seed in SEEDS:
+        session = folder / f"seed-{seed}"
+        if not (session / "ground_truth" / "scans.json").is_file():
+            rig = write_rig(folder / f"rigs-{seed}", "sim.toml", **photos, num_shots="4",
+                            seed=str(seed))  # fmt: skip
+            run_capture(session, load_rig(rig), CaptureOptions())
+        opened = Session.open(session)
+        scans = load_scans(opened)
+        truth = json.loads(opened.path("ground_truth/scans.json").read_text())["scans"]
+        truth = [np.array(e["world_from_scan"]) for e in truth]
+        for recheck in (True, False):
+            options = RegistrationOptions(recheck_through=0.02 if recheck else None)
+            start = time.perf_counter()
+            results = register_scans(scans, anchor=0, options=options)
+            seconds = time.perf_counter() - start
+            correction = truth[0] @ np.linalg.inv(results[0].world_from_scan)
+            rotation = [
+                rotation_angle_deg(correction @ r.world_from_scan, truth[k])
+                for k, r in enumerate(results[1:], start=1)
+                if r.world_from_scan is not None
+            ]
+            rows.append({
+                "seed": seed,
+                "recheck": recheck,
+                "seconds": round(seconds, 1),
+                "registered": len(rotation),
+                "re_placed": sum("re-placed" in r.how for r in results),
+                "max_rotation_deg": round(max(rotation), 4),
+                "median_rotation_deg": round(float(np.median(rotation)), 4),
+            })  # fmt: skip
+    return rows
+
+
 def _merge_row(scans, published, zipper_vertices, voxel_mm, smooth_cells) -> dict:
     import open3d as o3d
 
@@ -389,6 +442,11 @@ def run(out: Path) -> dict:
     for r in register_sim:
         print(" | ".join(f"{k} {v}" for k, v in r.items()), flush=True)
 
+    print("\nsimulated gantry, other seeds, with and without the re-check")
+    register_seeds = _seed_rows(out / "work" / "register-seeds")
+    for r in register_seeds:
+        print(" | ".join(f"{k} {v}" for k, v in r.items()), flush=True)
+
     print("\nbunny merge at the published alignment, bun_zipper vertices to merged surface")
     print(f"{'voxel mm':>9} {'s':>6} {'faces':>8} {'median mm':>10} {'p90 mm':>7}")
     from reconstruct._scans import DEFAULT_SMOOTH_CELLS
@@ -421,6 +479,7 @@ def run(out: Path) -> dict:
          "median_translation_mm"],
     )  # fmt: skip
     _csv(out / "register_sim.csv", register_sim, list(register_sim[0]))
+    _csv(out / "register_seeds.csv", register_seeds, list(register_seeds[0]))
     _csv(
         out / "merge.csv",
         merge,
@@ -436,6 +495,7 @@ def run(out: Path) -> dict:
         "code": code,
         "register": register,
         "register_sim": register_sim,
+        "register_seeds": register_seeds,
         "merge": merge,
         "merge_sim": merge_sim,
     }

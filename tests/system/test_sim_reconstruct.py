@@ -110,3 +110,71 @@ def test_merged_mesh_lies_within_half_a_voxel_of_the_true_surface(registered):
         np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1
     )
     assert np.count_nonzero(area == 0) == 0
+
+
+@pytest.fixture(scope="module")
+def seed13_scans(tmp_path_factory):
+    """The shipped gantry with seed 13 (another blob, other prior errors): its scans
+    and their true poses in the anchor's prior frame (the frame registration works in)."""
+    from reconstruct._scans import load_scans
+
+    folder = tmp_path_factory.mktemp("sim-seed13")
+    rig = write_rig(folder / "rigs", "sim.toml", **PHOTOS, num_shots="4", seed="13")
+    path = folder / "session"
+    assert main([str(path), "--rig", str(rig)]) == 0
+    session = Session.open(path)
+    scans = load_scans(session)
+    truth = json.loads(session.path("ground_truth/scans.json").read_text())["scans"]
+    truth = [np.array(e["world_from_scan"]) for e in truth]
+    correction = scans[0].world_from_scan_prior @ np.linalg.inv(truth[0])
+    return scans, [correction @ t for t in truth]
+
+
+def test_a_scan_slid_or_turned_on_a_round_blob_is_re_placed(seed13_scans):
+    """Seed 13's blob: without the re-check after the joint fit, one scan joined turned
+    179.5 degrees (RANSAC's answer after an earlier scan, since pulled back by the joint
+    fit, had slid 33 degrees along the surface; 83 % fitness, 6 % seen through) and
+    bent the other eight 0.17-0.52 degrees off. With it: at most 0.12 degrees."""
+    from reconstruct._register import register_scans
+
+    scans, truth = seed13_scans
+    results = register_scans(scans, anchor=0)
+    errors = [
+        round(rotation_angle_deg(r.world_from_scan, t), 3) for r, t in zip(results, truth)
+    ]
+    assert all(r.status == "ok" for r in results), [r.status for r in results]
+    assert max(errors) <= 0.2, errors
+
+
+def test_the_re_check_replaces_only_a_contradicted_pose(seed13_scans):
+    """At the true poses nothing is re-placed; a scan turned half a turn about the
+    vertical through the object (its points on the far side, in space the others saw
+    through) is fitted again from its prior and lands within 0.5 degrees of the truth."""
+    from reconstruct._register import (
+        RegistrationOptions,
+        _recheck_placements,
+        prepare_scan,
+    )
+
+    scans, truth = seed13_scans
+    options = RegistrationOptions()
+    prepared = [prepare_scan(s, options) for s in scans]
+    spacing = float(np.median([p.spacing_m for p in prepared]))
+    voxel = 4 * spacing
+    schedule = [8 * voxel, 4 * voxel, 2 * voxel, voxel]
+    priors = [p.prior for p in prepared]
+    placed = list(range(len(scans)))
+
+    poses = {i: truth[i].copy() for i in placed}
+    args = (prepared, placed, poses, priors, 0, spacing, schedule, voxel, options)
+    assert _recheck_placements(*args) == []
+    assert all(np.array_equal(poses[i], truth[i]) for i in placed)
+
+    centre = np.mean([p.points.mean(axis=0) for p in prepared], axis=0)
+    world_centre = truth[0][:3, :3] @ centre + truth[0][:3, 3]
+    turn = np.eye(4)
+    turn[:3, :3] = np.diag([-1.0, -1.0, 1.0])
+    turn[:3, 3] = world_centre - turn[:3, :3] @ world_centre
+    poses[2] = turn @ truth[2]
+    assert _recheck_placements(*args) == [2]
+    assert rotation_angle_deg(poses[2], truth[2]) <= 0.5
