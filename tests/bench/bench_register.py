@@ -22,8 +22,8 @@ Other simulated worlds: the shipped gantry with seeds 7 and 11-16, with and with
 re-check of every scan after the joint fit (``register_seeds.csv``).
 
 Writes ``register.csv``, ``register.png``, ``register_sim.csv``, ``register_seeds.csv``,
-``merge.csv``, ``merge.png``, ``merge_sim.csv``. Times are wall seconds of one run each (they vary by
-some 10-30 % between runs on a shared machine).
+``merge.csv``, ``merge.png``, ``merge_sim.csv``. Times are wall seconds of one run each
+(they vary by some 10-30 % between runs on a shared machine).
 """
 
 from __future__ import annotations
@@ -237,7 +237,8 @@ def _sim_rows(folder: Path) -> list[dict]:
     return rows
 
 
-# Other simulated worlds (the seed draws the blob, the prior errors and the noise).
+# Other simulated worlds (the seed draws the placement, the prior errors and the noise;
+# the blob's shape is the same in all).
 SEEDS = [7, 11, 12, 13, 14, 15, 16]
 
 

@@ -114,7 +114,7 @@ def test_merged_mesh_lies_within_half_a_voxel_of_the_true_surface(registered):
 
 @pytest.fixture(scope="module")
 def seed13_scans(tmp_path_factory):
-    """The shipped gantry with seed 13 (another blob, other prior errors): its scans
+    """The shipped gantry with seed 13 (other prior errors, placement and noise): its scans
     and their true poses in the anchor's prior frame (the frame registration works in)."""
     from reconstruct._scans import load_scans
 
@@ -140,7 +140,8 @@ def test_a_scan_slid_or_turned_on_a_round_blob_is_re_placed(seed13_scans):
     scans, truth = seed13_scans
     results = register_scans(scans, anchor=0)
     errors = [
-        round(rotation_angle_deg(r.world_from_scan, t), 3) for r, t in zip(results, truth)
+        round(rotation_angle_deg(r.world_from_scan, t), 3)
+        for r, t in zip(results, truth, strict=True)
     ]
     assert all(r.status == "ok" for r in results), [r.status for r in results]
     assert max(errors) <= 0.2, errors

@@ -1,0 +1,114 @@
+"""Photo poses over several simulated worlds: the shipped gantry (``rigs/sim.toml``) with
+other ``seed`` values, each captured, registered, merged and refined with the defaults
+(``slf-reconstruct SESSION cameras``), then refined once more on the true mesh.
+
+One world is one draw: the seed sets the kinematic and prior errors, the object's
+placement and every noise (the blob and its paint are the same in every world).
+``bench_cameras`` measures the modes and feature counts on the shipped seed (7); this
+measures how much the default's errors move from world to world, which one seed cannot
+show. Writes ``cameras_seeds.csv``.
+
+Errors as in ``bench_cameras``: on the merged mesh in the anchor's frame and in the
+merged mesh's own fitted frame, on the true mesh directly. About 9 minutes a seed on
+2 cores; ``SLF_BENCH_SEEDS=11,12`` runs a subset.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+SEEDS = [7, 11, 12, 13, 14]
+
+
+def _session(folder: Path, seed: int) -> Path:
+    """The shipped gantry with ``seed``, captured, registered and merged once."""
+    from capture import CaptureOptions, Session, run_capture
+    from reconstruct._stages import run_merge, run_register
+    from rigs import load_rig
+    from tests.conftest import write_rig
+
+    session = folder / f"seed-{seed}"
+    if not (session / "ground_truth" / "cameras.json").is_file():
+        print(f"capturing {session} (photos and scans) ...", flush=True)
+        rig = write_rig(folder / f"rigs-{seed}", "sim.toml", seed=str(seed))
+        run_capture(session, load_rig(rig), CaptureOptions())
+    opened = Session.open(session)
+    run_register(opened)
+    run_merge(opened)
+    return session
+
+
+def _seeds() -> list[int]:
+    text = os.environ.get("SLF_BENCH_SEEDS", "").strip()
+    if not text:
+        return SEEDS
+    try:
+        return [int(s) for s in text.split(",")]
+    except ValueError:
+        raise SystemExit(
+            f"SLF_BENCH_SEEDS: expected comma-separated integers, found {text!r}"
+        ) from None
+
+
+def run(out: Path) -> dict:
+    from capture import Session
+    from reconstruct._stages import run_cameras
+    from tests.bench.bench_cameras import _anchor_correction, _errors, _mesh_fit_correction
+
+    rows = []
+    print("cameras on the simulated gantry with other seeds (120 photos each)")
+    for seed in _seeds():
+        session = Session.open(_session(out / "work" / "cameras-seeds", seed))
+        truth = json.loads(session.path("ground_truth/cameras.json").read_text())
+        registration = json.loads(session.path("reconstruct/registration.json").read_text())
+        correction = _anchor_correction(session)
+        mesh_fit, turn_deg = _mesh_fit_correction(session, correction)
+        row = {
+            "seed": seed,
+            "re_placed_scans": sum("re-placed" in s["how"] for s in registration["scans"]),
+            "merged_mesh_turn_deg": round(turn_deg, 4),
+        }
+        for mesh in ("merged", "true"):
+            t0 = time.perf_counter()
+            run_cameras(
+                session, mesh="ground_truth/mesh.ply" if mesh == "true" else None, force=True
+            )
+            seconds = round(time.perf_counter() - t0, 1)
+            solved = json.loads(session.path("reconstruct/cameras.json").read_text())
+            if mesh == "merged":
+                anchor = _errors(solved, truth, correction)
+                fit = _errors(solved, truth, mesh_fit)
+                row.update({
+                    "registered": anchor["registered"],
+                    "anchor_median_deg": anchor["median_deg"],
+                    "anchor_median_mm": anchor["median_mm"],
+                    "mesh_frame_median_deg": fit["median_deg"],
+                    "mesh_frame_median_mm": fit["median_mm"],
+                    "median_rms_px": anchor["median_rms_px"],
+                    "seconds": seconds,
+                })  # fmt: skip
+            else:
+                true = _errors(solved, truth, np.eye(4))
+                row.update({
+                    "true_mesh_median_deg": true["median_deg"],
+                    "true_mesh_median_mm": true["median_mm"],
+                    "true_mesh_seconds": seconds,
+                })  # fmt: skip
+        rows.append(row)
+        print(" | ".join(f"{k} {v}" for k, v in row.items()), flush=True)
+    keys = list(rows[0])
+    (out / "cameras_seeds.csv").write_text(
+        "\n".join([",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]) + "\n"
+    )
+    summary = {
+        key: round(float(np.median([r[key] for r in rows])), 4)
+        for key in ("anchor_median_deg", "mesh_frame_median_deg", "true_mesh_median_deg",
+                    "anchor_median_mm", "median_rms_px")
+    }  # fmt: skip
+    print("median over the seeds:", summary)
+    return {"benchmark": "cameras_seeds", "rows": rows, "median_over_seeds": summary}
