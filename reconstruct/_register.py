@@ -452,6 +452,25 @@ def prepare_scan(scan: RangeGrid, options: RegistrationOptions) -> PreparedScan:
     )
 
 
+def registration_scales(
+    prepared: Sequence[PreparedScan], options: RegistrationOptions
+) -> tuple[float, float, list[float]]:
+    """The lengths registration works at (metres).
+
+    Returns
+    -------
+    spacing : float
+        Median sample spacing of the scans.
+    margin : float
+        Free-space margin (``RegistrationOptions.free_space_voxels`` coarse voxels).
+    schedule : list of float
+        ICP correspondence distances, coarse to fine: 8, 4, 2 and 1 coarse voxels.
+    """
+    spacing = float(np.median([p.spacing_m for p in prepared]))
+    voxel = options.coarse_voxel_m or 4.0 * spacing
+    return spacing, options.free_space_voxels * voxel, [8 * voxel, 4 * voxel, 2 * voxel, voxel]
+
+
 def _icp(source, target, init, distances, *, method="point-to-plane", robust=True, iters=60):
     result = None
     transform = init
@@ -585,10 +604,8 @@ def register_scans(
             )
     n = len(scans)
     prepared = [prepare_scan(s, options) for s in scans]
-    spacing = float(np.median([p.spacing_m for p in prepared]))
-    voxel = options.coarse_voxel_m or 4.0 * spacing
-    margin = options.free_space_voxels * voxel
-    schedule = [8 * voxel, 4 * voxel, 2 * voxel, voxel]
+    spacing, margin, schedule = registration_scales(prepared, options)
+    voxel = schedule[-1]
     priors = [p.prior if p.prior is not None else np.eye(4) for p in prepared]
     poses: dict[int, np.ndarray] = {anchor: priors[anchor]}
     how = {anchor: "anchor"}
@@ -753,16 +770,13 @@ def _recheck_placements(
     def state(i):
         others = [j for j in placed if j != i]
         union_fine = _union([prepared[j].fine for j in others], [poses[j] for j in others])
-        return others, union_fine
+        return others, union_fine, judged(i, poses[i], others, union_fine)
 
-    now = {}
-    for i in free:
-        others, union_fine = state(i)
-        now[i] = judged(i, poses[i], others, union_fine)
+    now = {i: state(i) for i in free}
     replaced = []
-    for i in sorted(free, key=lambda i: (-now[i][1], i)):
-        others, union_fine = state(i)
-        fitness, through = judged(i, poses[i], others, union_fine)
+    for i in sorted(free, key=lambda i: (-now[i][2][1], i)):
+        # Judged again only when a scan re-placed before it changed its surroundings.
+        others, union_fine, (fitness, through) = state(i) if replaced else now[i]
         if through < options.recheck_through:
             continue  # nothing could undercut it by the margin
         union = _union([prepared[j].coarse for j in others], [poses[j] for j in others])

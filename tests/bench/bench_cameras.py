@@ -34,8 +34,9 @@ RUNS = [
 ]
 
 
-def _session(folder: Path) -> Path:
-    """The shipped gantry's session with scans, registered and merged once."""
+def _session(folder: Path, rig: Path | None = None) -> Path:
+    """The session of ``rig`` (default: the shipped gantry) in ``folder``, with scans,
+    captured once, registered and merged."""
     from capture import CaptureOptions, Session, run_capture
     from reconstruct._stages import run_merge, run_register
     from rigs import load_rig
@@ -43,8 +44,8 @@ def _session(folder: Path) -> Path:
     session = folder / "session"
     if not (session / "ground_truth" / "cameras.json").is_file():
         print(f"capturing {session} (photos and scans) ...", flush=True)
-        run_capture(session, load_rig(Path(__file__).resolve().parents[2] / "rigs/sim.toml"),
-                    CaptureOptions())  # fmt: skip
+        rig = rig or Path(__file__).resolve().parents[2] / "rigs/sim.toml"
+        run_capture(session, load_rig(rig), CaptureOptions())
     opened = Session.open(session)
     run_register(opened)
     run_merge(opened)

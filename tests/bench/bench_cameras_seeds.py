@@ -27,20 +27,11 @@ SEEDS = [7, 11, 12, 13, 14]
 
 def _session(folder: Path, seed: int) -> Path:
     """The shipped gantry with ``seed``, captured, registered and merged once."""
-    from capture import CaptureOptions, Session, run_capture
-    from reconstruct._stages import run_merge, run_register
-    from rigs import load_rig
+    from tests.bench.bench_cameras import _session as session_of
     from tests.conftest import write_rig
 
-    session = folder / f"seed-{seed}"
-    if not (session / "ground_truth" / "cameras.json").is_file():
-        print(f"capturing {session} (photos and scans) ...", flush=True)
-        rig = write_rig(folder / f"rigs-{seed}", "sim.toml", seed=str(seed))
-        run_capture(session, load_rig(rig), CaptureOptions())
-    opened = Session.open(session)
-    run_register(opened)
-    run_merge(opened)
-    return session
+    folder = folder / f"seed-{seed}"
+    return session_of(folder, write_rig(folder / "rigs", "sim.toml", seed=str(seed)))
 
 
 def _seeds() -> list[int]:

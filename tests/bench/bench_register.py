@@ -186,6 +186,24 @@ def _register_row(scans, published, label, method, schedule, extra) -> dict:
     }
 
 
+def _errors_from_truth(results, truth, scans) -> tuple[list[float], list[float]]:
+    """Each registered non-anchor scan's rotation error (degrees) and shift at its
+    samples' centroid (mm) against the true poses ``truth`` (list of (4, 4)), relative
+    to the anchor (scan 0)."""
+    from rigs import rotation_angle_deg
+
+    correction = truth[0] @ np.linalg.inv(results[0].world_from_scan)
+    rotation, shift = [], []
+    for k, r in enumerate(results[1:], start=1):
+        if r.world_from_scan is None:
+            continue
+        error = correction @ r.world_from_scan - truth[k]
+        centroid = scans[k].points_scan.mean(axis=0)
+        shift.append(1000 * float(np.linalg.norm(error[:3, :3] @ centroid + error[:3, 3])))
+        rotation.append(rotation_angle_deg(correction @ r.world_from_scan, truth[k]))
+    return rotation, shift
+
+
 def _sim_rows(folder: Path) -> list[dict]:
     """The shipped gantry's ten scans (small photos, 4 shots: only the scans count),
     registered by the default fit and by the weighted ones; each scan's pose relative to
@@ -194,7 +212,7 @@ def _sim_rows(folder: Path) -> list[dict]:
     from capture import CaptureOptions, Session, run_capture
     from reconstruct._register import RegistrationOptions, register_scans
     from reconstruct._scans import load_scans
-    from rigs import load_rig, rotation_angle_deg
+    from rigs import load_rig
     from tests.conftest import SMALL, write_rig
 
     session = folder / "session"
@@ -213,15 +231,7 @@ def _sim_rows(folder: Path) -> list[dict]:
         start = time.perf_counter()
         results = register_scans(scans, anchor=0, options=options)
         seconds = time.perf_counter() - start
-        correction = truth[0] @ np.linalg.inv(results[0].world_from_scan)
-        rotation, shift = [], []
-        for k, r in enumerate(results[1:], start=1):
-            if r.world_from_scan is None:
-                continue
-            error = correction @ r.world_from_scan - truth[k]
-            centroid = scans[k].points_scan.mean(axis=0)
-            shift.append(1000 * float(np.linalg.norm(error[:3, :3] @ centroid + error[:3, 3])))
-            rotation.append(rotation_angle_deg(correction @ r.world_from_scan, truth[k]))
+        rotation, shift = _errors_from_truth(results, truth, scans)
         rows.append({
             "variant": label,
             "fine_weight_power": options.fine_weight_power,
@@ -250,7 +260,7 @@ def _seed_rows(folder: Path) -> list[dict]:
     from capture import CaptureOptions, Session, run_capture
     from reconstruct._register import RegistrationOptions, register_scans
     from reconstruct._scans import load_scans
-    from rigs import load_rig, rotation_angle_deg
+    from rigs import load_rig
     from tests.conftest import SMALL, write_rig
 
     photos = {k: SMALL[k] for k in ("width", "height", "cx", "cy")}
@@ -270,12 +280,7 @@ def _seed_rows(folder: Path) -> list[dict]:
             start = time.perf_counter()
             results = register_scans(scans, anchor=0, options=options)
             seconds = time.perf_counter() - start
-            correction = truth[0] @ np.linalg.inv(results[0].world_from_scan)
-            rotation = [
-                rotation_angle_deg(correction @ r.world_from_scan, truth[k])
-                for k, r in enumerate(results[1:], start=1)
-                if r.world_from_scan is not None
-            ]
+            rotation, _ = _errors_from_truth(results, truth, scans)
             rows.append({
                 "seed": seed,
                 "recheck": recheck,

@@ -155,24 +155,26 @@ def test_the_re_check_replaces_only_a_contradicted_pose(seed13_scans):
         RegistrationOptions,
         _recheck_placements,
         prepare_scan,
+        registration_scales,
     )
 
     scans, truth = seed13_scans
     options = RegistrationOptions()
     prepared = [prepare_scan(s, options) for s in scans]
-    spacing = float(np.median([p.spacing_m for p in prepared]))
-    voxel = 4 * spacing
-    schedule = [8 * voxel, 4 * voxel, 2 * voxel, voxel]
+    spacing, margin, schedule = registration_scales(prepared, options)
     priors = [p.prior for p in prepared]
     placed = list(range(len(scans)))
 
     poses = {i: truth[i].copy() for i in placed}
-    args = (prepared, placed, poses, priors, 0, spacing, schedule, voxel, options)
+    args = (prepared, placed, poses, priors, 0, spacing, schedule, margin, options)
     assert _recheck_placements(*args) == []
     assert all(np.array_equal(poses[i], truth[i]) for i in placed)
 
-    centre = np.mean([p.points.mean(axis=0) for p in prepared], axis=0)
-    world_centre = truth[0][:3, :3] @ centre + truth[0][:3, 3]
+    # The object's centre: the mean of every scan's samples in the world.
+    centres = [
+        p.points.mean(axis=0) @ t[:3, :3].T + t[:3, 3] for p, t in zip(prepared, truth, strict=True)
+    ]
+    world_centre = np.mean(centres, axis=0)
     turn = np.eye(4)
     turn[:3, :3] = np.diag([-1.0, -1.0, 1.0])
     turn[:3, 3] = world_centre - turn[:3, :3] @ world_centre
