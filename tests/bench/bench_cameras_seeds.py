@@ -11,6 +11,12 @@ show. Writes ``cameras_seeds.csv``.
 Errors as in ``bench_cameras``: on the merged mesh in the anchor's frame and in the
 merged mesh's own fitted frame, on the true mesh directly. About 9 minutes a seed on
 2 cores; ``SLF_BENCH_SEEDS=11,12`` runs a subset.
+
+``SLF_BENCH_SPECULAR=0`` captures the same worlds with another ``[sim.material]
+specular`` (the shipped paint has 0.6) and writes ``cameras_seeds_specular-0.csv``: the
+control that shows how much of the cameras' error the paint's highlights cause (they
+move over the surface as the camera moves, and features near them move with them).
+Give it its own ``--out``: its ``bench_cameras_seeds.json`` would replace the default's.
 """
 
 from __future__ import annotations
@@ -25,13 +31,31 @@ import numpy as np
 SEEDS = [7, 11, 12, 13, 14]
 
 
-def _session(folder: Path, seed: int) -> Path:
-    """The shipped gantry with ``seed``, captured, registered and merged once."""
+def _session(folder: Path, seed: int, specular: str | None = None) -> Path:
+    """The shipped gantry with ``seed`` (and ``specular``), captured, registered and
+    merged once."""
     from tests.bench.bench_cameras import _session as session_of
     from tests.conftest import write_rig
 
-    folder = folder / f"seed-{seed}"
-    return session_of(folder, write_rig(folder / "rigs", "sim.toml", seed=str(seed)))
+    overrides = (
+        {"seed": str(seed)} if specular is None else {"seed": str(seed), "specular": specular}
+    )
+    folder = folder / (f"seed-{seed}" if specular is None else f"seed-{seed}-specular-{specular}")
+    return session_of(folder, write_rig(folder / "rigs", "sim.toml", **overrides))
+
+
+def _specular() -> str | None:
+    text = os.environ.get("SLF_BENCH_SPECULAR", "").strip()
+    if not text:
+        return None
+    try:
+        if not 0.0 <= float(text) <= 1.0:
+            raise ValueError
+    except ValueError:
+        raise SystemExit(
+            f"SLF_BENCH_SPECULAR: expected a number in [0, 1], found {text!r}"
+        ) from None
+    return text
 
 
 def _seeds() -> list[int]:
@@ -52,15 +76,18 @@ def run(out: Path) -> dict:
     from tests.bench.bench_cameras import _anchor_correction, _errors, _mesh_fit_correction
 
     rows = []
-    print("cameras on the simulated gantry with other seeds (120 photos each)")
+    specular = _specular()
+    paint = "" if specular is None else f", specular {specular}"
+    print(f"cameras on the simulated gantry with other seeds (120 photos each{paint})")
     for seed in _seeds():
-        session = Session.open(_session(out / "work" / "cameras-seeds", seed))
+        session = Session.open(_session(out / "work" / "cameras-seeds", seed, specular))
         truth = json.loads(session.path("ground_truth/cameras.json").read_text())
         registration = json.loads(session.path("reconstruct/registration.json").read_text())
         correction = _anchor_correction(session)
         mesh_fit, turn_deg = _mesh_fit_correction(session, correction)
         row = {
             "seed": seed,
+            "specular": 0.6 if specular is None else float(specular),
             "re_placed_scans": sum("re-placed" in s["how"] for s in registration["scans"]),
             "merged_mesh_turn_deg": round(turn_deg, 4),
         }
@@ -93,7 +120,8 @@ def run(out: Path) -> dict:
         rows.append(row)
         print(" | ".join(f"{k} {v}" for k, v in row.items()), flush=True)
     keys = list(rows[0])
-    (out / "cameras_seeds.csv").write_text(
+    name = "cameras_seeds.csv" if specular is None else f"cameras_seeds_specular-{specular}.csv"
+    (out / name).write_text(
         "\n".join([",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]) + "\n"
     )
     summary = {
@@ -102,4 +130,9 @@ def run(out: Path) -> dict:
                     "anchor_median_mm", "median_rms_px")
     }  # fmt: skip
     print("median over the seeds:", summary)
-    return {"benchmark": "cameras_seeds", "rows": rows, "median_over_seeds": summary}
+    return {
+        "benchmark": "cameras_seeds",
+        "specular": 0.6 if specular is None else float(specular),
+        "rows": rows,
+        "median_over_seeds": summary,
+    }
