@@ -936,10 +936,11 @@ def remeasure_on_mesh(
     min_ncc: float = 0.8,
     max_shift_px: float = 2.0,
     blur_px: tuple[float, ...] = (1.2, 0.0),
+    reference: str = "darkest",
 ) -> tuple[Tracks, dict]:
     """Re-measure the observations of on-mesh tracks by aligning patches warped
-    through the mesh's tangent plane; the reference (most frontal) view keeps its
-    keypoint.
+    through the mesh's tangent plane; each track's reference view (see ``reference``)
+    keeps its keypoint.
 
     SIFT finds a texture blob where its image is centred, and the image of a blob on a
     curved surface is centred on different surface points from different views: on the
@@ -975,6 +976,10 @@ def remeasure_on_mesh(
     blur_px : tuple of float
         Gaussian blur (standard deviation, pixels) of each pass of the fit, coarse to
         fine; 0 is the photos themselves.
+    reference : {"darkest", "frontal"}
+        Which observation of a track keeps its keypoint and lends the others its
+        patch: the one whose patch around the keypoint is darkest on average, or the
+        one that sees the surface most nearly head on.
 
     Returns
     -------
@@ -984,6 +989,20 @@ def remeasure_on_mesh(
         ``max_shift_px`` from the keypoint) are dropped.
     stats : dict
         Counts and the median change, pixels.
+
+    Notes
+    -----
+    The reference is the darkest view of the track because reflected light only adds
+    to a surface point's radiance: with one exposure for all photos, the darkest view
+    of a patch is the one with the least of the highlights in it. A highlight moves
+    over a glossy surface as the camera moves, and features near it move with it; the
+    alignment follows the reference's appearance, so a highlight in the reference pulls
+    the track's other observations the same way. On the simulated gantry (specular
+    0.6, lights fixed to the object) that turned the whole camera set against the true
+    mesh about one object-fixed axis in every world: with the most frontal view as the
+    reference 0.069 and 0.057 degrees (seeds 13 and 12), with the darkest 0.042 and
+    0.034; on the same world with a diffuse paint 0.014 and 0.013 (seed 13), so
+    the choice costs nothing where there are no highlights.
     """
     world_from_cam = _inv(cam_from_world)
     # The last pass is on the photos themselves: blurring each photo in its own image
@@ -992,6 +1011,10 @@ def remeasure_on_mesh(
     # 0.13 px). The blurred pass before it only finds the right basin.
     if not blur_px:
         raise ValueError("remeasure_on_mesh: blur_px needs at least one pass")
+    if reference not in ("darkest", "frontal"):
+        raise ValueError(
+            f"remeasure_on_mesh: reference: expected 'darkest' or 'frontal', found {reference!r}"
+        )
     use = on_mesh & np.isfinite(points).all(axis=1)
     closest, normals, _ = surface.closest(np.nan_to_num(points))
     obs = np.flatnonzero(use[tracks.track])
@@ -1000,23 +1023,28 @@ def remeasure_on_mesh(
     rays = np.einsum(
         "kij,kj->ki", world_from_cam[photo, :3, :3], intrinsics.pixel_rays(tracks.pixel[obs])
     )
-    n = normals[track]
-    cos = np.abs(np.einsum("ij,ij->i", rays, n))
-    # Reference per track: its most frontal observation.
-    order = np.lexsort((-cos, track))
+    g = np.arange(-half_size, half_size + 1, dtype=np.float64)
+    a, b = [x.ravel() for x in np.meshgrid(g, g)]
+    # Reference per track: its darkest observation (see Notes) or its most frontal.
+    if reference == "darkest":
+        around = tracks.pixel[obs][:, None, :] + np.stack([a, b], 1)[None]  # (k, s, 2)
+        index = np.broadcast_to(photo[:, None], around.shape[:2])
+        brightness, _, _ = _bilinear_with_gradient(images, index, around[..., 0], around[..., 1])
+        order = np.lexsort((brightness.mean(axis=1), track))
+    else:
+        cos = np.abs(np.einsum("ij,ij->i", rays, normals[track]))
+        order = np.lexsort((-cos, track))
     first = np.ones(len(order), bool)
     first[1:] = track[order][1:] != track[order][:-1]
-    reference = np.full(tracks.num_tracks, -1, np.int64)
-    reference[track[order][first]] = obs[order][first]
-    ref_obs = reference[track]
+    reference_of = np.full(tracks.num_tracks, -1, np.int64)
+    reference_of[track[order][first]] = obs[order][first]
+    ref_obs = reference_of[track]
     is_ref = ref_obs == obs
     others = np.flatnonzero(~is_ref)
     # A square of pixels around the reference keypoint, cast onto the mesh: the surface
     # points the reference photo sees there (not a tangent plane: its curvature would
     # bias the warp the same way, a little).
     r_photo = tracks.photo[ref_obs[others]]
-    g = np.arange(-half_size, half_size + 1, dtype=np.float64)
-    a, b = [x.ravel() for x in np.meshgrid(g, g)]
     ref_uv = tracks.pixel[ref_obs[others]][:, None, :] + np.stack([a, b], 1)[None]  # (k, s, 2)
     k, s_ = ref_uv.shape[:2]
     r_rays = np.einsum(

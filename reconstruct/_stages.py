@@ -694,6 +694,9 @@ def run_cameras(
                 found = platform_tracks(result.points, free, result.params_world_from_rig(model))
                 if found is not None:
                     plane, on_plane = found
+                    # The most frontal reference here: the platform is not the object
+                    # (on the simulated gantry, seed 12, the darkest kept fewer of its
+                    # observations, 3,979 against 4,525, at the same turn).
                     tracks_mesh, remeasured["platform"] = remeasure_on_mesh(
                         tracks_mesh,
                         grey,
@@ -702,6 +705,7 @@ def run_cameras(
                         plane,
                         result.points,
                         on_plane,
+                        reference="frontal",
                     )
             result = refine_poses(
                 tracks_mesh,

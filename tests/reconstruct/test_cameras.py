@@ -263,6 +263,9 @@ def _remeasured_view1(two_views, offset, **options):
         np.repeat(np.arange(k), 2),
         k,
     )
+    # These tests measure the alignment with view 0 as the reference: the most frontal
+    # view is, for most tracks; the darkest need not be.
+    options.setdefault("reference", "frontal")
     out, stats = remeasure_on_mesh(
         tracks, grey, _inv(poses), intrinsics, surface, points, np.ones(k, bool), **options
     )
@@ -320,6 +323,42 @@ def test_remeasurement_does_not_depend_on_where_it_starts(two_views):
     # (17 x 17, sharp only), 0.009 (the defaults: 17 x 17, coarse to fine).
     assert spread() < 0.03
     assert spread(**_SHARP_11) > 0.1
+
+
+def test_the_darkest_view_of_a_track_is_its_reference(two_views):
+    """Reflected light only adds to a surface point's radiance, so the darkest view of
+    a patch has the least highlight in it. With view 0 under a broad highlight (30 grey
+    levels brighter) every track takes view 1 as its reference: view 1 keeps its
+    pixels and view 0's are re-measured onto the true projections. With the most
+    frontal view as the reference the brightening changes nothing: some tracks keep
+    view 0."""
+    from reconstruct._cameras import remeasure_on_mesh
+
+    intrinsics, surface, poses, photos, pixels0, points, truth1 = two_views
+    highlit = photos.copy()
+    highlit[0] += 30.0
+    k = len(points)
+    start = np.stack([pixels0 + [0.3, -0.3], truth1], 1)  # view 0 started off its truth
+    tracks = Tracks(np.tile([0, 1], k), start.reshape(-1, 2), np.repeat(np.arange(k), 2), k)
+
+    def remeasured(**options):
+        out, _ = remeasure_on_mesh(
+            tracks, highlit, _inv(poses), intrinsics, surface, points, np.ones(k, bool), **options
+        )
+        both = np.bincount(out.track, minlength=k) == 2
+        pixels = out.pixel[both[out.track]].reshape(-1, 2, 2)
+        return pixels, start[both]
+
+    pixels, before = remeasured()
+    assert len(pixels) > 50
+    np.testing.assert_array_equal(pixels[:, 1], before[:, 1])  # view 1 kept
+    assert np.all(np.any(pixels[:, 0] != before[:, 0], axis=1))  # view 0 re-measured
+    error = np.linalg.norm(pixels[:, 0] - (before[:, 0] - [0.3, -0.3]), axis=1)
+    assert np.median(error) < 0.3  # measured 0.18 px over 182 tracks
+    pixels, before = remeasured(reference="frontal")
+    assert np.any(np.all(pixels[:, 0] == before[:, 0], axis=1))
+    with pytest.raises(ValueError, match="reference: expected 'darkest' or 'frontal'"):
+        remeasured(reference="brightest")
 
 
 def test_platform_tracks_finds_the_platform_plane():
