@@ -1020,9 +1020,6 @@ def remeasure_on_mesh(
     obs = np.flatnonzero(use[tracks.track])
     track = tracks.track[obs]
     photo = tracks.photo[obs]
-    rays = np.einsum(
-        "kij,kj->ki", world_from_cam[photo, :3, :3], intrinsics.pixel_rays(tracks.pixel[obs])
-    )
     g = np.arange(-half_size, half_size + 1, dtype=np.float64)
     a, b = [x.ravel() for x in np.meshgrid(g, g)]
     # Reference per track: its darkest observation (see Notes) or its most frontal.
@@ -1032,6 +1029,9 @@ def remeasure_on_mesh(
         brightness, _, _ = _bilinear_with_gradient(images, index, around[..., 0], around[..., 1])
         order = np.lexsort((brightness.mean(axis=1), track))
     else:
+        rays = np.einsum(
+            "kij,kj->ki", world_from_cam[photo, :3, :3], intrinsics.pixel_rays(tracks.pixel[obs])
+        )
         cos = np.abs(np.einsum("ij,ij->i", rays, normals[track]))
         order = np.lexsort((-cos, track))
     first = np.ones(len(order), bool)

@@ -37,10 +37,11 @@ def _session(folder: Path, seed: int, specular: str | None = None) -> Path:
     from tests.bench.bench_cameras import _session as session_of
     from tests.conftest import write_rig
 
-    overrides = (
-        {"seed": str(seed)} if specular is None else {"seed": str(seed), "specular": specular}
-    )
-    folder = folder / (f"seed-{seed}" if specular is None else f"seed-{seed}-specular-{specular}")
+    overrides = {"seed": str(seed)}
+    folder = folder / f"seed-{seed}"
+    if specular is not None:
+        overrides["specular"] = specular
+        folder = folder.with_name(f"{folder.name}-specular-{specular}")
     return session_of(folder, write_rig(folder / "rigs", "sim.toml", **overrides))
 
 
@@ -73,10 +74,16 @@ def _seeds() -> list[int]:
 def run(out: Path) -> dict:
     from capture import Session
     from reconstruct._stages import run_cameras
+    from rigs import load_rig
     from tests.bench.bench_cameras import _anchor_correction, _errors, _mesh_fit_correction
+    from tests.conftest import RIGS
 
     rows = []
     specular = _specular()
+    # The paint's specular weight as captured: the override, or the shipped rig's.
+    paint_specular = (
+        load_rig(RIGS / "sim.toml").sim.material.specular if specular is None else float(specular)
+    )
     paint = "" if specular is None else f", specular {specular}"
     print(f"cameras on the simulated gantry with other seeds (120 photos each{paint})")
     for seed in _seeds():
@@ -87,7 +94,7 @@ def run(out: Path) -> dict:
         mesh_fit, turn_deg = _mesh_fit_correction(session, correction)
         row = {
             "seed": seed,
-            "specular": 0.6 if specular is None else float(specular),
+            "specular": paint_specular,
             "re_placed_scans": sum("re-placed" in s["how"] for s in registration["scans"]),
             "merged_mesh_turn_deg": round(turn_deg, 4),
         }
@@ -132,7 +139,7 @@ def run(out: Path) -> dict:
     print("median over the seeds:", summary)
     return {
         "benchmark": "cameras_seeds",
-        "specular": 0.6 if specular is None else float(specular),
+        "specular": paint_specular,
         "rows": rows,
         "median_over_seeds": summary,
     }
