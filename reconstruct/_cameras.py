@@ -30,6 +30,10 @@ placement ``world_from_rig`` is unknown and the kinematics are slightly off.
    (:func:`platform_tracks`), and the refinement runs again.
 5. Photos whose inliers are too few or whose reprojection RMS is too large are reported
    as failed and left out downstream.
+6. Rig mode reports how well the observations pin the poses (:class:`PoseUncertainty`):
+   each photo's formal rotation and centre standard deviations and the principal axes
+   of the whole camera set's turn against the mesh, so that a turn the object's shape
+   and texture cannot fix (a symmetric object, too few features) is named, not hidden.
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ from ._features import Tracks
 __all__ = [
     "MeshSurface",
     "PoseModel",
+    "PoseUncertainty",
     "RefineOptions",
     "RefineResult",
     "coarse_placement",
@@ -287,6 +292,31 @@ class MeshSurface:
         if normals:
             return t, hits["primitive_normals"].numpy().astype(np.float64)
         return t
+
+    def smooth_normals(self, points: np.ndarray, radius_m: float) -> np.ndarray:
+        """Unit normals (n, 3) at surface ``points`` (n, 3), the area-weighted mean of
+        the face normals whose centroids lie within ``radius_m`` (the closest face's
+        where none does): a noisy mesh's face normals tilt at random, which feigns
+        constraint on a surface sliding along itself."""
+        if not hasattr(self, "_centroid_tree"):
+            corners = self.vertices[self.faces]
+            cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+            self._area_normals = 0.5 * cross  # length: the face's area
+            self._centroid_tree = cKDTree(corners.mean(axis=1))
+        _, own, _ = self.closest(points)
+        out = np.array(own, dtype=float)
+        for i, near in enumerate(self._centroid_tree.query_ball_point(points, radius_m)):
+            if near:
+                total = self._area_normals[near].sum(axis=0)
+                length = np.linalg.norm(total)
+                if length > 0:
+                    out[i] = total / length
+        return out
+
+    def median_edge_m(self) -> float:
+        """Median edge length of the mesh's faces."""
+        corners = self.vertices[self.faces]
+        return float(np.median(np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2)))
 
     def sample(self, count: int, seed: int = 0) -> o3d.geometry.PointCloud:
         """A uniform sample of the surface with normals (for ICP)."""
@@ -538,6 +568,132 @@ class RefineOptions:
     converged: float = 1e-7
 
 
+@dataclass(frozen=True)
+class PoseUncertainty:
+    """Rig mode: formal (first-order) standard deviations of the refined poses.
+
+    From the last round's normal equations, each residual weighted as the robust loss
+    weighs it at the solution, scaled by the observation noise estimated from the
+    residuals. They say how well the observations pin each direction, not how far the
+    poses are off: a bias of the observations (highlights that move over the surface)
+    or of the mesh is not in them.
+
+    Attributes
+    ----------
+    rotation_sigma_deg : (n,) float64
+        Each photo's rotation: the largest of its three principal standard deviations.
+    centre_sigma_mm : (n,) float64
+        Each photo's centre: the largest principal standard deviation.
+    turn_sigma_deg : (3,) float64
+        The whole camera set's common turn against the mesh (the placement's rotation,
+        a world-frame rotation vector): principal standard deviations, ascending.
+    turn_axes_world : (3, 3) float64
+        Row k: the world-frame axis of ``turn_sigma_deg[k]``.
+    noise_px : float
+        The observation noise the figures are scaled by (pixels: the robustly weighted
+        residuals' RMS, the track points' degrees of freedom counted out, read as the
+        Gaussian noise that gives it).
+    """
+
+    rotation_sigma_deg: np.ndarray
+    centre_sigma_mm: np.ndarray
+    turn_sigma_deg: np.ndarray
+    turn_axes_world: np.ndarray
+    noise_px: float
+
+
+def _rotation_change(R: np.ndarray, R0: np.ndarray) -> np.ndarray:
+    """(..., 3) world-frame rotation vectors of ``R @ R0^T``, (..., 3, 3) each."""
+    return Rotation.from_matrix((R @ np.swapaxes(R0, -1, -2)).reshape(-1, 3, 3)).as_rotvec()
+
+
+def _gaussian_noise(weighted_rms: float, loss_scale: float) -> float:
+    """The standard deviation of Gaussian residuals whose Cauchy-weighted RMS
+    (weights ``1 / (1 + (r / loss_scale)^2)``) is ``weighted_rms``: the weights favour
+    the small residuals, so the weighted RMS reads low (0.267 for 0.3 px at a scale of
+    0.7 px)."""
+    x, w = np.polynomial.hermite_e.hermegauss(60)  # E over N(0, 1)
+    sigma = weighted_rms
+    for _ in range(50):
+        r = sigma * x
+        cauchy = 1.0 / (1.0 + (r / loss_scale) ** 2)
+        reads = np.sqrt(np.sum(w * cauchy * r**2) / np.sum(w * cauchy))
+        if reads <= 0:
+            break
+        sigma *= weighted_rms / reads
+    return float(sigma)
+
+
+SMOOTH_NORMAL_EDGES = 4.0  # radius of the uncertainty's mesh normals, in median edges
+
+
+def _pose_uncertainty(
+    residuals: Callable[[np.ndarray], np.ndarray],
+    params: np.ndarray,
+    model: PoseModel,
+    num_photos: int,
+    loss_scale_px: float,
+    point_dof: int,
+    step: float = 1e-6,
+) -> PoseUncertainty:
+    """Formal standard deviations of rig-mode poses at ``params`` (see
+    :class:`PoseUncertainty`).
+
+    ``residuals`` (p,) -> (m,) is the last round's (reprojections in pixels, distances
+    off the mesh in pixel-equivalents), under the Cauchy loss of scale ``loss_scale_px``;
+    ``point_dof`` the coordinates of the track points eliminated in it (3 a track).
+    Directions of the parameters that move no pose (the elevation offset against the
+    hand-eye) are projected out first; a direction the observations do not pin at all
+    (a turn about a symmetric object's axis) gets a standard deviation near 1e7 times
+    the best-pinned one's, not an error.
+    """
+    p = np.asarray(params, float)
+    k = len(p)
+    r0 = residuals(p)
+    jac = np.empty((len(r0), k))
+    poses = np.empty((2, k, num_photos, 4, 4))
+    placements = np.empty((2, k, 4, 4))
+    for j in range(k):
+        d = np.zeros(k)
+        d[j] = step
+        jac[:, j] = (residuals(p + d) - residuals(p - d)) / (2 * step)
+        for side, sign in enumerate((1.0, -1.0)):
+            poses[side, j] = model.world_from_cams(p + sign * d, num_photos)
+            placements[side, j] = _transform(p[0:3] + sign * d[0:3], p[3:6] + sign * d[3:6])
+    weight = 1.0 / (1.0 + (r0 / loss_scale_px) ** 2)  # Cauchy's IRLS weight
+    # The residuals' variance at unit weight, the degrees of freedom the eliminated
+    # points took counted out: most tracks have two or three views, and a point fitted
+    # to two rays leaves a quarter of their noise in the residuals (not counting them,
+    # a 40-photo session read 0.05 px for 0.3).
+    weighted = float(np.sqrt(np.sum(weight * r0**2) / max(np.sum(weight) - k - point_dof, 1.0)))
+    noise2 = _gaussian_noise(weighted, loss_scale_px) ** 2
+    jw = jac * np.sqrt(weight)[:, None]
+    # Pose map Jacobians, (n, 6, k): world-frame rotation vector and centre per photo.
+    rot = _rotation_change(poses[0, :, :, :3, :3], poses[1, :, :, :3, :3]).reshape(
+        k, num_photos, 3
+    ) / (2 * step)
+    centre = (poses[0, :, :, :3, 3] - poses[1, :, :, :3, 3]) / (2 * step)
+    g = np.concatenate([rot, centre], axis=2).transpose(1, 2, 0)
+    turn = _rotation_change(placements[0, :, :3, :3], placements[1, :, :3, :3]).T / (2 * step)
+    # The directions that move some pose: the row space of the stacked pose map.
+    _, sv, vt = np.linalg.svd(g.reshape(-1, k), full_matrices=False)
+    basis = vt[sv > 1e-9 * sv[0]].T
+    h = basis.T @ (jw.T @ jw) @ basis
+    lam, vec = np.linalg.eigh(h)
+    lam = np.maximum(lam, 1e-14 * lam[-1])
+    cov = noise2 * basis @ (vec / lam) @ vec.T @ basis.T
+    rot_cov = np.einsum("nak,kl,nbl->nab", g[:, :3], cov, g[:, :3])
+    centre_cov = np.einsum("nak,kl,nbl->nab", g[:, 3:], cov, g[:, 3:])
+    turn_var, turn_axes = np.linalg.eigh(turn @ cov @ turn.T)
+    return PoseUncertainty(
+        rotation_sigma_deg=np.degrees(np.sqrt(np.linalg.eigvalsh(rot_cov)[:, -1])),
+        centre_sigma_mm=1000.0 * np.sqrt(np.linalg.eigvalsh(centre_cov)[:, -1]),
+        turn_sigma_deg=np.degrees(np.sqrt(np.maximum(turn_var, 0.0))),
+        turn_axes_world=turn_axes.T,
+        noise_px=float(np.sqrt(noise2)),
+    )
+
+
 @dataclass
 class RefineResult:
     """Refined poses and per-photo statistics.
@@ -552,6 +708,8 @@ class RefineResult:
     points : (t, 3) track points (NaN: unused)
     on_mesh : (t,) bool
     history : list of dict, per round
+    uncertainty : PoseUncertainty or None
+        Rig mode: the formal standard deviations of the poses (free mode: None).
     """
 
     world_from_cams: np.ndarray
@@ -562,6 +720,7 @@ class RefineResult:
     points: np.ndarray
     on_mesh: np.ndarray
     history: list = field(default_factory=list)
+    uncertainty: PoseUncertainty | None = None
 
     def params_world_from_rig(self, model: PoseModel) -> np.ndarray:
         """Rig mode: the refined placement ``world_from_rig`` (4, 4)."""
@@ -856,7 +1015,30 @@ def refine_poses(
             status.append(f"failed: reprojection RMS {rms[i]:.2f} px (limit {options.max_rms_px})")
         else:
             status.append("ok")
-    return RefineResult(world_from_cams, params, rms, inliers, status, pts, plan.on_mesh, history)
+    uncertainty = None
+    if model.mode == "rig":
+        # The figures' tangent planes take their normals over a few edges: the merged
+        # mesh's face normals carry its range noise, which pins a turn of a symmetric
+        # object formally (on the turntable's torus 0.2 degrees about its axis, against
+        # 5 on the true mesh).
+        on = plan.on_mesh
+        normals = np.array(plan.plane_normals)
+        if on.any():
+            normals[on] = surface.smooth_normals(
+                plan.plane_points[on], SMOOTH_NORMAL_EDGES * surface.median_edge_m()
+            )
+        smooth = _Plan(plan.free, on, plan.plane_points, normals)
+        uncertainty = _pose_uncertainty(
+            lambda q: residuals(q, plan=smooth),
+            params,
+            model,
+            num_photos,
+            options.loss_scale_px,
+            point_dof=3 * int(np.count_nonzero(plan.free | plan.on_mesh)),
+        )
+    return RefineResult(
+        world_from_cams, params, rms, inliers, status, pts, plan.on_mesh, history, uncertainty
+    )
 
 
 @dataclass(frozen=True)

@@ -451,6 +451,45 @@ def _shot_entry(record: dict, k: int, result, **extra: float) -> dict:
     return entry
 
 
+# A turn of the whole camera set against the mesh pinned worse than this (1 sigma) is
+# reported: the issue's rotation target is 0.05 degrees; the simulated gantry's is
+# pinned to 0.02-0.045, the turntable's torus (symmetric about its axis, few features)
+# to 1.8 about its axis and 0.14-0.34 about the others.
+WEAK_TURN_DEG = 0.1
+
+
+def _sigmas(result, k: int) -> dict:
+    """Rig mode: the shot's formal rotation and centre standard deviations."""
+    u = result.uncertainty
+    if u is None:
+        return {}
+    return {"rotation_sigma_deg": u.rotation_sigma_deg[k], "centre_sigma_mm": u.centre_sigma_mm[k]}
+
+
+def _median_sigma(result, ok: list) -> float | None:
+    u = result.uncertainty
+    if u is None or not ok:
+        return None
+    return round(float(np.median(u.rotation_sigma_deg[ok])), 4)
+
+
+def _weak_turns(u) -> list[str]:
+    """One message per axis of the camera set's common turn pinned worse than
+    ``WEAK_TURN_DEG``, the worst first."""
+    out = []
+    order = np.argsort(-u.turn_sigma_deg, kind="stable")
+    for sigma, axis in zip(u.turn_sigma_deg[order], u.turn_axes_world[order], strict=True):
+        if sigma > WEAK_TURN_DEG:
+            shown = f"{sigma:.2f}" if sigma < 180 else "more than 180"
+            out.append(
+                f"the cameras' common turn about the mesh-frame axis "
+                f"({axis[0]:+.3f}, {axis[1]:+.3f}, {axis[2]:+.3f}) is pinned to {shown} degrees "
+                f"(1 sigma; limit {WEAK_TURN_DEG}): the object's shape and texture hardly fix it "
+                "(an object symmetric about that axis, or too few features on it)"
+            )
+    return out
+
+
 def run_cameras(
     session: Session,
     *,
@@ -724,9 +763,21 @@ def run_cameras(
             "world_from_rig": np.asarray(result.params_world_from_rig(model)).tolist()
             if mode == "rig"
             else None,
-            "shots": [_shot_entry(r, k, result) for k, r in enumerate(records)],
+            "shots": [
+                _shot_entry(r, k, result, **_sigmas(result, k)) for k, r in enumerate(records)
+            ],
             "rounds": result.history,
         }
+        weak = []
+        if result.uncertainty is not None:
+            u = result.uncertainty
+            document["placement_turn_sigma"] = {
+                "sigma_deg": [round(float(x), 5) for x in u.turn_sigma_deg],
+                "axes_world": np.round(u.turn_axes_world, 4).tolist(),
+                "noise_px": round(u.noise_px, 4),
+            }
+            weak = _weak_turns(u)
+            document["weakly_pinned"] = weak
         atomic_write_json(session.path(CAMERAS), document)
         ok = [k for k in range(n) if result.status[k] == "ok"]
         summary = {
@@ -739,6 +790,8 @@ def run_cameras(
             "placement_fitness": None if placement_fitness is None else round(placement_fitness, 3),
             "remeasured": remeasured,
             "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
+            "median_rotation_sigma_deg": _median_sigma(result, ok),
+            "weakly_pinned": weak,
             **timings,
             "seconds": round(time.perf_counter() - started, 1),
         }

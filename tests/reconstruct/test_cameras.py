@@ -25,6 +25,7 @@ from reconstruct._cameras import (
     triangulate,
 )
 from reconstruct._features import SIFT_OFFSET_PX, Tracks, extract_features
+from reconstruct._stages import WEAK_TURN_DEG, _weak_turns
 from rigs import CameraIntrinsics, load_rig, rotation_angle_deg
 from rigs._kinematics import RigKinematics
 from rigs._ply import encode_ply
@@ -34,7 +35,7 @@ from tests.conftest import RIGS
 NOISE_PX = 0.3
 
 
-def _world(seed=0, num_photos=40, points_per_photo=60):
+def _world(seed=0, num_photos=40, points_per_photo=60, shape="blob"):
     rig = load_rig(RIGS / "sim.toml")
     intrinsics = CameraIntrinsics(640, 480, 1400.0, 1400.0, 319.5, 239.5, (-0.06, 0.04, 0, 0, 0))
     nominal = RigKinematics.from_config("gantry", rig.kinematics)
@@ -47,7 +48,7 @@ def _world(seed=0, num_photos=40, points_per_photo=60):
         nominal.elevation_offset_rad + np.radians(0.2),
         _transform(rng.normal(0, np.radians(0.1), 3), rng.normal(0, 0.001, 3)),
     )
-    vertices, faces = make_shape("blob", size_m=0.1, num_triangles=20000)
+    vertices, faces = make_shape(shape, size_m=0.1, num_triangles=20000)
     world_from_rig = _transform(np.array([0, 0, np.radians(137.0)]), np.array([0.02, -0.01, 0]))
     vertices = vertices + np.array([0, 0, 0.05 - vertices[:, 2].min()])  # on the platform
     vertices = vertices @ world_from_rig[:3, :3].T + world_from_rig[:3, 3]
@@ -134,6 +135,81 @@ def test_rig_refinement_from_the_coarse_placement_reaches_the_truth(world, place
     # At the noise: the median of |2-D Gaussian, sigma 0.3 px| is 0.353 px.
     assert result.history[-1]["median_px"] < 1.05 * 0.353 * NOISE_PX / 0.3
     assert all(s == "ok" for s in result.status)
+    # The formal standard deviations say how far off the poses are: measured 0.0114
+    # degrees and 0.096 mm against errors of 0.0103 and 0.093 (other noise draws:
+    # README, "cameras"); the noise (0.3 px) read back from the residuals as 0.301.
+    u = result.uncertainty
+    assert 0.5 < rotation / np.median(u.rotation_sigma_deg) < 2.0
+    assert 0.5 < 1000 * centre / np.median(u.centre_sigma_mm) < 2.0
+    assert abs(u.noise_px - NOISE_PX) < 0.05
+    assert np.all(u.turn_sigma_deg < WEAK_TURN_DEG) and _weak_turns(u) == []
+
+
+def test_a_turn_the_mesh_cannot_fix_is_reported():
+    """On a sphere the camera set can turn about any axis through its centre and every
+    track stays on the mesh: the formal figures say so (only the facets pin the turn),
+    and the stage's messages name the three axes."""
+    intrinsics, nominal, axes, surface, tracks, truth = _world(shape="sphere")
+    model = PoseModel("rig", nominal, axes)
+    world_from_rig = _transform(np.array([0, 0, np.radians(137.0)]), np.array([0.02, -0.01, 0]))
+    result = refine_poses(
+        tracks,
+        intrinsics,
+        model,
+        model.initial(world_from_rig, None),
+        num_photos=len(axes),
+        surface=surface,
+        options=RefineOptions(rounds=2),
+    )
+    u = result.uncertainty
+    rotation, _ = _errors(result.world_from_cams, truth)
+    # Measured 0.57-0.64 degrees on every axis (the blob's: 0.005-0.011), and the
+    # refinement ended 0.22 degrees off, within them.
+    assert np.all(u.turn_sigma_deg > 0.2)
+    assert rotation < 3 * np.median(u.rotation_sigma_deg)
+    messages = _weak_turns(u)
+    assert len(messages) == 3 and all("pinned to" in m for m in messages)
+    # Rows of turn_axes_world are orthonormal.
+    np.testing.assert_allclose(u.turn_axes_world @ u.turn_axes_world.T, np.eye(3), atol=1e-9)
+
+
+def test_cameras_stage_writes_the_poses_formal_standard_deviations(tmp_path):
+    """The stage on a small simulated gantry (40 photos at 320 x 240, the true mesh):
+    each shot's rotation and centre standard deviations, the common turn's, and a
+    message for each axis pinned worse than WEAK_TURN_DEG; the figures are the size of
+    the photos' real errors (measured 0.154 degrees and 1.39 mm against 0.18 and 1.6)."""
+    import json
+
+    from capture import CaptureOptions, Session, run_capture
+    from reconstruct._cli import main as reconstruct_main
+    from tests.conftest import write_rig
+
+    size = {"width": "320", "height": "240", "fx": "700.0", "fy": "700.0", "cx": "159.5",
+            "cy": "119.5", "object_triangles": "4000"}  # fmt: skip
+    rig = write_rig(tmp_path / "rigs", "sim.toml", **size, num_shots="40")
+    run_capture(tmp_path / "s", load_rig(rig), CaptureOptions(scans=False))
+    session = Session.open(tmp_path / "s")
+    argv = [str(session.root), "cameras", "--mesh", "ground_truth/mesh.ply"]
+    assert reconstruct_main(argv) == 0
+    solved = json.loads(session.path("reconstruct/cameras.json").read_text())
+    shots = json.loads(session.path("ground_truth/cameras.json").read_text())["shots"]
+    truth = {s["index"]: np.asarray(s["world_from_cam"]) for s in shots}
+    ok = [s for s in solved["shots"] if s["status"] == "ok"]
+    assert len(ok) >= 30
+    poses = [(np.asarray(s["world_from_cam"]), truth[s["index"]]) for s in ok]
+    rotation = np.median([rotation_angle_deg(ours, theirs) for ours, theirs in poses])
+    centre = 1000 * np.median(
+        [np.linalg.norm(ours[:3, 3] - theirs[:3, 3]) for ours, theirs in poses]
+    )
+    rotation_sigma = np.median([s["rotation_sigma_deg"] for s in ok])
+    centre_sigma = np.median([s["centre_sigma_mm"] for s in ok])
+    assert 0.25 < rotation / rotation_sigma < 3.0, (rotation, rotation_sigma)
+    assert 0.25 < centre / centre_sigma < 3.0, (centre, centre_sigma)
+    turn = solved["placement_turn_sigma"]
+    assert turn["sigma_deg"] == sorted(turn["sigma_deg"]) and 0.1 < turn["noise_px"] < 1.0
+    axes = np.asarray(turn["axes_world"])
+    np.testing.assert_allclose(axes @ axes.T, np.eye(3), atol=1e-3)
+    assert len(solved["weakly_pinned"]) == sum(x > WEAK_TURN_DEG for x in turn["sigma_deg"])
 
 
 def test_sift_positions_are_corrected_to_pixel_centres():
