@@ -480,7 +480,7 @@ def _weak_turns(u) -> list[str]:
     order = np.argsort(-u.turn_sigma_deg, kind="stable")
     for sigma, axis in zip(u.turn_sigma_deg[order], u.turn_axes_world[order], strict=True):
         if sigma > WEAK_TURN_DEG:
-            shown = f"{sigma:.2f}" if sigma < 180 else "more than 180"
+            shown = f"{sigma:.3g}" if sigma < 180 else "more than 180"
             out.append(
                 f"the cameras' common turn about the mesh-frame axis "
                 f"({axis[0]:+.3f}, {axis[1]:+.3f}, {axis[2]:+.3f}) is pinned to {shown} degrees "

@@ -177,7 +177,7 @@ def test_cameras_stage_writes_the_poses_formal_standard_deviations(tmp_path):
     """The stage on a small simulated gantry (40 photos at 320 x 240, the true mesh):
     each shot's rotation and centre standard deviations, the common turn's, and a
     message for each axis pinned worse than WEAK_TURN_DEG; the figures are the size of
-    the photos' real errors (measured 0.154 degrees and 1.39 mm against 0.18 and 1.6)."""
+    the photos' real errors (measured 0.154 degrees and 1.39 mm against 0.20 and 1.75)."""
     import json
 
     from capture import CaptureOptions, Session, run_capture
