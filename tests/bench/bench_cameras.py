@@ -145,7 +145,8 @@ def _similarity_rotation(estimate: np.ndarray, truth: np.ndarray) -> tuple[np.nd
 
 
 def _errors(solved: dict, truth: dict, correction: np.ndarray | None) -> dict:
-    """Median and max rotation (degrees), median centre error (mm), median RMS (px)."""
+    """Median and max rotation (degrees), median centre error (mm), median RMS (px), and
+    the median of the shots' formal rotation standard deviations (degrees)."""
     true = {s["index"]: np.asarray(s["world_from_cam"]) for s in truth["shots"]}
     shots = [s for s in solved["shots"] if s["world_from_cam"] is not None]
     est = np.array([np.asarray(s["world_from_cam"]) for s in shots])
@@ -163,12 +164,17 @@ def _errors(solved: dict, truth: dict, correction: np.ndarray | None) -> dict:
     rot = np.array([rotation_angle_deg(e, t) for e, t in zip(est, ref, strict=True)])
     mm = 1000 * np.linalg.norm(est[:, :3, 3] - ref[:, :3, 3], axis=1)
     rms = [s["reprojection_rms_px"] for s in shots]
+    # The stage's own formal standard deviation (rig mode and photos-only), to set
+    # beside the error: None where the stage does not write it.
+    sigma = [s.get("rotation_sigma_deg") for s in shots]
+    known = [x for x in sigma if x is not None]
     return {
         "registered": f"{len(shots)}/{len(solved['shots'])}",
         "median_deg": round(float(np.median(rot)), 4),
         "max_deg": round(float(np.max(rot)), 4),
         "median_mm": round(float(np.median(mm)), 3),
         "median_rms_px": round(float(np.median(rms)), 3),
+        "median_sigma_deg": round(float(np.median(known)), 4) if known else None,
     }
 
 

@@ -115,6 +115,7 @@ def run(out: Path) -> dict:
                     "mesh_frame_median_deg": fit["median_deg"],
                     "mesh_frame_median_mm": fit["median_mm"],
                     "median_rms_px": anchor["median_rms_px"],
+                    "formal_sigma_deg": anchor["median_sigma_deg"],
                     "seconds": seconds,
                 })  # fmt: skip
             else:
