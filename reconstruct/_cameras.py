@@ -709,7 +709,8 @@ class RefineResult:
     on_mesh : (t,) bool
     history : list of dict, per round
     uncertainty : PoseUncertainty or None
-        Rig mode: the formal standard deviations of the poses (free mode: None).
+        Rig mode: the formal standard deviations of the poses (free mode, or
+        ``uncertainty=False``: None).
     """
 
     world_from_cams: np.ndarray
@@ -886,6 +887,7 @@ def refine_poses(
     surface: MeshSurface,
     options: RefineOptions = RefineOptions(),
     progress: Progress | None = None,
+    uncertainty: bool = True,
 ) -> RefineResult:
     """Refine the pose model against the tracks (and the mesh).
 
@@ -900,6 +902,9 @@ def refine_poses(
     surface : MeshSurface
         Track points near it are held on it (photos without a mesh:
         :func:`reconstruct._bundle.bundle_adjust`).
+    uncertainty : bool
+        Rig mode: compute :attr:`RefineResult.uncertainty` (26 more evaluations of the
+        last round's residuals; off for a refinement whose result is refined again).
 
     Notes
     -----
@@ -1015,8 +1020,8 @@ def refine_poses(
             status.append(f"failed: reprojection RMS {rms[i]:.2f} px (limit {options.max_rms_px})")
         else:
             status.append("ok")
-    uncertainty = None
-    if model.mode == "rig":
+    pinned = None
+    if model.mode == "rig" and uncertainty:
         # The figures' tangent planes take their normals over a few edges: the merged
         # mesh's face normals carry its range noise, which pins a turn of a symmetric
         # object formally (on the turntable's torus 0.2 degrees about its axis, against
@@ -1028,7 +1033,7 @@ def refine_poses(
                 plan.plane_points[on], SMOOTH_NORMAL_EDGES * surface.median_edge_m()
             )
         smooth = _Plan(plan.free, on, plan.plane_points, normals)
-        uncertainty = _pose_uncertainty(
+        pinned = _pose_uncertainty(
             lambda q: residuals(q, plan=smooth),
             params,
             model,
@@ -1037,7 +1042,7 @@ def refine_poses(
             point_dof=3 * int(np.count_nonzero(plan.free | plan.on_mesh)),
         )
     return RefineResult(
-        world_from_cams, params, rms, inliers, status, pts, plan.on_mesh, history, uncertainty
+        world_from_cams, params, rms, inliers, status, pts, plan.on_mesh, history, pinned
     )
 
 

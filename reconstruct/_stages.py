@@ -459,10 +459,13 @@ WEAK_TURN_DEG = 0.1
 
 
 def _sigmas(result, k: int) -> dict:
-    """Rig mode: the shot's formal rotation and centre standard deviations."""
+    """Rig mode: the shot's formal rotation and centre standard deviations (null for a
+    failed shot, which has no pose to qualify)."""
     u = result.uncertainty
     if u is None:
         return {}
+    if result.status[k] != "ok":
+        return {"rotation_sigma_deg": np.nan, "centre_sigma_mm": np.nan}
     return {"rotation_sigma_deg": u.rotation_sigma_deg[k], "centre_sigma_mm": u.centre_sigma_mm[k]}
 
 
@@ -711,6 +714,7 @@ def run_cameras(
             num_photos=n,
             surface=surface,
             progress=progress,
+            uncertainty=not remeasure,  # the final refinement's is the one written
         )
         remeasured = None
         if remeasure:

@@ -210,6 +210,9 @@ def test_cameras_stage_writes_the_poses_formal_standard_deviations(tmp_path):
     axes = np.asarray(turn["axes_world"])
     np.testing.assert_allclose(axes @ axes.T, np.eye(3), atol=1e-3)
     assert len(solved["weakly_pinned"]) == sum(x > WEAK_TURN_DEG for x in turn["sigma_deg"])
+    # A failed shot has no pose, so no standard deviation either.
+    failed = [s for s in solved["shots"] if s["status"] != "ok"]
+    assert all(s["rotation_sigma_deg"] is None and s["world_from_cam"] is None for s in failed)
 
 
 def test_sift_positions_are_corrected_to_pixel_centres():
