@@ -40,6 +40,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import open3d as o3d
@@ -298,20 +299,23 @@ class MeshSurface:
         the face normals whose centroids lie within ``radius_m`` (the closest face's
         where none does): a noisy mesh's face normals tilt at random, which feigns
         constraint on a surface sliding along itself."""
-        if not hasattr(self, "_centroid_tree"):
-            corners = self.vertices[self.faces]
-            cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-            self._area_normals = 0.5 * cross  # length: the face's area
-            self._centroid_tree = cKDTree(corners.mean(axis=1))
+        tree, area_normals = self._face_centroids
         _, own, _ = self.closest(points)
         out = np.array(own, dtype=float)
-        for i, near in enumerate(self._centroid_tree.query_ball_point(points, radius_m)):
+        for i, near in enumerate(tree.query_ball_point(points, radius_m)):
             if near:
-                total = self._area_normals[near].sum(axis=0)
+                total = area_normals[near].sum(axis=0)
                 length = np.linalg.norm(total)
                 if length > 0:
                     out[i] = total / length
         return out
+
+    @cached_property
+    def _face_centroids(self) -> tuple[cKDTree, np.ndarray]:
+        """A k-d tree of the faces' centroids and their normals scaled by their areas."""
+        corners = self.vertices[self.faces]
+        cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        return cKDTree(corners.mean(axis=1)), 0.5 * cross
 
     def median_edge_m(self) -> float:
         """Median edge length of the mesh's faces."""

@@ -76,6 +76,7 @@ def run(out: Path) -> dict:
     from reconstruct._stages import run_cameras
     from rigs import load_rig
     from tests.bench.bench_cameras import _anchor_correction, _errors, _mesh_fit_correction
+    from tests.bench.bench_estimate import _csv
     from tests.conftest import RIGS
 
     rows = []
@@ -127,11 +128,8 @@ def run(out: Path) -> dict:
                 })  # fmt: skip
         rows.append(row)
         print(" | ".join(f"{k} {v}" for k, v in row.items()), flush=True)
-    keys = list(rows[0])
     name = "cameras_seeds.csv" if specular is None else f"cameras_seeds_specular-{specular}.csv"
-    (out / name).write_text(
-        "\n".join([",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]) + "\n"
-    )
+    _csv(out / name, rows)
     summary = {
         key: round(float(np.median([r[key] for r in rows])), 4)
         for key in ("anchor_median_deg", "mesh_frame_median_deg", "true_mesh_median_deg",

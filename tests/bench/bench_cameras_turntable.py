@@ -49,32 +49,29 @@ def turn_about_axis(
 
 
 def _errors(solved: dict, truth: dict, correction: np.ndarray, centre: np.ndarray) -> dict:
+    """``bench_cameras``' figures of the poses as they are, and the median rotation and
+    centre errors after the best turn about the torus's axis (the world's z through
+    ``centre``)."""
     from rigs import rotation_angle_deg
+    from tests.bench.bench_cameras import _errors as as_is
 
     true = {s["index"]: np.asarray(s["world_from_cam"]) for s in truth["shots"]}
     shots = [s for s in solved["shots"] if s["world_from_cam"] is not None]
     est = correction @ np.array([np.asarray(s["world_from_cam"]) for s in shots])
     ref = np.array([true[s["index"]] for s in shots])
     angle, turned = turn_about_axis(est, ref, centre, np.array([0.0, 0.0, 1.0]))
-
-    def medians(poses):
-        rot = [rotation_angle_deg(e, t) for e, t in zip(poses, ref, strict=True)]
-        mm = 1000 * np.linalg.norm(poses[:, :3, 3] - ref[:, :3, 3], axis=1)
-        return round(float(np.median(rot)), 4), round(float(np.median(mm)), 3)
-
-    raw_deg, raw_mm = medians(est)
-    deg, mm = medians(turned)
-    sigma = [s.get("rotation_sigma_deg") for s in shots]
-    known = [x for x in sigma if x is not None]
+    rot = [rotation_angle_deg(e, t) for e, t in zip(turned, ref, strict=True)]
+    mm = 1000 * np.linalg.norm(turned[:, :3, 3] - ref[:, :3, 3], axis=1)
+    raw = as_is(solved, truth, correction)
     return {
-        "registered": f"{len(shots)}/{len(solved['shots'])}",
-        "as_is_median_deg": raw_deg,
-        "as_is_median_mm": raw_mm,
+        "registered": raw["registered"],
+        "as_is_median_deg": raw["median_deg"],
+        "as_is_median_mm": raw["median_mm"],
         "axis_turn_deg": round(float(np.degrees(angle)), 3),
-        "median_deg": deg,
-        "median_mm": mm,
-        "median_rms_px": round(float(np.median([s["reprojection_rms_px"] for s in shots])), 3),
-        "median_sigma_deg": round(float(np.median(known)), 4) if known else None,
+        "median_deg": round(float(np.median(rot)), 4),
+        "median_mm": round(float(np.median(mm)), 3),
+        "median_rms_px": raw["median_rms_px"],
+        "median_sigma_deg": raw["median_sigma_deg"],
         "weakly_pinned_axes": len(solved.get("weakly_pinned", [])),
     }
 
@@ -84,6 +81,7 @@ def run(out: Path) -> dict:
     from reconstruct._stages import run_cameras
     from rigs._ply import read_mesh
     from tests.bench.bench_cameras import _anchor_correction, _session
+    from tests.bench.bench_estimate import _csv
     from tests.conftest import RIGS
 
     session = Session.open(_session(out / "work" / "turntable", RIGS / "sim-turntable.toml"))
@@ -107,8 +105,5 @@ def run(out: Path) -> dict:
         }
         rows.append(row)
         print(" | ".join(f"{k} {v}" for k, v in row.items()), flush=True)
-    keys = list(rows[0])
-    (out / "cameras_turntable.csv").write_text(
-        "\n".join([",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]) + "\n"
-    )
+    _csv(out / "cameras_turntable.csv", rows)
     return {"benchmark": "cameras_turntable", "rows": rows}

@@ -33,6 +33,8 @@ from rigs.sim._shapes import make_shape
 from tests.conftest import RIGS
 
 NOISE_PX = 0.3
+# The synthetic world's object placement (world_from_rig): 137 degrees of yaw, 2 cm off.
+TRUE_PLACEMENT = _transform(np.array([0, 0, np.radians(137.0)]), np.array([0.02, -0.01, 0]))
 
 
 def _world(seed=0, num_photos=40, points_per_photo=60, shape="blob"):
@@ -49,7 +51,7 @@ def _world(seed=0, num_photos=40, points_per_photo=60, shape="blob"):
         _transform(rng.normal(0, np.radians(0.1), 3), rng.normal(0, 0.001, 3)),
     )
     vertices, faces = make_shape(shape, size_m=0.1, num_triangles=20000)
-    world_from_rig = _transform(np.array([0, 0, np.radians(137.0)]), np.array([0.02, -0.01, 0]))
+    world_from_rig = TRUE_PLACEMENT
     vertices = vertices + np.array([0, 0, 0.05 - vertices[:, 2].min()])  # on the platform
     vertices = vertices @ world_from_rig[:3, :3].T + world_from_rig[:3, 3]
     surface = MeshSurface(vertices, faces)
@@ -115,12 +117,11 @@ def test_coarse_placement_finds_the_yaw(world, placement):
     np.testing.assert_array_equal(again, world_from_rig)
 
 
-def test_rig_refinement_from_the_coarse_placement_reaches_the_truth(world, placement):
-    intrinsics, nominal, axes, surface, tracks, truth = world
-    priors = np.stack([nominal.rig_from_cam(a, e) for a, e in axes])
-    _, world_from_rig, _ = placement
+def _refine_rig(world, world_from_rig):
+    """Rig mode from ``world_from_rig`` and the nominal kinematics, two rounds."""
+    intrinsics, nominal, axes, surface, tracks, _ = world
     model = PoseModel("rig", nominal, axes)
-    result = refine_poses(
+    return refine_poses(
         tracks,
         intrinsics,
         model,
@@ -129,6 +130,13 @@ def test_rig_refinement_from_the_coarse_placement_reaches_the_truth(world, place
         surface=surface,
         options=RefineOptions(rounds=2),
     )
+
+
+def test_rig_refinement_from_the_coarse_placement_reaches_the_truth(world, placement):
+    intrinsics, nominal, axes, surface, tracks, truth = world
+    priors = np.stack([nominal.rig_from_cam(a, e) for a, e in axes])
+    _, world_from_rig, _ = placement
+    result = _refine_rig(world, world_from_rig)
     rotation, centre = _errors(result.world_from_cams, truth)
     assert _errors(world_from_rig @ priors, truth)[0] > 0.15  # the start is well off
     assert rotation < 0.03 and centre < 0.0003
@@ -149,18 +157,9 @@ def test_a_turn_the_mesh_cannot_fix_is_reported():
     """On a sphere the camera set can turn about any axis through its centre and every
     track stays on the mesh: the formal figures say so (only the facets pin the turn),
     and the stage's messages name the three axes."""
-    intrinsics, nominal, axes, surface, tracks, truth = _world(shape="sphere")
-    model = PoseModel("rig", nominal, axes)
-    world_from_rig = _transform(np.array([0, 0, np.radians(137.0)]), np.array([0.02, -0.01, 0]))
-    result = refine_poses(
-        tracks,
-        intrinsics,
-        model,
-        model.initial(world_from_rig, None),
-        num_photos=len(axes),
-        surface=surface,
-        options=RefineOptions(rounds=2),
-    )
+    world = _world(shape="sphere")
+    truth = world[-1]
+    result = _refine_rig(world, TRUE_PLACEMENT)  # started at the truth
     u = result.uncertainty
     rotation, _ = _errors(result.world_from_cams, truth)
     # Measured 0.57-0.64 degrees on every axis (the blob's: 0.005-0.011), and the
