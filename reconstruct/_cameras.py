@@ -892,6 +892,7 @@ def refine_poses(
     options: RefineOptions = RefineOptions(),
     progress: Progress | None = None,
     uncertainty: bool = True,
+    contours=None,
 ) -> RefineResult:
     """Refine the pose model against the tracks (and the mesh).
 
@@ -909,6 +910,10 @@ def refine_poses(
     uncertainty : bool
         Rig mode: compute :attr:`RefineResult.uncertainty` (26 more evaluations of the
         last round's residuals; off for a refinement whose result is refined again).
+    contours : reconstruct._contours.Contours, optional
+        Rig mode: the photos' outlines against the background; each round the mesh's
+        contour points at the current poses join the residuals (their signed distances
+        from the outlines).
 
     Notes
     -----
@@ -938,14 +943,27 @@ def refine_poses(
         plan = _plan_round(sub, cfw0, intrinsics, surface, near, previous)
         use = plan.used_observations(sub)
         xy = normalised_coordinates(intrinsics, sub.pixel)  # fixed while the poses move
+        outline = (np.zeros(0, np.int64), np.zeros((0, 3)))
+        if contours is not None and model.mode == "rig":
+            # Fixed for the round like the tangent planes: to first order a contour
+            # point's image slides along the outline as the contour generator moves.
+            outline = contours.points(_inv(cfw0), intrinsics, seed=round_)
         if model.mode == "rig":
+            outline_residuals = None
+            if len(outline[0]):
 
-            def residuals(p, sub=sub, plan=plan, use=use, xy=xy):
+                def outline_residuals(cfw, outline=outline):
+                    return contours.residuals(*outline, cfw, intrinsics)
+
+            def residuals(p, sub=sub, plan=plan, use=use, xy=xy, contour=outline_residuals):
                 cfw = _inv(model.world_from_cams(p, num_photos))
                 pts = _track_points(sub, cfw, intrinsics, plan, sigma, xy)
                 uv, _ = _project(intrinsics, cfw, sub.photo[use], pts[sub.track[use]])
                 reprojection = np.nan_to_num(uv - sub.pixel[use], nan=10.0).ravel()
-                return np.concatenate([reprojection, _plane_residuals(pts, plan, sigma)])
+                blocks = [reprojection, _plane_residuals(pts, plan, sigma)]
+                if contour is not None:
+                    blocks.append(contour(cfw))
+                return np.concatenate(blocks)
 
             fit = least_squares(
                 residuals,
@@ -1005,6 +1023,10 @@ def refine_poses(
                 "max_param_change": float(moved),
             }
         )
+        if len(outline[0]):
+            off = contours.residuals(*outline, cfw, intrinsics) * contours.options.sigma_px
+            history[-1]["contour_points"] = len(off)
+            history[-1]["contour_median_px"] = float(np.median(np.abs(off)))
         if progress is not None:
             progress(round_ + 1, rounds, f"round {round_ + 1}: rms {history[-1]['rms_px']:.3f} px")
         if round_ > 0 and moved < options.converged and not np.any(bad):
@@ -1037,8 +1059,19 @@ def refine_poses(
                 plan.plane_points[on], SMOOTH_NORMAL_EDGES * surface.median_edge_m()
             )
         smooth = _Plan(plan.free, on, plan.plane_points, normals)
+        contour = None
+        if len(outline[0]):
+            # The outlines likewise: only the surface's motion along its (smoothed)
+            # normal moves them (on the turntable's torus the exact residuals pinned
+            # the turn about its axis to 0.10 degrees).
+            contour = contours.linearised(
+                *outline,
+                surface.smooth_normals(outline[1], SMOOTH_NORMAL_EDGES * surface.median_edge_m()),
+                _inv(model.world_from_cams(params, num_photos)),
+                intrinsics,
+            )
         pinned = _pose_uncertainty(
-            lambda q: residuals(q, plan=smooth),
+            lambda q: residuals(q, plan=smooth, contour=contour),
             params,
             model,
             num_photos,

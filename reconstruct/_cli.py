@@ -58,6 +58,13 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="cameras: keep the SIFT positions (skip the mesh-warped patch alignment)",
     )
+    p.add_argument(
+        "--contours",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="cameras, rig mode: fit the mesh's outline to the photos' dark background "
+        "(default auto: when at least 5%% of the pixels are background)",
+    )
     p.add_argument("--force", action="store_true", help="rerun even if up to date")
     return p
 
@@ -119,6 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     no_mesh=args.no_mesh,
                     max_features=args.features,
                     remeasure=not args.no_remeasure,
+                    contours={"auto": None, "on": True, "off": False}[args.contours],
                     correspondences=args.correspondences,
                     force=args.force,
                     progress=progress,

@@ -503,6 +503,7 @@ def run_cameras(
     neighbours: int = 8,
     remeasure: bool = True,
     correspondences: str | None = None,
+    contours: bool | None = None,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
@@ -524,6 +525,10 @@ def run_cameras(
     correspondences : str, optional
         Manual mode (the paper's): a JSON file of hand-picked 2D-3D pairs per photo
         (``reconstruct._manual``), each photo solved by PnP; no features, no mesh.
+    contours : bool, optional
+        Rig mode with a mesh: add the mesh's occluding contours against the photos'
+        dark background to the final refinement (``reconstruct._contours``). Default:
+        on when at least 5 % of the pixels are background (grey level 0).
     """
     import cv2
 
@@ -542,6 +547,7 @@ def run_cameras(
         remeasure_on_mesh,
         triangulate,
     )
+    from ._contours import ContourOptions, Contours, background_fraction
     from ._features import build_tracks, extract_features, match_photos
 
     records, inputs = _photo_inputs(session)
@@ -601,6 +607,7 @@ def run_cameras(
         "max_features": max_features,
         "neighbours": neighbours,
         "remeasure": bool(remeasure),
+        "contours": contours,
     }
 
     def _photos_only(session, records, intrinsics, tracks, priors, timings, started):
@@ -706,6 +713,18 @@ def run_cameras(
             model = PoseModel("free")
             start = world_from_rig @ priors
             params_start = model.initial(None, start)
+        # The object's outline against a dark background (rig mode). By default only
+        # where the features leave a turn of the camera set weakly pinned (the
+        # turntable's torus): on the gantry's blob, where they pin everything, the
+        # outlines' own small biases cost more than they bring (see README, "cameras").
+        outlines = None
+        summary_contours = {"used": False}
+        wanted = mode == "rig" and contours is not False
+        if wanted:
+            options = ContourOptions()
+            fraction = background_fraction(grey, options.background_level)
+            summary_contours["background_fraction"] = round(fraction, 4)
+            wanted = bool(contours) or fraction >= options.min_background
         result = refine_poses(
             tracks,
             intrinsics,
@@ -714,8 +733,28 @@ def run_cameras(
             num_photos=n,
             surface=surface,
             progress=progress,
-            uncertainty=not remeasure,  # the final refinement's is the one written
+            # The final refinement's figures are the ones written; the first one's
+            # decide whether the outlines are needed.
+            uncertainty=not remeasure or (wanted and contours is None),
         )
+        if wanted and contours is None:
+            weak_features = _weak_turns(result.uncertainty)
+            summary_contours["weak_with_features_only"] = weak_features
+            wanted = bool(weak_features)
+        if wanted:
+            outlines = Contours.build(grey, surface.vertices, surface.faces, options)
+            summary_contours["used"] = True
+            if not remeasure:  # the outlines join the only refinement
+                result = refine_poses(
+                    tracks,
+                    intrinsics,
+                    model,
+                    result.params,
+                    num_photos=n,
+                    surface=surface,
+                    progress=progress,
+                    contours=outlines,
+                )
         remeasured = None
         if remeasure:
             # Keypoints are biased on curved surfaces; re-measure against the mesh at the
@@ -758,6 +797,7 @@ def run_cameras(
                 num_photos=n,
                 surface=surface,
                 progress=progress,
+                contours=outlines,
             )
         timings["refine_s"] = round(time.perf_counter() - t0, 1)
         document = {
@@ -793,6 +833,7 @@ def run_cameras(
             "tracks_on_mesh": int(result.on_mesh.sum()),
             "placement_fitness": None if placement_fitness is None else round(placement_fitness, 3),
             "remeasured": remeasured,
+            "contours": summary_contours,
             "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
             "median_rotation_sigma_deg": _median_sigma(result, ok),
             "weakly_pinned": weak,
