@@ -212,6 +212,8 @@ def run(out: Path) -> dict:
         for key in ("features_s", "matching_s"):
             if key in result.summary:
                 row[key] = result.summary[key]
+        if "contours" in result.summary:
+            row["contours"] = result.summary["contours"]["used"]
         rows.append(row)
         print(" | ".join(f"{k} {v}" for k, v in row.items()), flush=True)
     keys = list(dict.fromkeys(k for r in rows for k in r))

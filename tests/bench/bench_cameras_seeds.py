@@ -101,7 +101,7 @@ def run(out: Path) -> dict:
         }
         for mesh in ("merged", "true"):
             t0 = time.perf_counter()
-            run_cameras(
+            result = run_cameras(
                 session, mesh="ground_truth/mesh.ply" if mesh == "true" else None, force=True
             )
             seconds = round(time.perf_counter() - t0, 1)
@@ -117,6 +117,7 @@ def run(out: Path) -> dict:
                     "mesh_frame_median_mm": fit["median_mm"],
                     "median_rms_px": anchor["median_rms_px"],
                     "formal_sigma_deg": anchor["median_sigma_deg"],
+                    "contours": result.summary["contours"]["used"],
                     "seconds": seconds,
                 })  # fmt: skip
             else:
@@ -124,6 +125,7 @@ def run(out: Path) -> dict:
                 row.update({
                     "true_mesh_median_deg": true["median_deg"],
                     "true_mesh_median_mm": true["median_mm"],
+                    "true_mesh_contours": result.summary["contours"]["used"],
                     "true_mesh_seconds": seconds,
                 })  # fmt: skip
         rows.append(row)

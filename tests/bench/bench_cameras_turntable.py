@@ -101,6 +101,9 @@ def run(out: Path) -> dict:
             "mesh": mesh,
             **_errors(solved, truth, frames[mesh], centre),
             "tracks_on_mesh": result.summary["tracks_on_mesh"],
+            # Whether the stage fitted the outlines (its default: where the features
+            # leave a turn weakly pinned).
+            "contours": result.summary["contours"]["used"],
             "seconds": round(time.perf_counter() - t0, 1),
         }
         rows.append(row)
