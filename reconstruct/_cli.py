@@ -63,7 +63,15 @@ def _parser() -> argparse.ArgumentParser:
         choices=("auto", "on", "off"),
         default="auto",
         help="cameras, rig mode: fit the mesh's outline to the photos' dark background "
-        "(default auto: when at least 5%% of the pixels are background)",
+        "(default auto: when the features leave a turn weakly pinned and at least 5%% of "
+        "the pixels are background)",
+    )
+    p.add_argument(
+        "--background-level",
+        type=int,
+        default=0,
+        help="cameras: grey level (0-254) at or below which a pixel is background "
+        "(default 0, the simulated rigs'; a real black backdrop needs a few levels)",
     )
     p.add_argument("--force", action="store_true", help="rerun even if up to date")
     return p
@@ -127,6 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     max_features=args.features,
                     remeasure=not args.no_remeasure,
                     contours={"auto": None, "on": True, "off": False}[args.contours],
+                    background_level=args.background_level,
                     correspondences=args.correspondences,
                     force=args.force,
                     progress=progress,

@@ -504,6 +504,7 @@ def run_cameras(
     remeasure: bool = True,
     correspondences: str | None = None,
     contours: bool | None = None,
+    background_level: int = 0,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
@@ -528,7 +529,11 @@ def run_cameras(
     contours : bool, optional
         Rig mode with a mesh: add the mesh's occluding contours against the photos'
         dark background to the final refinement (``reconstruct._contours``). Default:
-        on when at least 5 % of the pixels are background (grey level 0).
+        on when the first, features-only refinement leaves a turn of the camera set
+        weakly pinned and at least 5 % of the pixels are background.
+    background_level : int
+        Grey level (0-254) at or below which a pixel is background (the simulated rigs'
+        is exactly 0; a real black backdrop needs a few levels).
     """
     import cv2
 
@@ -571,6 +576,11 @@ def run_cameras(
         )
     except ValueError as exc:
         raise ReconstructError(str(exc)) from None
+    if not isinstance(background_level, int) or not 0 <= background_level <= 254:
+        raise ReconstructError(
+            f"cameras: background level: expected a grey level from 0 to 254, found "
+            f"{background_level!r}"
+        )
     if correspondences is not None:
         return _run_manual(session, records, inputs, intrinsics, correspondences, mode, force)
     has_axes = all(r.get("axes_deg") for r in records)
@@ -608,6 +618,7 @@ def run_cameras(
         "neighbours": neighbours,
         "remeasure": bool(remeasure),
         "contours": contours,
+        "background_level": background_level,
     }
 
     def _photos_only(session, records, intrinsics, tracks, priors, timings, started):
@@ -721,7 +732,7 @@ def run_cameras(
         summary_contours = {"used": False}
         wanted = mode == "rig" and contours is not False
         if wanted:
-            options = ContourOptions()
+            options = ContourOptions(background_level=background_level)
             fraction = background_fraction(grey, options.background_level)
             summary_contours["background_fraction"] = round(fraction, 4)
             wanted = bool(contours) or fraction >= options.min_background

@@ -241,6 +241,8 @@ def test_cameras_stage_names_what_is_missing(tmp_path, small_rig_path):
         run_cameras(session)
     with pytest.raises(ReconstructError, match="--no-mesh is photos-only"):
         run_cameras(session, mode="rig", no_mesh=True)
+    with pytest.raises(ReconstructError, match="background level: .* 0 to 254, found 300"):
+        run_cameras(session, background_level=300)
     # A mesh of nothing but zero-area faces is refused, naming the file, before the
     # photos' features (minutes on a real session) are computed.
     flat = session.path("flat.ply")
