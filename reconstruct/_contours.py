@@ -19,6 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from rigs import CameraIntrinsics
+from rigs._arrays import unique_edges
+
+from ._mesh import vertex_normals
 
 
 @dataclass(frozen=True)
@@ -134,17 +137,6 @@ def outline_distances(grey: np.ndarray, level: int = 0, blur_px: float = 1.0) ->
     return out
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (v, 3) of a mesh (the faces' winding's sign)."""
-    corners = vertices[faces]
-    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    normals = np.zeros_like(vertices)
-    for a in range(3):
-        np.add.at(normals, faces[:, a], cross)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return normals / np.maximum(length, 1e-300)
-
-
 def smoothed_normals(normals: np.ndarray, edges: np.ndarray, iterations: int) -> np.ndarray:
     """Vertex normals (v, 3) averaged with their neighbours' ``iterations`` times
     (umbrella steps over ``edges`` (e, 2)), unit length.
@@ -169,9 +161,8 @@ def smoothed_normals(normals: np.ndarray, edges: np.ndarray, iterations: int) ->
 
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
-    """The mesh's unique undirected edges, (e, 2) int64."""
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    return np.unique(np.sort(edges, axis=1), axis=0)
+    """The mesh's unique undirected edges, (e, 2) int64 (``rigs._arrays.unique_edges``)."""
+    return unique_edges(faces)[0]
 
 
 def _sample(field: np.ndarray, index: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -736,17 +736,23 @@ def run_cameras(
             fraction = background_fraction(grey, options.background_level)
             summary_contours["background_fraction"] = round(fraction, 4)
             wanted = bool(contours) or fraction >= options.min_background
-        result = refine_poses(
-            tracks,
-            intrinsics,
-            model,
-            params_start,
-            num_photos=n,
-            surface=surface,
-            progress=progress,
-            # The final refinement's figures are the ones written; the first one's
-            # decide whether the outlines are needed.
-            uncertainty=not remeasure or (wanted and contours is None),
+
+        def refine(tracks_, start, **extra):
+            return refine_poses(
+                tracks_,
+                intrinsics,
+                model,
+                start,
+                num_photos=n,
+                surface=surface,
+                progress=progress,
+                **extra,
+            )
+
+        # The final refinement's figures are the ones written; the first one's decide
+        # whether the outlines are needed.
+        result = refine(
+            tracks, params_start, uncertainty=not remeasure or (wanted and contours is None)
         )
         if wanted and contours is None:
             weak_features = _weak_turns(result.uncertainty)
@@ -756,16 +762,7 @@ def run_cameras(
             outlines = Contours.build(grey, surface.vertices, surface.faces, options)
             summary_contours["used"] = True
             if not remeasure:  # the outlines join the only refinement
-                result = refine_poses(
-                    tracks,
-                    intrinsics,
-                    model,
-                    result.params,
-                    num_photos=n,
-                    surface=surface,
-                    progress=progress,
-                    contours=outlines,
-                )
+                result = refine(tracks, result.params, contours=outlines)
         remeasured = None
         if remeasure:
             # Keypoints are biased on curved surfaces; re-measure against the mesh at the
@@ -800,16 +797,7 @@ def run_cameras(
                         on_plane,
                         reference="frontal",
                     )
-            result = refine_poses(
-                tracks_mesh,
-                intrinsics,
-                model,
-                result.params,
-                num_photos=n,
-                surface=surface,
-                progress=progress,
-                contours=outlines,
-            )
+            result = refine(tracks_mesh, result.params, contours=outlines)
         timings["refine_s"] = round(time.perf_counter() - t0, 1)
         document = {
             "schema": 1,

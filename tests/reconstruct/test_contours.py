@@ -17,12 +17,12 @@ from reconstruct._contours import (
     half_coverage_mask,
     mesh_edges,
     outline_distances,
-    vertex_normals,
 )
+from reconstruct._mesh import vertex_normals
 from rigs import CameraIntrinsics
 from rigs.sim._shapes import make_shape
 from tests.bench.bench_cameras_turntable import turn_about_axis
-from tests.reconstruct.test_cameras import TRUE_PLACEMENT, _errors, _transform, _world
+from tests.reconstruct.test_cameras import TRUE_PLACEMENT, _errors, _look_at, _transform, _world
 
 
 def _srgb(linear: np.ndarray) -> np.ndarray:
@@ -95,17 +95,6 @@ def _render(surface: MeshSurface, intrinsics: CameraIntrinsics, world_from_cams)
     return photos
 
 
-def _look_at(eye, target):
-    forward = (target - eye) / np.linalg.norm(target - eye)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([right, down, forward], 1)
-    T[:3, 3] = eye
-    return T
-
-
 def test_contour_points_lie_on_the_spheres_tangent_cone():
     """On a sphere seen from a point, the contour generator is the circle where the view
     rays touch it: every point kept lies on it (within the facets' chord error) and
@@ -115,7 +104,7 @@ def test_contour_points_lie_on_the_spheres_tangent_cone():
     vertices = vertices - vertices.mean(axis=0)  # make_shape stands it on z = 0
     surface = MeshSurface(vertices, faces)
     radius = np.linalg.norm(vertices, axis=1).mean()
-    world_from_cam = _look_at(np.array([0.35, -0.2, 0.15]), np.zeros(3))[None]
+    world_from_cam = _look_at(np.zeros(3), np.array([0.35, -0.2, 0.15]))[None]
     photos = _render(surface, intrinsics, world_from_cam)
     distances = outline_distances(photos)
     photo, points = contour_points(
