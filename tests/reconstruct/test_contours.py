@@ -19,6 +19,7 @@ from reconstruct._contours import (
     outline_distances,
 )
 from reconstruct._mesh import vertex_normals
+from reconstruct._stages import WEAK_TURN_DEG
 from rigs import CameraIntrinsics
 from rigs.sim._shapes import make_shape
 from tests.bench.bench_cameras_turntable import turn_about_axis
@@ -177,6 +178,9 @@ def test_contours_pin_a_tilt_the_tracks_leave_loose(torus_world):
     tilt_with = np.sort(with_.uncertainty.turn_sigma_deg)[:2]
     tilt_without = np.sort(without.uncertainty.turn_sigma_deg)[:2]
     assert np.all(tilt_with < 0.5 * tilt_without)
+    # ... but not the turn about the torus's axis, which moves no outline (measured 1.7
+    # degrees; with the exact residuals the facets feigned 0.04).
+    assert np.max(with_.uncertainty.turn_sigma_deg) > WEAK_TURN_DEG
 
 
 @pytest.mark.slow
@@ -189,7 +193,6 @@ def test_cameras_stage_fits_the_outlines_where_features_leave_a_turn_loose(tmp_p
 
     from capture import CaptureOptions, Session, run_capture
     from reconstruct._cli import main as reconstruct_main
-    from reconstruct._stages import WEAK_TURN_DEG
     from rigs import load_rig, rotation_angle_deg
     from rigs._ply import read_mesh
     from tests.conftest import write_rig
