@@ -160,24 +160,15 @@ def smoothed_normals(normals: np.ndarray, edges: np.ndarray, iterations: int) ->
     return out
 
 
-def mesh_edges(faces: np.ndarray) -> np.ndarray:
-    """The mesh's unique undirected edges, (e, 2) int64 (``rigs._arrays.unique_edges``)."""
-    return unique_edges(faces)[0]
-
-
 def _sample(field: np.ndarray, index: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``field[index]`` at ``uv`` (k, 2); +inf outside the photo."""
+    from ._cameras import _bilinear_with_gradient
+
     _, h, w = field.shape
     u, v = uv[:, 0], uv[:, 1]
     inside = (u >= 0) & (u <= w - 1.001) & (v >= 0) & (v <= h - 1.001)
-    u = np.clip(np.nan_to_num(u), 0.0, w - 1.001)
-    v = np.clip(np.nan_to_num(v), 0.0, h - 1.001)
-    u0 = np.floor(u).astype(np.int64)
-    v0 = np.floor(v).astype(np.int64)
-    fu, fv = u - u0, v - v0
-    top = field[index, v0, u0] * (1 - fu) + field[index, v0, u0 + 1] * fu
-    bottom = field[index, v0 + 1, u0] * (1 - fu) + field[index, v0 + 1, u0 + 1] * fu
-    return np.where(inside, top * (1 - fv) + bottom * fv, np.inf)
+    value, _, _ = _bilinear_with_gradient(field, index, np.nan_to_num(u), np.nan_to_num(v))
+    return np.where(inside, value, np.inf)
 
 
 def contour_points(
@@ -188,7 +179,6 @@ def contour_points(
     intrinsics: CameraIntrinsics,
     distances: np.ndarray,
     options: ContourOptions = ContourOptions(),
-    usable: np.ndarray | None = None,
     seed: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each photo's contour points that meet its outline against the background.
@@ -208,8 +198,6 @@ def contour_points(
     intrinsics : CameraIntrinsics
     distances : (n, h, w) float32
         :func:`outline_distances`.
-    usable : (n,) bool, optional
-        Photos to take points from (default all).
 
     Returns
     -------
@@ -218,12 +206,10 @@ def contour_points(
     """
     rng = np.random.default_rng(seed)
     photos, points = [], []
+    a, b = edges[:, 0], edges[:, 1]
     for i, world_from_cam in enumerate(world_from_cams):
-        if usable is not None and not usable[i]:
-            continue
         centre = world_from_cam[:3, 3]
         s = np.einsum("ij,ij->i", normals, vertices - centre)
-        a, b = edges[:, 0], edges[:, 1]
         crossing = np.flatnonzero(s[a] * s[b] < 0)
         if len(crossing) == 0:
             continue
@@ -248,9 +234,11 @@ def contour_points(
         out_plus = _sample(distances, index, uv + r * direction)
         out_minus = _sample(distances, index, uv - r * direction)
         # The normal's sign is the winding's: either side may be the background.
-        keep = ahead & (
-            ((out_plus > 0.5 * r) & (out_minus < -0.5 * r) & np.isfinite(out_plus + out_minus))
-            | ((out_minus > 0.5 * r) & (out_plus < -0.5 * r) & np.isfinite(out_plus + out_minus))
+        keep = (
+            ahead
+            & np.isfinite(out_plus + out_minus)
+            & (np.maximum(out_plus, out_minus) > 0.5 * r)
+            & (np.minimum(out_plus, out_minus) < -0.5 * r)
         )
         kept = np.flatnonzero(keep)[: options.per_photo]
         photos.append(np.full(len(kept), i, np.int64))
@@ -316,7 +304,7 @@ class Contours:
         """From the photos ``grey`` (n, h, w) and a mesh (vertices (v, 3), faces (f, 3))."""
         vertices = np.asarray(vertices, np.float64)
         faces = np.asarray(faces, np.int64)
-        edges = mesh_edges(faces)
+        edges = unique_edges(faces)[0]
         normals = smoothed_normals(vertex_normals(vertices, faces), edges, options.normal_smoothing)
         return cls(
             outline_distances(grey, options.background_level), vertices, normals, edges, options

@@ -750,9 +750,11 @@ def run_cameras(
             )
 
         # The final refinement's figures are the ones written; the first one's decide
-        # whether the outlines are needed.
+        # whether the outlines are needed (and are written when it is the only one).
         result = refine(
-            tracks, params_start, uncertainty=not remeasure or (wanted and contours is None)
+            tracks,
+            params_start,
+            uncertainty=(wanted and contours is None) or (not remeasure and not wanted),
         )
         if wanted and contours is None:
             weak_features = _weak_turns(result.uncertainty)

@@ -15,12 +15,12 @@ from reconstruct._contours import (
     _sample,
     contour_points,
     half_coverage_mask,
-    mesh_edges,
     outline_distances,
 )
 from reconstruct._mesh import vertex_normals
 from reconstruct._stages import WEAK_TURN_DEG
 from rigs import CameraIntrinsics
+from rigs._arrays import unique_edges
 from rigs.sim._shapes import make_shape
 from tests.bench.bench_cameras_turntable import turn_about_axis
 from tests.reconstruct.test_cameras import TRUE_PLACEMENT, _errors, _look_at, _transform, _world
@@ -111,7 +111,7 @@ def test_contour_points_lie_on_the_spheres_tangent_cone():
     photo, points = contour_points(
         vertices,
         vertex_normals(vertices, faces),
-        mesh_edges(faces),
+        unique_edges(faces)[0],
         world_from_cam,
         intrinsics,
         distances,
