@@ -88,18 +88,23 @@ def fill_unseen(
     rhs = np.zeros((u, 3))
     np.add.at(rhs, rows[~inner], medians[cols[~inner]].astype(np.float64))
     touches_seen = np.bincount(rows[~inner], minlength=u) > 0
-    # A component of unseen points with no seen neighbour has no boundary value: it takes
-    # its nearest seen point's median instead (kept out of the solve).
-    _, labels = csgraph.connected_components(coupling + coupling.T, directed=False)
-    anchored = np.zeros(labels.max() + 1, bool)
-    anchored[labels[touches_seen]] = True
-    solvable = anchored[labels]
+    # The neighbour graph is directed (j among i's k nearest, not always i among j's), so
+    # a point's equation is tied to the seen medians only if a chain of neighbours leads
+    # from it to a point with a seen neighbour. Others (an island, or a tight cluster of
+    # unseen points that are each other's nearest while a point beside it counts them
+    # among its own: connected, yet its rows sum to zero and the system is singular)
+    # take their nearest seen point's median, kept out of the solve.
+    solvable = _reaches(coupling, touches_seen)
     seen_tree = cKDTree(positions[seen_idx])
     _, nearest = seen_tree.query(positions[unseen])
     source = seen_idx[nearest]
     values = medians[source].astype(np.float64)
     if solvable.any():
         keep = np.flatnonzero(solvable)
+        # A solvable point's neighbours outside the solve enter with their fixed values.
+        c = coupling.tocoo()
+        fixed = solvable[c.row] & ~solvable[c.col]
+        np.add.at(rhs, c.row[fixed], c.data[fixed, None] * values[c.col[fixed]])
         system = sp.diags(np.full(u, float(nbr.shape[1]))) - coupling
         system = system[keep][:, keep].tocsc()
         values[keep] = spla.spsolve(system, rhs[keep]).reshape(len(keep), 3)
@@ -112,3 +117,20 @@ def fill_unseen(
     rows_out = row_of[from_point[new_active]]
     filled = {name: np.asarray(array)[rows_out] for name, array in per_point.items()}
     return FillResult(medians, new_active, filled, len(unseen))
+
+
+def _reaches(coupling: sp.csr_matrix, targets: np.ndarray) -> np.ndarray:
+    """(u,) bool: the nodes from which edges i -> j (``coupling[i, j] != 0``, (u, u))
+    lead to a node of ``targets`` ((u,) bool), those included."""
+    u = coupling.shape[0]
+    # Breadth first from one extra node (u) joined to every target, along reversed edges.
+    c = coupling.tocoo()
+    start = np.flatnonzero(targets)
+    reverse = sp.csr_matrix(
+        (np.ones(c.nnz + len(start)), (np.r_[c.col, np.full(len(start), u)], np.r_[c.row, start])),
+        shape=(u + 1, u + 1),
+    )
+    order = csgraph.breadth_first_order(reverse, u, directed=True, return_predecessors=False)
+    out = np.zeros(u, bool)
+    out[order[order < u]] = True
+    return out

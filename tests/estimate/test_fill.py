@@ -59,3 +59,23 @@ def test_nothing_unseen_or_nothing_seen_changes_nothing():
         result = fill_unseen(points, seen, medians, seen.copy(), {})
         assert result.filled == 0
         np.testing.assert_array_equal(result.medians, medians)
+
+
+def test_unseen_points_whose_neighbours_are_all_unseen_and_closed_take_the_nearest_seen_median():
+    # On a reconstructed mesh a tight cluster of unseen points can be each other's only
+    # neighbours while a point next to it counts them among its own and touches the seen
+    # part: connected, but nothing flows from the seen medians into the cluster, so the
+    # harmonic system is singular there (found by bench_pipeline on the simulated
+    # gantry's base mesh: "medians: expected finite linear colours, found NaN").
+    x = np.r_[0.0, 1.0, 2.0, 3.0, 4.49, 6.0, 6.01, 6.02, 6.03, 6.04] * 1e-3  # metres
+    points = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    seen = np.r_[np.ones(4, bool), np.zeros(6, bool)]
+    medians = np.zeros((10, 3))
+    medians[:4] = np.array([0.1, 0.2, 0.3, 0.4])[:, None]
+    result = fill_unseen(points, seen, medians, np.zeros(10, bool), {}, neighbours=4)
+    assert np.all(np.isfinite(result.medians))
+    # The cluster takes its nearest seen point's median (x = 3 mm); the bridge at 4.49 mm
+    # is the mean of its four neighbours: the seen point at 3 mm and three of the cluster.
+    np.testing.assert_allclose(result.medians[5:], 0.4, atol=1e-6)
+    np.testing.assert_allclose(result.medians[4], 0.4, atol=1e-6)
+    assert result.filled == 6
