@@ -42,6 +42,7 @@ BENCHMARKS = [
     "tests.bench.bench_cameras",
     "tests.bench.bench_cameras_seeds",
     "tests.bench.bench_cameras_turntable",
+    "tests.bench.bench_pipeline",
     "tests.bench.bench_photos_only",
     "tests.bench.bench_scaleout",
     "tests.bench.bench_paper_scale",

@@ -106,11 +106,15 @@ def _capture(folder: Path, **overrides: str) -> Path:
     return session
 
 
-def _estimate(session: Path, args: list[str], *, cache: bool = True) -> dict:
+def _estimate(
+    session: Path, args: list[str], *, cache: bool = True, geometry: str = "ground-truth"
+) -> dict:
     """One ``slf-estimate --force`` run in a child process: its report and peak RSS.
-    ``cache=False``: ``--no-gather-cache`` (the gather's time and memory are measured)."""
+    ``cache=False``: ``--no-gather-cache`` (the gather's time and memory are measured);
+    ``geometry``: ``--geometry`` (``reconstruct``: the session's own base mesh and
+    cameras)."""
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
-    cmd = [sys.executable, "-c", _CHILD, str(session), "--geometry", "ground-truth", "--force"]
+    cmd = [sys.executable, "-c", _CHILD, str(session), "--geometry", geometry, "--force"]
     if not cache:
         cmd.append("--no-gather-cache")
     done = subprocess.run(cmd + args, env=env, capture_output=True, text=True, cwd=ROOT)
