@@ -141,9 +141,14 @@ def _estimate(
 
 
 def _csv(path: Path, rows: list[dict]) -> None:
-    keys = list(rows[0])
-    lines = [",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]
-    path.write_text("\n".join(lines) + "\n")
+    """``rows`` as CSV, the first row's keys as the header (fields quoted where needed:
+    labels may hold commas)."""
+    import csv
+
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def _plot(rows: list[dict], path: Path) -> None:
