@@ -80,6 +80,7 @@ fitness and free-space tests.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -552,6 +553,30 @@ def _seen_through(prepared, i, transform, placed, poses, margin) -> float:
     return through / max(tested, 1)
 
 
+def _one_open3d_thread(function):
+    """Run ``function`` with open3d on one thread (its setting restored afterwards).
+
+    open3d's ICP and RANSAC sum over threads in whatever order the threads finish, so
+    the registered poses differed in their twelfth digit from run to run on the same
+    scans (with ``OMP_NUM_THREADS=1`` too, which open3d does not follow), and the
+    cameras stage, refining on the merged mesh, carried that into a 0.02-degree
+    difference on one simulated gantry. On one thread three runs on the simulated gantry
+    gave the same poses to the bit, 10 to 20 % slower (13.6-17.2 s against 16.5-18.7 s).
+    """
+
+    @functools.wraps(function)
+    def wrapper(*args, **kwargs):
+        threads = o3d.utility.get_max_threads()
+        o3d.utility.set_max_threads(1)
+        try:
+            return function(*args, **kwargs)
+        finally:
+            o3d.utility.set_max_threads(threads)
+
+    return wrapper
+
+
+@_one_open3d_thread
 def register_scans(
     scans: Sequence[RangeGrid],
     *,

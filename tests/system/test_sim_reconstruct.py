@@ -80,6 +80,20 @@ def test_every_scan_registers_within_a_tenth_of_a_degree_and_0_2_mm(registered):
     assert max(e[1] for e in errors.values()) <= MAX_SHIFT_M, errors
 
 
+def test_registration_gives_the_same_poses_to_the_bit_when_run_again(registered):
+    """open3d sums over threads in whatever order they finish; on several threads the
+    poses differed in their 12th to 15th digit from run to run, which the cameras stage
+    turned into 0.02 degrees (reconstruct._register._one_open3d_thread)."""
+    from reconstruct import load_scans
+    from reconstruct._register import register_scans
+
+    session, registration, _, _ = registered
+    again = register_scans(load_scans(session), anchor=0)
+    for entry, result in zip(registration["scans"], again, strict=True):
+        assert entry["file"] == result.name
+        np.testing.assert_array_equal(np.asarray(result.world_from_scan), entry["world_from_scan"])
+
+
 def test_merged_mesh_lies_within_half_a_voxel_of_the_true_surface(registered):
     """Median distance from the merged mesh's vertices to the true mesh (world frame of the
     truth, through the anchor correction); the object's underside, never scanned, does not
