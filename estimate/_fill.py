@@ -83,8 +83,8 @@ def fill_unseen(
     cols = nbr.ravel()
     inner = position_of[cols] >= 0
     u = len(unseen)
-    coupling = sp.csr_matrix((np.ones(int(inner.sum())), (rows[inner], position_of[cols[inner]])),
-                             shape=(u, u))  # fmt: skip
+    src, dst = rows[inner], position_of[cols[inner]]  # edges between unseen points
+    coupling = sp.csr_matrix((np.ones(len(src)), (src, dst)), shape=(u, u))
     rhs = np.zeros((u, 3))
     np.add.at(rhs, rows[~inner], medians[cols[~inner]].astype(np.float64))
     touches_seen = np.bincount(rows[~inner], minlength=u) > 0
@@ -94,7 +94,7 @@ def fill_unseen(
     # unseen points that are each other's nearest while a point beside it counts them
     # among its own: connected, yet its rows sum to zero and the system is singular)
     # take their nearest seen point's median, kept out of the solve.
-    solvable = _reaches(coupling, touches_seen)
+    solvable = _reaches(src, dst, touches_seen)
     seen_tree = cKDTree(positions[seen_idx])
     _, nearest = seen_tree.query(positions[unseen])
     source = seen_idx[nearest]
@@ -102,9 +102,8 @@ def fill_unseen(
     if solvable.any():
         keep = np.flatnonzero(solvable)
         # A solvable point's neighbours outside the solve enter with their fixed values.
-        c = coupling.tocoo()
-        fixed = solvable[c.row] & ~solvable[c.col]
-        np.add.at(rhs, c.row[fixed], c.data[fixed, None] * values[c.col[fixed]])
+        fixed = solvable[src] & ~solvable[dst]
+        np.add.at(rhs, src[fixed], values[dst[fixed]])
         system = sp.diags(np.full(u, float(nbr.shape[1]))) - coupling
         system = system[keep][:, keep].tocsc()
         values[keep] = spla.spsolve(system, rhs[keep]).reshape(len(keep), 3)
@@ -119,15 +118,14 @@ def fill_unseen(
     return FillResult(medians, new_active, filled, len(unseen))
 
 
-def _reaches(coupling: sp.csr_matrix, targets: np.ndarray) -> np.ndarray:
-    """(u,) bool: the nodes from which edges i -> j (``coupling[i, j] != 0``, (u, u))
-    lead to a node of ``targets`` ((u,) bool), those included."""
-    u = coupling.shape[0]
+def _reaches(src: np.ndarray, dst: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """(u,) bool: the nodes from which the edges ``src`` -> ``dst`` ((e,) int each) lead
+    to a node of ``targets`` ((u,) bool), those included."""
+    u = len(targets)
     # Breadth first from one extra node (u) joined to every target, along reversed edges.
-    c = coupling.tocoo()
     start = np.flatnonzero(targets)
     reverse = sp.csr_matrix(
-        (np.ones(c.nnz + len(start)), (np.r_[c.col, np.full(len(start), u)], np.r_[c.row, start])),
+        (np.ones(len(src) + len(start)), (np.r_[dst, np.full(len(start), u)], np.r_[src, start])),
         shape=(u + 1, u + 1),
     )
     order = csgraph.breadth_first_order(reverse, u, directed=True, return_predecessors=False)

@@ -5,19 +5,19 @@ refined camera poses) instead of the simulator's true mesh and cameras.
 One capture of ``rigs/sim.toml`` with its range scans (shared with ``bench_cameras``),
 registered, merged, its base mesh built (1000 faces, r = 4) and its photos' poses
 refined (``slf-reconstruct SESSION cameras``, the defaults). Then PFA q = 2 and
-pointwise fairing (the defaults, 15 photos held out), each four times:
+pointwise fairing (the defaults, 15 photos held out), each six times:
 
 - ``true geometry``: ``--geometry ground-truth`` (the true mesh and cameras);
 - ``reconstructed``: the session's base mesh and refined cameras, as a user runs it;
-- ``reconstructed mesh, true cameras in the mesh's frame``: the true poses mapped into
+- ``reconstructed mesh + true cameras (mesh's frame)``: the true poses mapped into
   the registered world through the frame that best lays the merged mesh on the true one
   (``bench_cameras._mesh_fit_correction``): what the mesh alone costs;
-- ``reconstructed mesh, true cameras in the anchor's frame``: the same through the
+- ``reconstructed mesh + true cameras (anchor's frame)``: the same through the
   anchor scan's correction, the frame in which issue 5's anchor figures are judged;
 - the mesh's frame again, each camera turned 0.05 and 0.2 degrees about its centre at
   random: what an independent error per photo of that size costs.
 
-The last two run on copies of the session whose ``reconstruct/cameras.json`` holds
+The last four run on copies of the session whose ``reconstruct/cameras.json`` holds
 those poses. Each row's PSNR is over the held-out photos (``psnr_heldout_db``, against
 the photos, noise included) and against the noise-free true image at the true pose
 (``psnr_truth_db``): a pose error misplaces the rendered image, so it shows in both.
@@ -32,6 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 # (label, slf-estimate arguments): the default compression, and pointwise fairing (no
 # compression: the most sensitive to misplaced samples).
@@ -50,8 +51,6 @@ def _true_cameras_in(
     truth = json.loads((session / "ground_truth" / "cameras.json").read_text())
     solved = json.loads((session / "reconstruct" / "cameras.json").read_text())
     true = {s["index"]: np.asarray(s["world_from_cam"]) for s in truth["shots"]}
-    from scipy.spatial.transform import Rotation
-
     rng = np.random.default_rng(0)
     for shot in solved["shots"]:
         pose = registered_from_true @ true[shot["index"]]

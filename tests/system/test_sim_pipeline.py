@@ -46,7 +46,8 @@ def session(tmp_path_factory):
 def test_the_light_field_on_the_sessions_own_geometry_is_near_the_true_geometrys(session):
     solved = json.loads(session.path("reconstruct/cameras.json").read_text())
     ok = [s["index"] for s in solved["shots"] if s["status"] == "ok"]
-    assert len(ok) >= 0.75 * len(solved["shots"]), f"registered {len(ok)} of 30"
+    shots = len(solved["shots"])
+    assert len(ok) >= 0.75 * shots, f"registered {len(ok)} of {shots}"
     # The same held-out photos for both (every seventh registered one): which photos
     # are held out moves the PSNR by more than the geometry does.
     held = ok[1::7]
@@ -55,7 +56,7 @@ def test_the_light_field_on_the_sessions_own_geometry_is_near_the_true_geometrys
         result = run_estimate(session, geometry=geometry, heldout_shots=held, **ESTIMATE)
         reports[geometry] = json.loads(session.path(result.outputs[-1]).read_text())
     true, ours = reports["ground-truth"], reports["reconstruct"]
-    assert true["num_photos_used"] == ours["num_photos_used"] + (30 - len(ok))
+    assert true["num_photos_used"] == ours["num_photos_used"] + (shots - len(ok))
     assert np.isfinite(ours["psnr_heldout_db"]) and ours["points"]["fitted"] > 0
     # The loss is the merged mesh and the small photos' poses (0.1 degrees here; the
     # full-size gantry loses 0.16 dB, bench_pipeline).
