@@ -37,6 +37,12 @@ def _parser() -> argparse.ArgumentParser:
         f"range noise before merging; 0 merges the raw ranges (default {DEFAULT_SMOOTH_CELLS})",
     )
     p.add_argument(
+        "--no-fill-holes",
+        action="store_true",
+        help="merge: leave what no scan saw open (default: fill it by volumetric diffusion, "
+        "a closed surface)",
+    )
+    p.add_argument(
         "--base-faces", type=int, default=1000, help="basemesh: faces of K0 (default 1000)"
     )
     p.add_argument(
@@ -123,6 +129,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     session,
                     voxel_m=voxel,
                     smooth_cells=args.smooth_cells,
+                    fill_holes=not args.no_fill_holes,
                     force=args.force,
                     progress=progress,
                 )

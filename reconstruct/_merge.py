@@ -7,6 +7,14 @@ range surface's weight at the hit point, interpolated from the samples' weights 
 fall off at grazing angles and near the grid's edges and holes). The weighted average
 of the signed distances over all scans is a signed distance field whose zero set,
 extracted by marching cubes, is the merged surface.
+
+What no scan saw (an object's underside on the platform, the fold under a bunny's chin,
+the inside of an ear) is filled by volumetric diffusion (Davis, Marschner, Garr and Levoy
+2002): the field there is the harmonic function that takes the observed voxels' values,
+so its zero set spans each hole smoothly and the surface comes out closed, one piece,
+with no boundary. Closing the holes afterwards on the mesh instead made flat patches that
+fold where a hole's rim is not flat (the bunny's chin), and the base mesh cannot follow a
+folded surface.
 """
 
 from __future__ import annotations
@@ -35,12 +43,17 @@ class MergeResult:
     faces : (m, 3) int64
     voxel_m : float
     num_voxels_observed : int
+    filled_fraction : float
+        The part of the surface's area that no scan saw (faces with a corner between an
+        observed and an unobserved voxel, or between two unobserved ones): the holes'
+        fills.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     voxel_m: float
     num_voxels_observed: int
+    filled_fraction: float = 0.0
 
 
 def cube_mask(observed: np.ndarray) -> np.ndarray:
@@ -137,12 +150,117 @@ def _band_voxels(ijk: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     return np.argwhere(mask).astype(np.int64) + start
 
 
+# A voxel counts as observed when the scans' weights in it sum to at least this: a voxel
+# touched only by the grazing edge of one scan holds noise, and its sign flips made
+# sub-millimetre blisters on the bunny's ears that no face of the base mesh can follow.
+MIN_WEIGHT = 0.01
+
+
+def fill_unobserved(
+    sdf: np.ndarray,
+    observed: np.ndarray,
+    *,
+    outside: float,
+    block: int = 4,
+    sweeps: int = 30,
+) -> np.ndarray:
+    """The signed distances of unobserved voxels as the harmonic function that takes the
+    observed voxels' values and ``outside`` beyond the grid.
+
+    Solved by conjugate gradients on blocks of ``block``^3 voxels (the observed voxels
+    of a block averaged), then ``sweeps`` Jacobi sweeps at full resolution, which smooth
+    the blocks' steps: without them the zero set crossed the steps and made small handles
+    in the bunny's fills.
+
+    Parameters
+    ----------
+    sdf : (X, Y, Z) float32
+    observed : (X, Y, Z) bool
+    outside : float
+        The value beyond the grid's faces (a positive distance: empty space).
+
+    Returns
+    -------
+    (X, Y, Z) float32 : ``sdf`` where observed, the fill elsewhere.
+
+    Notes
+    -----
+    Davis, Marschner, Garr and Levoy 2002, "Filling holes in complex surfaces using
+    volumetric diffusion".
+    """
+    from scipy.ndimage import zoom
+
+    shape = np.array(sdf.shape)
+    cshape = -(-shape // block)
+    pad = [(0, int(p)) for p in cshape * block - shape]
+    values = np.pad(np.where(observed, sdf, 0.0).astype(np.float64), pad)
+    seen = np.pad(observed, pad).astype(np.float64)
+
+    def block_sum(a):
+        return a.reshape(cshape[0], block, cshape[1], block, cshape[2], block).sum(axis=(1, 3, 5))
+
+    count = block_sum(seen)
+    coarse = np.where(count > 0, block_sum(values) / np.maximum(count, 1.0), 0.0)
+    unknown = count == 0
+    coarse[unknown] = _harmonic(coarse, unknown, outside)
+    fine = zoom(coarse.astype(np.float32), block, order=1, grid_mode=True, mode="nearest")
+    padded = np.pad(
+        np.where(observed, sdf, fine[: shape[0], : shape[1], : shape[2]]).astype(np.float32),
+        1,
+        constant_values=outside,
+    )
+    inner, free = padded[1:-1, 1:-1, 1:-1], ~observed
+    for _ in range(sweeps):
+        mean = (
+            padded[:-2, 1:-1, 1:-1] + padded[2:, 1:-1, 1:-1]
+            + padded[1:-1, :-2, 1:-1] + padded[1:-1, 2:, 1:-1]
+            + padded[1:-1, 1:-1, :-2] + padded[1:-1, 1:-1, 2:]
+        ) / np.float32(6.0)  # fmt: skip
+        inner[free] = mean[free]
+    return inner.copy()
+
+
+def _harmonic(known: np.ndarray, unknown: np.ndarray, outside: float) -> np.ndarray:
+    """Values at the ``unknown`` cells (X, Y, Z) bool of the discrete harmonic function
+    that equals ``known`` at the other cells and ``outside`` beyond the grid."""
+    import scipy.sparse as sparse
+    from scipy.sparse.linalg import cg
+
+    index = -np.ones(unknown.shape, np.int64)
+    cells = np.argwhere(unknown)
+    n = len(cells)
+    if n == 0:
+        return np.zeros(0)
+    index[unknown] = np.arange(n)
+    rhs = np.zeros(n)
+    rows, cols, data = [np.arange(n)], [np.arange(n)], [np.full(n, 6.0)]
+    for axis in range(3):
+        for step in (-1, 1):
+            nb = cells.copy()
+            nb[:, axis] += step
+            inside = (nb[:, axis] >= 0) & (nb[:, axis] < unknown.shape[axis])
+            rhs[~inside] += outside
+            nb, mine = nb[inside], np.flatnonzero(inside)
+            other = index[tuple(nb.T)]
+            free = other >= 0
+            rows.append(mine[free])
+            cols.append(other[free])
+            data.append(-np.ones(int(free.sum())))
+            np.add.at(rhs, mine[~free], known[tuple(nb[~free].T)])
+    matrix = sparse.csr_matrix(
+        (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)
+    )
+    solution, _ = cg(matrix, rhs, x0=np.full(n, outside), rtol=1e-6, maxiter=4000)
+    return solution
+
+
 def merge_scans(
     scans: Sequence[RangeGrid],
     world_from_scans: Sequence[np.ndarray],
     *,
     voxel_m: float | None = None,
     truncation_voxels: float = 4.0,
+    fill_holes: bool = True,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> MergeResult:
     """Merge registered range grids into one mesh (world frame).
@@ -155,6 +273,10 @@ def merge_scans(
         Voxel size; default the median sample spacing of the scans.
     truncation_voxels : float
         Half-width of the band around each range surface where it votes.
+    fill_holes : bool
+        Fill what no scan saw by volumetric diffusion (:func:`fill_unobserved`): the
+        surface comes out closed. Otherwise unobserved cubes are left out and the
+        surface has holes there.
 
     Raises
     ------
@@ -233,17 +355,20 @@ def merge_scans(
         np.add.at(sum_w, index, w)
         if progress is not None:
             progress(k + 1, len(scans), f"merged {scan.name}")
-    observed = sum_w > 1e-6
+    observed = sum_w >= MIN_WEIGHT
     if not np.any(observed):
         raise ReconstructError("merge: no voxel was observed by any scan")
-    # Only cubes whose eight corners were all observed are polygonised: holes stay holes
-    # here (the clean-up closes the small ones), and no surface appears between an
-    # observed voxel behind the surface and an unobserved one (filled with +trunc).
-    sdf = np.where(observed, sum_wd / np.maximum(sum_w, 1e-12), trunc)
+    sdf = np.where(observed, sum_wd / np.maximum(sum_w, 1e-12), trunc).astype(np.float32)
+    if fill_holes:
+        sdf = fill_unobserved(sdf, observed, outside=trunc)
+        mask = None
+    else:
+        # Only cubes whose eight corners were all observed: holes stay holes here (the
+        # clean-up closes the small ones), and no surface appears between an observed
+        # voxel behind the surface and an unobserved one (filled with +trunc).
+        mask = cube_mask(observed)
     try:
-        verts, faces, _, _ = marching_cubes(
-            sdf.astype(np.float32), level=0.0, mask=cube_mask(observed)
-        )
+        verts, faces, _, _ = marching_cubes(sdf, level=0.0, mask=mask)
     except (ValueError, RuntimeError) as exc:
         raise ReconstructError(f"merge: marching cubes found no surface ({exc})") from None
     if len(faces) == 0:
@@ -258,4 +383,34 @@ def merge_scans(
     g = grad[idx[:, 0], idx[:, 1], idx[:, 2]]
     if np.sum(np.einsum("ij,ij->i", normal, g) > 0) < len(faces) / 2:
         faces = faces[:, ::-1]
-    return MergeResult(vertices, faces, voxel, int(observed.sum()))
+    # A marching-cubes vertex lies on the edge between two voxels: it was seen when both
+    # were.
+    lo_ijk = np.clip(np.floor(verts).astype(int), 0, np.array(shape) - 1)
+    hi_ijk = np.clip(np.ceil(verts).astype(int), 0, np.array(shape) - 1)
+    seen = observed[tuple(lo_ijk.T)] & observed[tuple(hi_ijk.T)]
+    area = np.linalg.norm(normal, axis=1)
+    unseen = ~np.all(seen[faces], axis=1)
+    filled = float(area[unseen].sum() / max(area.sum(), 1e-300))
+    if fill_holes:
+        vertices = _smooth_unseen(vertices, faces, ~seen)
+    return MergeResult(vertices, faces, voxel, int(observed.sum()), filled)
+
+
+def _smooth_unseen(
+    vertices: np.ndarray, faces: np.ndarray, free: np.ndarray, *, iterations: int = 20
+) -> np.ndarray:
+    """The ``free`` vertices moved towards their neighbours' mean (a membrane, the seen
+    vertices fixed): the fill's zero set carries ripples of half a millimetre from its
+    coarse solve, and the base mesh folds over a ripple narrower than its faces."""
+    from rigs._arrays import unique_edges
+
+    edges, _ = unique_edges(faces)
+    count = np.bincount(edges.ravel(), minlength=len(vertices)).astype(np.float64)
+    out = vertices.copy()
+    moving = free & (count > 0)
+    for _ in range(iterations):
+        total = np.zeros_like(out)
+        np.add.at(total, edges[:, 0], out[edges[:, 1]])
+        np.add.at(total, edges[:, 1], out[edges[:, 0]])
+        out[moving] = 0.5 * out[moving] + 0.5 * total[moving] / count[moving, None]
+    return out

@@ -11,7 +11,7 @@ its barycentric coordinates there: where the surface light field's grid points l
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
@@ -21,6 +21,7 @@ from scipy.sparse.csgraph import connected_components
 from rigs._arrays import unique_edges
 
 from ._errors import ReconstructError
+from ._unfold import facing, polish, unfold
 
 __all__ = [
     "SubdivisionMesh",
@@ -33,6 +34,15 @@ __all__ = [
     "subdivide_snapped",
     "vertex_normals",
 ]
+
+
+def _scene(vertices: np.ndarray, faces: np.ndarray):
+    """An open3d ray-casting scene of a triangle mesh."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+    )
+    return scene
 
 
 def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -52,6 +62,18 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out / np.where(length > 0, length, 1.0)
 
 
+def _largest_component(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, int]:
+    """The faces of the largest vertex-connected component (by faces), and how many
+    other components there were."""
+    rows = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
+    cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(num_vertices, num_vertices))
+    count, labels = connected_components(graph, directed=False)
+    face_labels = labels[faces[:, 0]]
+    sizes = np.bincount(face_labels)
+    return faces[face_labels == sizes.argmax()], int(np.count_nonzero(sizes) - 1)
+
+
 def clean_mesh(vertices: np.ndarray, faces: np.ndarray, *, max_hole_edges: int = 3000):
     """Largest connected component, small holes closed, non-manifold parts repaired.
 
@@ -61,14 +83,7 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, *, max_hole_edges: int =
     """
     import pymeshlab
 
-    n = len(vertices)
-    rows = np.concatenate([faces[:, 0], faces[:, 1], faces[:, 2]])
-    cols = np.concatenate([faces[:, 1], faces[:, 2], faces[:, 0]])
-    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    count, labels = connected_components(graph, directed=False)
-    face_labels = labels[faces[:, 0]]
-    largest = np.bincount(face_labels).argmax()
-    kept = faces[face_labels == largest]
+    kept, others = _largest_component(faces, len(vertices))
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=kept.astype(np.int32)))
     ms.meshing_remove_duplicate_vertices()
@@ -84,20 +99,28 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, *, max_hole_edges: int =
         pass
     added = ms.current_mesh().face_number() - before
     # Splitting non-manifold vertices leaves coincident copies, and closing holes can
-    # then make faces between a vertex and its copy: zero area, no normal.
+    # then make faces between a vertex and its copy: zero area, no normal; and a closed
+    # hole can touch another at one vertex (non-manifold again).
     ms.meshing_remove_null_faces()
+    ms.meshing_repair_non_manifold_edges()
+    ms.meshing_repair_non_manifold_vertices()
     ms.meshing_remove_unreferenced_vertices()
     mesh = ms.current_mesh()
+    out_v = np.asarray(mesh.vertex_matrix(), dtype=np.float64)
+    out_f = np.asarray(mesh.face_matrix(), dtype=np.int64)
+    # The repairs cut fans and slivers loose (a dozen pieces of 4 to 60 faces on the
+    # simulated gantry's blob): each would become a speck of the base mesh.
+    repaired = len(out_f)
+    out_f, loose = _largest_component(out_f, len(out_v))
+    used = np.unique(out_f)
+    remap = np.full(len(out_v), -1, np.int64)
+    remap[used] = np.arange(len(used))
     report = {
-        "components_removed": int(count - 1),
-        "faces_in_other_components": int(len(faces) - len(kept)),
+        "components_removed": others + loose,
+        "faces_in_other_components": int(len(faces) - len(kept) + repaired - len(out_f)),
         "faces_added_closing_holes": int(added),
     }
-    return (
-        np.asarray(mesh.vertex_matrix(), dtype=np.float64),
-        np.asarray(mesh.face_matrix(), dtype=np.int64),
-        report,
-    )
+    return out_v[used], remap[out_f], report
 
 
 def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int):
@@ -118,7 +141,7 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int):
     ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()
     ms.meshing_decimation_quadric_edge_collapse(
-        targetfacenum=int(target_faces), preservetopology=True, qualitythr=0.3
+        targetfacenum=int(target_faces), preservetopology=True, preservenormal=True, qualitythr=0.3
     )
     ms.meshing_remove_null_faces()
     ms.meshing_remove_unreferenced_vertices()
@@ -145,6 +168,11 @@ class SubdivisionMesh:
         Its barycentric coordinates in that base face.
     snapped_by_ray : int
     snapped_by_closest : int
+    repairs : dict
+        What the construction mended: K0's folds (:func:`reconstruct._unfold.unfold`'s
+        report) and, per level 1..r, the new vertices left at their edge midpoints
+        (``midpoints``) because every place on the surface folded a face, and those
+        moved to face the surface's way (``polished``, :func:`reconstruct._unfold.polish`).
     """
 
     vertices: list
@@ -154,6 +182,7 @@ class SubdivisionMesh:
     base_bary: np.ndarray
     snapped_by_ray: int
     snapped_by_closest: int
+    repairs: dict = field(default_factory=dict)
 
 
 def subdivide_snapped(
@@ -195,6 +224,10 @@ def subdivide_snapped(
     face_bary[:, 0, 0] = face_bary[:, 1, 1] = face_bary[:, 2, 2] = 1.0
     face_base = np.arange(len(base_faces))
     by_ray = by_closest = 0
+    midpoints, polished = [], []
+    # The surface's normal where every vertex lies (K0's: at its closest point).
+    landed = scene.compute_closest_points(o3d.core.Tensor(vertices[0].astype(np.float32)))
+    surface_normals = landed["primitive_normals"].numpy().astype(np.float64)
     for _level in range(levels):
         v, f = vertices[-1], faces[-1]
         unique, inverse = unique_edges(f)
@@ -206,7 +239,7 @@ def subdivide_snapped(
         direction = normals[unique[:, 0]] + normals[unique[:, 1]]
         direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
         edge_len = np.linalg.norm(v[unique[:, 0]] - v[unique[:, 1]], axis=1)
-        snapped, ray_ok = _snap(scene, mid, direction, edge_len)
+        snapped, ray_ok, snapped_normals = _snap(scene, mid, direction, edge_len)
         by_ray += int(ray_ok.sum())
         by_closest += int((~ray_ok).sum())
         v_new = np.vstack([v, snapped])
@@ -220,9 +253,22 @@ def subdivide_snapped(
                 np.stack([e01, e12, e20], 1),
             ]
         )
-        # Flip guard: a snapped child face must agree with its unsnapped orientation.
+        # Fold guard: a snapped child face must agree with its parent or the surface.
         v_flat = np.vstack([v, mid])
-        _unflip(v_new, v_flat, f_new, n)
+        surface_normals = np.vstack([surface_normals, snapped_normals])
+        closest = scene.compute_closest_points(o3d.core.Tensor(mid.astype(np.float32)))
+        fallback = (
+            np.vstack([v, closest["points"].numpy().astype(np.float64)]),
+            np.vstack([surface_normals[:n], closest["primitive_normals"].numpy()]),
+        )
+        # Where the ray missed, the snap is the closest point already.
+        fallback[0][n:][~ray_ok] = snapped[~ray_ok]
+        put_back = _unflip(v_new, v_flat, f_new, n, surface_normals, fallback)
+        # Back at its midpoint a vertex is off the surface: it faces along its edge's
+        # interpolated normal.
+        surface_normals[put_back] = direction[put_back[n:]]
+        midpoints.append(int(put_back.sum()))
+        polished.append(polish(v_new, f_new, n, scene))
         # Barycentrics of the new vertices in their base face, through the parent face.
         fb = face_bary
         m01, m12, m20 = (
@@ -249,22 +295,32 @@ def subdivide_snapped(
         vertices.append(v_new)
         faces.append(f_new)
         parents.append(unique)
-    return SubdivisionMesh(vertices, faces, parents, base_face, base_bary, by_ray, by_closest)
+    return SubdivisionMesh(
+        vertices, faces, parents, base_face, base_bary, by_ray, by_closest,
+        repairs={"midpoints": midpoints, "polished": polished},
+    )  # fmt: skip
 
 
 def _snap(scene, points, directions, edge_len):
     """Snap points onto the scene along +-direction (nearest hit within an edge length);
-    closest point where neither ray hits close enough."""
+    closest point where neither ray hits close enough.
+
+    Returns
+    -------
+    snapped : (n, 3) float64
+    by_ray : (n,) bool
+    normals : (n, 3) float64
+        The surface's unit normal where each point landed.
+    """
     rays = np.concatenate(
         [np.concatenate([points, directions], 1), np.concatenate([points, -directions], 1)]
     ).astype(np.float32)
     hits = scene.cast_rays(o3d.core.Tensor(rays))
     t = hits["t_hit"].numpy().reshape(2, -1).copy()
+    hit_normals = hits["primitive_normals"].numpy().reshape(2, -1, 3).astype(np.float64)
     # Only a surface facing the same way counts: in thin parts (a bunny's ears) the nearer
     # hit along the normal can be the far side, and snapping there folds the mesh.
-    facing = np.einsum(
-        "kij,ij->ki", hits["primitive_normals"].numpy().reshape(2, -1, 3), directions
-    )
+    facing = np.einsum("kij,ij->ki", hit_normals, directions)
     t[facing <= 0] = np.inf
     forward = t[0] <= t[1]
     dist = np.where(forward, t[0], t[1]).astype(np.float64)
@@ -272,43 +328,91 @@ def _snap(scene, points, directions, edge_len):
     ok = np.isfinite(dist) & (dist <= edge_len)
     out = points.copy()
     out[ok] = points[ok] + (sign[ok] * dist[ok])[:, None] * directions[ok]
+    normals = np.where(forward[:, None], hit_normals[0], hit_normals[1])
     if np.any(~ok):
-        closest = scene.compute_closest_points(o3d.core.Tensor(points[~ok].astype(np.float32)))[
-            "points"
-        ].numpy()
-        out[~ok] = closest
-    return out, ok
+        closest = scene.compute_closest_points(o3d.core.Tensor(points[~ok].astype(np.float32)))
+        out[~ok] = closest["points"].numpy()
+        normals[~ok] = closest["primitive_normals"].numpy()
+    return out, ok, normals
 
 
-def _unflip(v_new: np.ndarray, v_flat: np.ndarray, faces: np.ndarray, first_new: int) -> None:
-    """Move new vertices of flipped or degenerate faces back to their edge midpoints,
-    until no face is flipped: each pass puts at least one vertex back, and a face whose
-    new vertices are all at their midpoints lies in its parent's plane, so this ends.
-    (It stopped after three passes once, and a merged bunny whose registration differed
-    in the last bits left two flipped faces at level 4.)"""
-    for _ in range(len(v_new) - first_new + 1):
-        n_snap = _face_normals(v_new, faces)
-        n_flat = _face_normals(v_flat, faces)
+def _vertex_faces(faces: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Faces around every vertex as CSR: vertex k's are ``face_ids[start[k]:start[k + 1]]``."""
+    corners = faces.ravel()
+    order = np.argsort(corners, kind="stable")
+    start = np.searchsorted(corners[order], np.arange(num_vertices + 1))
+    return start, order // 3
+
+
+def _faces_around(vertices: np.ndarray, start: np.ndarray, face_ids: np.ndarray) -> np.ndarray:
+    """The distinct faces that have one of ``vertices`` as a corner."""
+    lo, counts = start[vertices], start[vertices + 1] - start[vertices]
+    # Each vertex's run lo .. lo + count - 1, all runs in one arange.
+    slots = np.repeat(lo - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+    return np.unique(face_ids[slots])
+
+
+def _unflip(
+    v_new: np.ndarray,
+    v_flat: np.ndarray,
+    faces: np.ndarray,
+    first_new: int,
+    surface_normals: np.ndarray,
+    fallback: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """Move the new vertices of folded or degenerate faces to their fallback place on
+    the surface, then back to their edge midpoints, until no face is folded; updates
+    ``v_new`` and ``surface_normals`` and returns which vertices ended at their
+    midpoints, (n,) bool.
+
+    A face is folded when its normal opposes both its unsnapped one (its parent's) and
+    the surface's normals at its corners (``surface_normals``, (n, 3), where each vertex
+    landed). Either agreement will do: a base face across the rim of a thin part (a
+    bunny's ear) has children that wrap round the rim, each turned far from its parent
+    and agreeing with the surface under it; and a face whose new vertices are all back
+    at their midpoints lies in its parent's plane, so this ends. ``fallback`` (positions
+    and normals, (n, 3) each) is a second place on the surface to try first (the closest
+    point where the ray along the normal landed), so fewer vertices leave the surface.
+
+    Each pass looks only at the faces around what the pass before moved, and a vertex
+    moves at most twice: the cost is the faces around the moved vertices, not a sweep of
+    the whole level per pass (the bunny's level 4 had taken 16,000 sweeps).
+    """
+    start, face_ids = _vertex_faces(faces, len(v_new))
+    # 0: where it was snapped; 1: at its fallback; 2: back at its midpoint.
+    stage = np.zeros(len(v_new), np.int8)
+    if fallback is None:
+        stage[first_new:] = 1
+    else:
+        same = np.all(fallback[0][first_new:] == v_new[first_new:], axis=1)
+        stage[first_new:][same] = 1  # the fallback is where it is already
+    todo = np.arange(len(faces))
+    while len(todo):
+        f = faces[todo]
+        n_snap = _face_normals(v_new, f)
+        n_flat = _face_normals(v_flat, f)
         area = np.linalg.norm(n_snap, axis=1)
-        bad = (np.einsum("ij,ij->i", n_snap, n_flat) <= 0) | (area <= 1e-14)
-        if not np.any(bad):
-            return
-        culprits = np.unique(faces[bad])
-        culprits = culprits[culprits >= first_new]
+        # A corner back at its midpoint is off the surface: its normal there does not
+        # say which way the face should face, the parent's test stands for it.
+        on_surface = stage[f] < 2
+        reference = np.einsum("ij,ijk->ik", on_surface, surface_normals[f])
+        folded = (np.einsum("ij,ij->i", n_snap, n_flat) <= 0) & (
+            np.einsum("ij,ij->i", n_snap, reference) <= 0
+        )
+        bad = folded | (area <= 1e-14)
+        culprits = np.unique(f[bad])
+        culprits = culprits[(culprits >= first_new) & (stage[culprits] < 2)]
         if len(culprits) == 0:
-            return
-        v_new[culprits] = v_flat[culprits]
-
-
-def _flipped_children(mesh: SubdivisionMesh) -> list[int]:
-    """Per level 1..r: child faces whose normal opposes their parent face's normal."""
-    out = []
-    for level in range(1, len(mesh.faces)):
-        parent = np.tile(np.arange(len(mesh.faces[level - 1])), 4)
-        n_child = _face_normals(mesh.vertices[level], mesh.faces[level])
-        n_parent = _face_normals(mesh.vertices[level - 1], mesh.faces[level - 1])[parent]
-        out.append(int(np.sum(np.einsum("ij,ij->i", n_child, n_parent) <= 0)))
-    return out
+            break
+        to_fallback = culprits[stage[culprits] == 0]
+        to_middle = culprits[stage[culprits] == 1]
+        if fallback is not None:
+            v_new[to_fallback] = fallback[0][to_fallback]
+            surface_normals[to_fallback] = fallback[1][to_fallback]
+        v_new[to_middle] = v_flat[to_middle]
+        stage[culprits] += 1
+        todo = _faces_around(culprits, start, face_ids)
+    return stage == 2
 
 
 def build_base_mesh(
@@ -328,25 +432,21 @@ def build_base_mesh(
     Raises
     ------
     ReconstructError
-        When decimation or subdivision leaves degenerate faces, or a child face flipped
-        against its parent.
+        When decimation or subdivision leaves degenerate faces.
     """
     if base_faces < 4:
         raise ReconstructError(f"basemesh: base_faces: expected at least 4, found {base_faces}")
     if not 0 <= levels <= 8:
         raise ReconstructError(f"basemesh: levels: expected 0 to 8, found {levels}")
     base_v, base_f = decimate(vertices, faces, base_faces)
+    base_v, base_f, unfolded = unfold(base_v, base_f, _scene(vertices, faces))
     result = subdivide_snapped(base_v, base_f, vertices, faces, levels)
     for level, (v, f) in enumerate(zip(result.vertices, result.faces, strict=True)):
         area = np.linalg.norm(_face_normals(v, f), axis=1)
         degenerate = int(np.sum(area <= 1e-9 * np.median(area)))
         if degenerate:
             raise ReconstructError(f"basemesh: {degenerate} degenerate faces at level {level}")
-    flipped = _flipped_children(result)
-    if any(flipped):
-        raise ReconstructError(
-            f"basemesh: faces flipped against their parents per level 1..{levels}: {flipped}"
-        )
+    result.repairs["base"] = unfolded
     return result
 
 
@@ -367,28 +467,21 @@ def base_mesh_quality(
         ``mean_two_sided_mm`` (mean of the finest faces' centroid-to-surface and a sample
         of the surface's vertices-to-finest distances), ``max_two_sided_mm``,
         ``normals_within_pct`` (finest faces whose normal is within ``max_angle_deg`` of
-        the surface's normal at the closest point), ``flipped_pct`` (beyond 90 degrees).
+        the surface's normals under them: the mean of the surface's normals at the
+        closest points of seven samples of the face, so that a face across a sharp rim
+        is judged by both sides), ``flipped_pct`` and ``flipped_faces`` (beyond 90
+        degrees).
     """
     v, f = mesh.vertices[-1], mesh.faces[-1]
-
-    def scene_of(vertices, faces):
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(
-            o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
-        )
-        return scene
-
-    surface = scene_of(surface_vertices, surface_faces)
-    normals = _face_normals(v, f)
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+    surface = _scene(surface_vertices, surface_faces)
+    cos = facing(surface, v, f)
     centroids = v[f].mean(axis=1)
     closest = surface.compute_closest_points(o3d.core.Tensor(centroids.astype(np.float32)))
-    cos = np.einsum("ij,ij->i", normals, closest["primitive_normals"].numpy())
     d_mesh = np.linalg.norm(closest["points"].numpy() - centroids, axis=1)
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(surface_vertices), min(samples, len(surface_vertices)), replace=False)
     d_surface = np.abs(
-        scene_of(v, f)
+        _scene(v, f)
         .compute_distance(o3d.core.Tensor(surface_vertices[pick].astype(np.float32)))
         .numpy()
     )
@@ -399,6 +492,7 @@ def base_mesh_quality(
             100 * float(np.mean(cos >= np.cos(np.radians(max_angle_deg)))), 3
         ),
         "flipped_pct": round(100 * float(np.mean(cos < 0)), 3),
+        "flipped_faces": int(np.sum(cos < 0)),
     }
 
 

@@ -129,20 +129,23 @@ def run_merge(
     *,
     voxel_m: float | None = None,
     smooth_cells: int = DEFAULT_SMOOTH_CELLS,
+    fill_holes: bool = True,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
     """Merge the registered scans volumetrically; writes ``reconstruct/merged.ply``.
 
     ``smooth_cells``: each scan's ranges are first fitted by a local quadric over
-    (2 smooth_cells + 1)^2 grid cells (``smooth_ranges``), 0 for the raw ranges."""
+    (2 smooth_cells + 1)^2 grid cells (``smooth_ranges``), 0 for the raw ranges.
+    ``fill_holes``: what no scan saw is filled by volumetric diffusion (a closed
+    surface; ``filled_area_pct`` in the summary says how much)."""
     if not session.path(REGISTRATION).exists():
         raise ReconstructError(
             f"{session.path(REGISTRATION)}: not registered yet (run slf-reconstruct SESSION "
             "register)"
         )
     inputs = _scan_inputs(session) + [REGISTRATION]
-    config = {"voxel_m": voxel_m, "smooth_cells": int(smooth_cells)}
+    config = {"voxel_m": voxel_m, "smooth_cells": int(smooth_cells), "fill_holes": bool(fill_holes)}
 
     def body() -> StageOutput:
         started = time.perf_counter()
@@ -164,7 +167,9 @@ def run_merge(
             transforms.append(entry[0])
         if not scans:
             raise ReconstructError(f"{session.path(REGISTRATION)}: no registered scan to merge")
-        merged = merge_scans(scans, transforms, voxel_m=voxel_m, progress=progress)
+        merged = merge_scans(
+            scans, transforms, voxel_m=voxel_m, fill_holes=fill_holes, progress=progress
+        )
         vertices, faces, report = clean_mesh(merged.vertices, merged.faces)
         atomic_write_bytes(
             session.path(MERGED),
@@ -178,6 +183,7 @@ def run_merge(
             "smooth_cells": int(smooth_cells),
             "smoothing_moved_rms_mm": round(1000 * float(np.sqrt(np.mean(np.square(moved)))), 4),
             "voxels_observed": merged.num_voxels_observed,
+            "filled_area_pct": round(100 * merged.filled_fraction, 2),
             "vertices": int(len(vertices)),
             "faces": int(len(faces)),
             **report,
@@ -296,6 +302,9 @@ def run_basemesh(
             "finest_faces": int(len(mesh.faces[-1])),
             "snapped_by_ray": mesh.snapped_by_ray,
             "snapped_by_closest": mesh.snapped_by_closest,
+            "left_at_midpoints": mesh.repairs["midpoints"],
+            "base_folds_mended": mesh.repairs["base"]["folded_before"]
+            - mesh.repairs["base"]["folded_after"],
             **quality,
             "seconds": round(time.perf_counter() - started, 1),
         }

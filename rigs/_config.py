@@ -377,8 +377,15 @@ class SimConfig:
     seed: int = _spec(0, doc="Seed of every random choice of the simulated world.", min=0)
     object: str = _spec(
         "blob",
-        doc="A built-in shape (`blob`: bumpy, with a self-occluding concavity; `torus`; "
-        "`sphere`) or a path to a PLY mesh (relative to the rig file).",
+        doc="A built-in shape (`blob`: smooth bumps and a self-occluding dimple; `torus`; "
+        "`sphere`; `cup`: a deep concavity; `leaf`: a thin part, both sides seen; `bumpy`: "
+        "fine surface detail) or a path to a PLY mesh (relative to the rig file).",
+    )
+    object_up: str = _spec(
+        "+z",
+        doc="The axis of the object's own frame that points up on the platform: `+y` for "
+        "the many PLY files that are y-up (the Stanford bunny).",
+        choices=("+x", "-x", "+y", "-y", "+z", "-z"),
     )
     object_size_m: float = _spec(
         0.12, doc="Largest extent of the object's bounding box.", min=1e-4, max=100.0, unit="m"
@@ -646,14 +653,16 @@ def _cross_check(config: RigConfig) -> None:
         spp = config.sim.samples_per_pixel
         if round(spp**0.5) ** 2 != spp:
             raise _fail(source, "sim.samples_per_pixel", "a square number (1, 4, 9, ...)", spp)
-        builtin = ("blob", "torus", "sphere")
-        if config.sim.object not in builtin:
+        from .sim._shapes import SHAPES
+
+        if config.sim.object not in SHAPES:
             path = config.resolve_path(config.sim.object)
             if path.suffix.lower() != ".ply" or not path.is_file():
+                names = ", ".join(f"'{name}'" for name in SHAPES)
                 raise _fail(
                     source,
                     "sim.object",
-                    "one of 'blob', 'torus', 'sphere' or the path of an existing .ply file",
+                    f"one of {names} or the path of an existing .ply file",
                     config.sim.object,
                 )
     plan = config.plan

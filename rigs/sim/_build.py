@@ -19,7 +19,7 @@ from .._kinematics import RigKinematics
 from .._ply import read_ply
 from .._transforms import make_transform, rot_z
 from ._material import Material
-from ._shapes import make_shape, normalize_mesh, vertex_normals
+from ._shapes import SHAPES, make_shape, normalize_mesh, vertex_normals
 from ._world import Light, World
 
 __all__ = ["SimTruth", "build_world", "intrinsics_from_config", "sample_truth"]
@@ -68,9 +68,29 @@ def _random_rotation(rng: np.random.Generator, angle_rad: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle_rad) * k + (1 - np.cos(angle_rad)) * (k @ k)
 
 
+# Rotations (rows: the new x, y, z in the old coordinates) that turn each axis to +z.
+_UP = {
+    "+z": ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
+    "-z": ((1, 0, 0), (0, -1, 0), (0, 0, -1)),
+    "+y": ((1, 0, 0), (0, 0, -1), (0, 1, 0)),
+    "-y": ((1, 0, 0), (0, 0, 1), (0, -1, 0)),
+    "+x": ((0, 0, -1), (0, 1, 0), (1, 0, 0)),
+    "-x": ((0, 0, 1), (0, 1, 0), (-1, 0, 0)),
+}
+
+
+def _up_to_z(vertices: np.ndarray, up: str) -> np.ndarray:
+    """Turn ``vertices`` (n, 3) so that the axis ``up`` ("+y", ...) points along +z (a
+    rotation: the mesh's faces keep their orientation)."""
+    return vertices @ np.asarray(_UP[up], np.float64).T
+
+
 def _object_mesh(rig: RigConfig, sim: SimConfig) -> tuple[np.ndarray, np.ndarray]:
-    if sim.object in ("blob", "torus", "sphere"):
-        return make_shape(sim.object, size_m=sim.object_size_m, num_triangles=sim.object_triangles)
+    if sim.object in SHAPES:
+        vertices, faces = make_shape(
+            sim.object, size_m=sim.object_size_m, num_triangles=sim.object_triangles
+        )
+        return normalize_mesh(_up_to_z(vertices, sim.object_up), sim.object_size_m), faces
     path = rig.resolve_path(sim.object)
     mesh = read_ply(path)
     if mesh.faces is None or len(mesh.faces) == 0:
@@ -80,7 +100,8 @@ def _object_mesh(rig: RigConfig, sim: SimConfig) -> tuple[np.ndarray, np.ndarray
             file=rig.source,
             key="sim.object",
         )
-    return normalize_mesh(mesh.vertices.astype(np.float64), sim.object_size_m), mesh.faces
+    vertices = _up_to_z(mesh.vertices.astype(np.float64), sim.object_up)
+    return normalize_mesh(vertices, sim.object_size_m), mesh.faces
 
 
 def _scanner_pose(center: np.ndarray, azimuth_deg: float, elevation_deg: float, distance: float):

@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["geodesic_sphere", "make_shape", "normalize_mesh", "vertex_normals"]
+__all__ = ["SHAPES", "geodesic_sphere", "make_shape", "normalize_mesh", "vertex_normals"]
+
+# The built-in shapes, for ``[sim] object``.
+SHAPES = ("blob", "torus", "sphere", "cup", "leaf", "bumpy")
 
 _GOLDEN = (1.0 + 5.0**0.5) / 2.0
 
@@ -138,24 +141,139 @@ def _blob_radius(directions: np.ndarray) -> np.ndarray:
     return r
 
 
+def _revolve(profile: np.ndarray, segments: int) -> tuple[np.ndarray, np.ndarray]:
+    """A closed surface of revolution about z.
+
+    Parameters
+    ----------
+    profile : (k, 2) float64
+        (radius, height) from a point on the axis to another point on the axis, the
+        solid on the right when walking along it (outward normals).
+    segments : int
+        Around the axis.
+    """
+    inner = profile[1:-1]
+    angles = np.arange(segments) * 2 * np.pi / segments
+    ring = np.stack(
+        [
+            inner[:, None, 0] * np.cos(angles)[None],
+            inner[:, None, 0] * np.sin(angles)[None],
+            np.broadcast_to(inner[:, None, 1], (len(inner), segments)),
+        ],
+        axis=-1,
+    ).reshape(-1, 3)
+    first, last = len(ring), len(ring) + 1
+    vertices = np.vstack([ring, [[0, 0, profile[0, 1]], [0, 0, profile[-1, 1]]]])
+    j = np.arange(segments)
+    k = (j + 1) % segments
+    faces = [np.stack([np.full(segments, first), k, j], 1)]  # the fan at the first pole
+    for i in range(len(inner) - 1):
+        a, b = i * segments + j, i * segments + k
+        c, d = (i + 1) * segments + j, (i + 1) * segments + k
+        faces += [np.stack([a, b, d], 1), np.stack([a, d, c], 1)]
+    base = (len(inner) - 1) * segments
+    faces.append(np.stack([np.full(segments, last), base + j, base + k], 1))
+    return vertices, np.concatenate(faces).astype(np.int64)
+
+
+def _resample(points: np.ndarray, num: int) -> np.ndarray:
+    """``num`` points evenly spaced by arc length along a polyline (k, 2)."""
+    step = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(step)])
+    at = np.linspace(0.0, arc[-1], num)
+    return np.stack([np.interp(at, arc, points[:, 0]), np.interp(at, arc, points[:, 1])], 1)
+
+
+def _arc(centre, radius, start_deg, stop_deg, num=24):
+    t = np.radians(np.linspace(start_deg, stop_deg, num))
+    return np.stack([centre[0] + radius * np.cos(t), centre[1] + radius * np.sin(t)], 1)
+
+
+def _cup(num_triangles: int) -> tuple[np.ndarray, np.ndarray]:
+    """A deep cup: outer radius 0.5, height 1, walls 0.06 thick, floor 0.12, rounded
+    rim and corners; the inside floor is 0.88 deep, seen only from above."""
+    r_out, wall, floor, height, fillet = 0.5, 0.06, 0.12, 1.0, 0.08
+    r_in = r_out - wall
+    profile = np.vstack(
+        [
+            [[0.0, 0.0]],
+            _arc((r_out - fillet, fillet), fillet, -90, 0),  # bottom edge
+            _arc((r_out - wall / 2, height - wall / 2), wall / 2, 0, 180),  # the rim
+            _arc((r_in - fillet, floor + fillet), fillet, 0, -90),  # inside corner
+            [[0.0, floor]],
+        ]
+    )
+    # Square-ish triangles: the profile's spacing equal to the spacing round the axis
+    # at the outer wall.
+    length = float(np.sum(np.linalg.norm(np.diff(profile, axis=0), axis=1)))
+    segments = max(8, int(round(np.sqrt(num_triangles * np.pi * r_out / length))))
+    rows = max(4, int(round(num_triangles / (2 * segments))))
+    return _revolve(_resample(profile, rows + 1), segments)
+
+
+def _leaf(num_triangles: int) -> tuple[np.ndarray, np.ndarray]:
+    """A leaf standing on its tip: an upright lens 1 tall, 0.6 wide and 0.03 thick at the
+    middle, its faces flat until near the rim (a superellipsoid), bent about the
+    vertical and the horizontal so that neither side is a plane; both sides are seen."""
+    frequency = max(1, int(round((num_triangles / 20.0) ** 0.5)))
+    d, faces = geodesic_sphere(frequency)
+    # |x|^4-like rim: thickness stays near full until close to the outline.
+    scale = (np.abs(d[:, 0]) ** 4 + np.abs(d[:, 1]) ** 4 + np.abs(d[:, 2]) ** 4) ** 0.25
+    p = d / scale[:, None]
+    x, y, z = 0.3 * p[:, 0], 0.015 * p[:, 1], 0.5 * p[:, 2]
+    x = x * (1.0 + 0.35 * z)  # wider above the middle, like a leaf
+    y = y + 0.6 * x**2 + 0.15 * z**2  # cupped across and bent along
+    return np.stack([x, y, z], 1), faces
+
+
+def _bumpy_radius(directions: np.ndarray) -> np.ndarray:
+    # About 600 round bumps 3 % of the radius high on a Fibonacci lattice, each 0.05 rad
+    # across: fine detail a base-mesh face (about 0.15 rad) spans several of.
+    count = 600
+    k = np.arange(count) + 0.5
+    polar = np.arccos(1 - 2 * k / count)
+    azimuth = np.pi * (1 + 5**0.5) * k
+    centres = np.stack(
+        [np.sin(polar) * np.cos(azimuth), np.sin(polar) * np.sin(azimuth), np.cos(polar)], 1
+    )
+    radius = np.ones(len(directions))
+    for chunk in range(0, len(directions), 20000):
+        cos = np.clip(directions[chunk : chunk + 20000] @ centres.T, -1.0, 1.0)
+        angle = np.arccos(cos.max(axis=1))
+        bump = np.where(angle < 0.05, np.cos(np.pi * angle / 0.1) ** 2, 0.0)
+        radius[chunk : chunk + 20000] += 0.03 * bump
+    return radius
+
+
 def make_shape(name: str, *, size_m: float, num_triangles: int) -> tuple[np.ndarray, np.ndarray]:
     """A built-in shape as (vertices (n, 3) float64 metres, faces (m, 3) int64).
 
     Parameters
     ----------
-    name : {"blob", "torus", "sphere"}
+    name : {"blob", "torus", "sphere", "cup", "leaf", "bumpy"}
+        ``cup``: a deep concavity; ``leaf``: a thin part seen from both sides; ``bumpy``:
+        fine surface detail (600 bumps of 3 % of its radius).
     size_m : float
         Largest bounding-box extent.
     num_triangles : int
         Approximate triangle count (the geodesic shapes use ``20 * f**2``).
     """
-    if name in ("blob", "sphere"):
+    if name == "cup":
+        vertices, faces = _cup(num_triangles)
+        return normalize_mesh(vertices, size_m), faces
+    if name == "leaf":
+        vertices, faces = _leaf(num_triangles)
+        return normalize_mesh(vertices, size_m), faces
+    if name in ("blob", "sphere", "bumpy"):
         frequency = max(1, int(round((num_triangles / 20.0) ** 0.5)))
         directions, faces = geodesic_sphere(frequency)
         if name == "blob":
             # Elongated and asymmetric so registration has no symmetry to slip along.
             scaled = directions * _blob_radius(directions)[:, None]
             vertices = scaled * np.array([1.0, 0.78, 0.68])
+        elif name == "bumpy":
+            # Squashed and stretched so that its bumps are not all alike to registration.
+            vertices = directions * _bumpy_radius(directions)[:, None] * np.array([1.0, 0.8, 0.7])
         else:
             vertices = directions
     elif name == "torus":
@@ -179,5 +297,5 @@ def make_shape(name: str, *, size_m: float, num_triangles: int) -> tuple[np.ndar
             [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
         )
     else:
-        raise ValueError(f"unknown built-in shape {name!r}: expected blob, torus or sphere")
+        raise ValueError(f"unknown built-in shape {name!r}: expected one of {', '.join(SHAPES)}")
     return normalize_mesh(vertices, size_m), faces.astype(np.int64)

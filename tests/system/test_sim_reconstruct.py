@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import open3d as o3d
 import pytest
 
 from capture import Session
@@ -96,27 +95,32 @@ def test_registration_gives_the_same_poses_to_the_bit_when_run_again(registered)
 
 def test_merged_mesh_lies_within_half_a_voxel_of_the_true_surface(registered):
     """Median distance from the merged mesh's vertices to the true mesh (world frame of the
-    truth, through the anchor correction); the object's underside, never scanned, does not
-    enter this direction."""
+    truth, through the anchor correction), over what the scans saw: the object's
+    underside, never scanned, is filled (volumetric diffusion) and checked apart."""
+    from tests.truth import distance_to_truth, seen_by_scans
+
     session, registration, truth, merge = registered
     # Every scan merged: one scan alone would lie on the truth just as well.
     assert merge["scans_merged"] == len(truth), merge
     voxel_m = merge["voxel_mm"] / 1000.0
     correction = _anchor_correction(registration, truth)
     merged = read_ply(session.path(MERGED))
-    vertices = merged.vertices @ correction[:3, :3].T + correction[:3, 3]
-    mesh = read_ply(session.path("ground_truth/mesh.ply"))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-        o3d.core.Tensor(mesh.faces.astype(np.uint32)),
-    )
-    d = scene.compute_distance(o3d.core.Tensor(vertices.astype(np.float32))).numpy()
-    assert np.median(d) <= voxel_m / 2, (float(np.median(d)), voxel_m)
+    seen = seen_by_scans(session, merged.vertices, within_m=voxel_m)
+    d = distance_to_truth(session, merged.vertices, correction)
+    assert np.median(d[seen]) <= voxel_m / 2, (float(np.median(d[seen])), voxel_m)
     # The issue's bound is loose; what the range smoothing buys is held here: 0.019 mm
     # with the default 7 x 7 cells, 0.040 from the raw ranges (the scanner's 0.2 mm
     # noise), which the cameras stage feels as 0.05 against 0.10 degrees.
-    assert np.median(d) <= 0.000025, float(np.median(d))
+    assert np.median(d[seen]) <= 0.000025, float(np.median(d[seen]))
+    # The fill: the blob's underside below the lowest scanner's view, about a quarter of
+    # the area, closed (no boundary edge) and within the grid's margin of the truth.
+    assert 5 < merge["filled_area_pct"] < 35, merge
+    assert 0.6 < np.mean(seen) < 0.95
+    from rigs._arrays import unique_edges
+
+    edges, inverse = unique_edges(merged.faces)
+    assert np.all(np.bincount(inverse, minlength=len(edges)) == 2)
+    assert np.percentile(d[~seen], 50) < 0.01
     # No face of zero area (two corners at one position): such a face has no normal,
     # and the clean-up's hole closing made some before they were removed after it.
     corners = merged.vertices[merged.faces]
