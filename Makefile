@@ -10,7 +10,7 @@ DEBS   := libusb-1.0-0 libgl1 libegl1 libgomp1
 TEST_DEBS := chromium
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
-.PHONY: demo test bench lint setup system-deps test-deps clean
+.PHONY: demo test test-heavy bench lint setup system-deps test-deps clean
 
 setup: system-deps $(STAMP)
 
@@ -51,12 +51,18 @@ export OPENBLAS_NUM_THREADS ?= 1
 
 # Two test processes (pytest-xdist, whole files to a process so module fixtures are built
 # once), then the wall-clock tests alone, so that the other process's load cannot skew them.
-# The 15 slowest tests are listed, to see where the 15 minutes go.
+# The 15 slowest tests are listed, to see where the minutes go. Tests marked heavy (a
+# minute or more each, covered in part by faster ones) run in make test-heavy, which CI
+# runs after make test: make test stays within 10 minutes on 2 cores.
 TEST_WORKERS ?= 2
 test: setup test-deps lint
-	$(PY) -m pytest -q tests --ignore=tests/bench -m "not timing" -n $(TEST_WORKERS) --dist loadfile \
-		--durations=15
-	$(PY) -m pytest -q tests --ignore=tests/bench -m timing
+	$(PY) -m pytest -q tests --ignore=tests/bench -m "not timing and not heavy" \
+		-n $(TEST_WORKERS) --dist loadfile --durations=15
+	$(PY) -m pytest -q tests --ignore=tests/bench -m "timing and not heavy"
+
+test-heavy: setup test-deps
+	$(PY) -m pytest -q tests --ignore=tests/bench -m heavy -n $(TEST_WORKERS) --dist loadfile \
+		--durations=10
 
 bench: setup
 	$(PY) -m tests.bench

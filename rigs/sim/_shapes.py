@@ -190,8 +190,9 @@ def _arc(centre, radius, start_deg, stop_deg, num=24):
 
 
 def _cup(num_triangles: int) -> tuple[np.ndarray, np.ndarray]:
-    """A deep cup: outer radius 0.5, height 1, walls 0.06 thick, floor 0.12, rounded
-    rim and corners; the inside floor is 0.88 deep, seen only from above."""
+    """A deep mug: outer radius 0.5 (0.425 across), height 1, walls 0.06 thick, floor
+    0.12, rounded rim and corners, a pouring lip and a handle opposite it; the inside
+    floor is 0.88 deep, seen only from above."""
     r_out, wall, floor, height, fillet = 0.5, 0.06, 0.12, 1.0, 0.08
     r_in = r_out - wall
     profile = np.vstack(
@@ -208,7 +209,61 @@ def _cup(num_triangles: int) -> tuple[np.ndarray, np.ndarray]:
     length = float(np.sum(np.linalg.norm(np.diff(profile, axis=0), axis=1)))
     segments = max(8, int(round(np.sqrt(num_triangles * np.pi * r_out / length))))
     rows = max(4, int(round(num_triangles / (2 * segments))))
-    return _revolve(_resample(profile, rows + 1), segments)
+    vertices, faces = _revolve(_resample(profile, rows + 1), segments)
+    # A mug, not a cylinder: a surface of revolution slides about its axis under ICP
+    # (the scans of a round cup registered 2 of 10, an oval jug with a lip 6 of 10,
+    # three of them half a turn off). An oval section, a pouring lip and a handle.
+    angle = np.arctan2(vertices[:, 1], vertices[:, 0])
+    lip = 0.25 * np.exp(-((angle / 0.45) ** 2)) * np.clip(vertices[:, 2] / height, 0, 1) ** 6
+    vertices[:, 0] *= 1.0 + lip
+    vertices[:, 1] *= 0.85 * (1.0 + lip)
+    return _union(vertices, faces, *_handle(r_out, height, num_triangles))
+
+
+def _handle(r_out: float, height: float, num_triangles: int):
+    """A mug's handle opposite the lip: a tube of radius 0.045 along a half-ellipse
+    0.22 out from the wall, its ends sunk into the wall."""
+    around = 16
+    along = max(12, int(round(num_triangles / 400)))
+    u = np.linspace(-np.pi / 2 - 0.4, np.pi / 2 + 0.4, along)
+    path = np.stack(
+        [-(r_out - 0.07) - 0.22 * np.cos(u), np.zeros(along), 0.55 * height + 0.28 * np.sin(u)], 1
+    )
+    tangent = np.gradient(path, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    side = np.array([0.0, 1.0, 0.0])
+    normal = np.cross(side, tangent)
+    w = np.arange(around) * 2 * np.pi / around
+    tube = path[:, None, :] + 0.045 * (
+        np.cos(w)[None, :, None] * normal[:, None, :] + np.sin(w)[None, :, None] * side
+    )
+    i, j = np.meshgrid(np.arange(along - 1), np.arange(around), indexing="ij")
+    a, b = i * around + j, (i + 1) * around + j
+    c, d = (i + 1) * around + (j + 1) % around, i * around + (j + 1) % around
+    k = np.arange(around)
+    first, last = along * around, along * around + 1
+    faces = np.concatenate(
+        [
+            np.stack([a, c, b], -1).reshape(-1, 3),
+            np.stack([a, d, c], -1).reshape(-1, 3),
+            np.stack([np.full(around, first), (k + 1) % around, k], 1),
+            np.stack([np.full(around, last), (along - 1) * around + k,
+                      (along - 1) * around + (k + 1) % around], 1),
+        ]
+    )  # fmt: skip
+    return np.vstack([tube.reshape(-1, 3), path[0], path[-1]]), faces
+
+
+def _union(va, fa, vb, fb) -> tuple[np.ndarray, np.ndarray]:
+    """The boolean union of two closed meshes (pymeshlab's, from libigl)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=va, face_matrix=fa.astype(np.int32)))
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vb, face_matrix=fb.astype(np.int32)))
+    ms.generate_boolean_union(first_mesh=0, second_mesh=1)
+    mesh = ms.current_mesh()
+    return np.asarray(mesh.vertex_matrix(), np.float64), np.asarray(mesh.face_matrix(), np.int64)
 
 
 def _leaf(num_triangles: int) -> tuple[np.ndarray, np.ndarray]:
@@ -251,8 +306,9 @@ def make_shape(name: str, *, size_m: float, num_triangles: int) -> tuple[np.ndar
     Parameters
     ----------
     name : {"blob", "torus", "sphere", "cup", "leaf", "bumpy"}
-        ``cup``: a deep concavity; ``leaf``: a thin part seen from both sides; ``bumpy``:
-        fine surface detail (600 bumps of 3 % of its radius).
+        ``cup``: a deep concavity (an oval mug with a lip and a handle); ``leaf``: a thin
+        part seen from both sides; ``bumpy``: fine surface detail (600 bumps of 3 % of
+        its radius).
     size_m : float
         Largest bounding-box extent.
     num_triangles : int

@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parents[2]
 # benchmark, its own module and the benchmark modules it imports).
 CODE_GLOBS = (
     "capture/**/*.py", "reconstruct/**/*.py", "estimate/**/*.py", "render/**/*",
-    "rigs/**/*", "tests/conftest.py", "tests/bench/__init__.py", "pyproject.toml",
+    "rigs/**/*", "tests/conftest.py", "tests/gallery.py", "tests/truth.py",
+    "tests/bench/__init__.py", "pyproject.toml",
 )  # fmt: skip
 
 BENCHMARKS = [
@@ -43,6 +44,7 @@ BENCHMARKS = [
     "tests.bench.bench_cameras_seeds",
     "tests.bench.bench_cameras_turntable",
     "tests.bench.bench_pipeline",
+    "tests.bench.bench_gallery",
     "tests.bench.bench_photos_only",
     "tests.bench.bench_scaleout",
     "tests.bench.bench_paper_scale",

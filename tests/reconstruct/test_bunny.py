@@ -146,6 +146,7 @@ def test_base_mesh_follows_the_merged_bunny(perturbed_session):
     assert run_basemesh(session).status == "skipped"
 
 
+@pytest.mark.heavy
 def test_registration_without_priors_places_most_scans_and_misplaces_none(tmp_path, shared_data):
     _, conf = _bunny(shared_data)
     session = _session_with_priors(tmp_path, shared_data, [np.eye(4)] * len(conf.scans))

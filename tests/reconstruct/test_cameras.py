@@ -172,6 +172,7 @@ def test_a_turn_the_mesh_cannot_fix_is_reported():
     np.testing.assert_allclose(u.turn_axes_world @ u.turn_axes_world.T, np.eye(3), atol=1e-9)
 
 
+@pytest.mark.heavy
 def test_cameras_stage_writes_the_poses_formal_standard_deviations(tmp_path):
     """The stage on a small simulated gantry (40 photos at 320 x 240, the true mesh):
     each shot's rotation and centre standard deviations, the common turn's, and a

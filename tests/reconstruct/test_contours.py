@@ -183,7 +183,7 @@ def test_contours_pin_a_tilt_the_tracks_leave_loose(torus_world):
     assert np.max(with_.uncertainty.turn_sigma_deg) > WEAK_TURN_DEG
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_cameras_stage_fits_the_outlines_where_features_leave_a_turn_loose(tmp_path):
     """The stage on a small simulated turntable (the shipped torus, 60 photos,
     its true mesh): by default the outlines join the last refinement because

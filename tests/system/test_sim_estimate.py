@@ -128,6 +128,7 @@ def test_fig4_cone_of_photos_left_out_around_a_held_out_view(session):
         _estimate(session, "pfa", heldout_shots=[99])
 
 
+@pytest.mark.heavy
 def test_fq_with_lambda_chosen_by_set_aside_photos_beats_the_median_alone(session):
     fq = _estimate(session, "fq", codewords=16, lam="auto")
     report = json.loads(session.path(f"estimate/{fq.summary['run']}/report.json").read_text())

@@ -43,6 +43,7 @@ def session(tmp_path_factory):
     return opened
 
 
+@pytest.mark.heavy
 def test_the_light_field_on_the_sessions_own_geometry_is_near_the_true_geometrys(session):
     solved = json.loads(session.path("reconstruct/cameras.json").read_text())
     ok = [s["index"] for s in solved["shots"] if s["status"] == "ok"]

@@ -148,6 +148,7 @@ def seed13_scans(tmp_path_factory):
     return scans, [correction @ t for t in truth]
 
 
+@pytest.mark.heavy
 def test_a_scan_slid_or_turned_on_a_round_blob_is_re_placed(seed13_scans):
     """Seed 13's blob: without the re-check after the joint fit, one scan joined turned
     179.5 degrees (RANSAC's answer after an earlier scan, since pulled back by the joint

@@ -1,0 +1,339 @@
+"""Every gallery object (``tests/gallery.py``) through the whole chain, at two sizes.
+
+Each object goes through the default gantry as a user runs it: capture (photos and range
+scans), register, merge, basemesh, cameras, estimate (PFA q = 2, the defaults, every 8th
+photo held out) and render (the held-out views), each stage on the one before's output.
+Per stage it writes its seconds and its error against the simulator's truth:
+
+- register: each scan's pose relative to the anchor against the true one, the largest
+  rotation (degrees) and shift at the scan's samples (mm);
+- merge: the merged surface against the true one (through the anchor's frame), median
+  and 90th percentile (mm) over what the scans saw (vertices within one voxel of a
+  sample), and the part of the area that no scan saw and the merge filled;
+- basemesh: finest faces within 60 degrees of the merged surface's normals, and flipped;
+- cameras: photos registered, median rotation (degrees) and centre (mm) error in the
+  merged mesh's frame, median reprojection RMS (px);
+- estimate: held-out PSNR over the rendered object pixels (the report's), against the
+  noise-free truth too;
+- render: over the held-out views, the coverage (true object pixels the render draws)
+  and the PSNR over the union of the true object's pixels and the rendered ones (a pixel
+  the render misses counts as error).
+
+Sizes: ``default`` is ``rigs/sim.toml`` (120 photos at 640 x 480, ten 320 x 240 scans,
+K0 of 1000 faces, r = 4); ``half`` has half the photos, a quarter of the scan samples
+(160 x 120) and K0 of 500 faces. From the two, each stage's exponent of its time against
+its input's size: photos (capture, cameras), scan samples (register, merge), merged faces
+(basemesh), photos used times grid points (estimate), pixels drawn (render).
+
+Writes ``gallery.csv`` (a row per object, size and stage), ``gallery_exponents.csv``,
+``gallery.md`` (the tables) and ``gallery-<object>.png`` (photo | render | difference of
+one held-out view). Sessions are kept in ``bench-results/work/gallery/``; a captured one
+is reused and its capture's seconds read from its manifest.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+SIZES = {
+    "default": ({}, 1000),
+    "half": ({"num_shots": "60", "grid_cols": "160", "grid_rows": "120"}, 500),
+}
+STAGES = ["capture", "register", "merge", "basemesh", "cameras", "estimate", "render"]
+
+
+def _truth_of(session):
+    """(registered world -> true world through the anchor, true scan poses by file)."""
+    from reconstruct import REGISTRATION
+    from tests.system.test_sim_reconstruct import _anchor_correction
+
+    registration = json.loads(session.path(REGISTRATION).read_text())
+    truth = json.loads(session.path("ground_truth/scans.json").read_text())
+    truth = {e["file"]: np.array(e["world_from_scan"]) for e in truth["scans"]}
+    return registration, truth, _anchor_correction(registration, truth)
+
+
+def _register_errors(session) -> dict:
+    from rigs import rotation_angle_deg
+    from rigs._ply import read_ply
+
+    registration, truth, correction = _truth_of(session)
+    rotation, shift = [], []
+    for entry in registration["scans"]:
+        if entry.get("world_from_scan") is None or entry["file"] == registration["anchor"]:
+            continue
+        estimate = correction @ np.array(entry["world_from_scan"])
+        true = truth[entry["file"]]
+        centroid = read_ply(session.path(entry["file"])).vertices.mean(axis=0)
+        error = estimate - true
+        shift.append(1000 * float(np.linalg.norm(error[:3, :3] @ centroid + error[:3, 3])))
+        rotation.append(rotation_angle_deg(estimate, true))
+    placed = sum(e["status"] == "ok" for e in registration["scans"])
+    return {
+        "scans_placed": f"{placed}/{len(registration['scans'])}",
+        "max_rotation_deg": round(max(rotation), 4),
+        "max_shift_mm": round(max(shift), 4),
+    }
+
+
+def _merge_errors(session, summary: dict) -> dict:
+    from reconstruct import MERGED
+    from rigs._ply import read_mesh
+    from tests.truth import distance_to_truth, seen_by_scans
+
+    _, _, correction = _truth_of(session)
+    vertices, _ = read_mesh(session.path(MERGED))
+    seen = seen_by_scans(session, vertices, within_m=summary["voxel_mm"] / 1000)
+    d = 1000 * distance_to_truth(session, vertices, correction)
+    return {
+        "seen_median_mm": round(float(np.median(d[seen])), 4),
+        "seen_p90_mm": round(float(np.percentile(d[seen], 90)), 4),
+        "filled_area_pct": summary["filled_area_pct"],
+        "filled_median_mm": round(float(np.median(d[~seen])), 3) if np.any(~seen) else None,
+    }
+
+
+def _camera_errors(session) -> dict:
+    from tests.bench.bench_cameras import _errors, _mesh_fit_correction
+
+    _, _, correction = _truth_of(session)
+    mesh_fit, _ = _mesh_fit_correction(session, correction)
+    solved = json.loads(session.path("reconstruct/cameras.json").read_text())
+    truth = json.loads(session.path("ground_truth/cameras.json").read_text())
+    e = _errors(solved, truth, mesh_fit)
+    return {
+        "registered": e["registered"],
+        "median_deg": e["median_deg"],
+        "median_mm": e["median_mm"],
+        "median_rms_px": e["median_rms_px"],
+    }
+
+
+def _render_errors(session, run: str, picture: Path | None) -> dict:
+    """Coverage and union PSNR over the held-out views of ``run``; the first view's
+    photo | render | difference into ``picture``."""
+    from scipy import ndimage
+
+    from estimate import load_photo
+    from estimate._stages import CAMERAS, _cameras, _truth_camera, scene_occluders
+    from estimate._views import to_srgb8
+    from render._scene import SlfScene
+    from render._views import _report_of, find_slf
+
+    name, slf = find_slf(session, run)
+    report = _report_of(session, slf)
+    scene = SlfScene.load(slf)
+    scene.occluders = scene_occluders(session, "reconstruct", scene.vertices)
+    cameras, images, shots, _ = _cameras(session, CAMERAS)
+    truth = _truth_camera(session)
+    covered = truth_px = union_px = 0
+    sq = 0.0
+    sheet = None
+    for view in report.get("views", []):
+        k = shots.index(view["shot"])
+        intrinsics, world_from_cam = cameras[k]
+        frame = scene.render(intrinsics, world_from_cam, None)
+        render8 = to_srgb8(frame.linear)
+        photo8 = to_srgb8(load_photo(session.path(images[k]), intrinsics))
+        _, truth_mask = truth(view["shot"], intrinsics)
+        drawn = frame.object_mask
+        covered += int(np.sum(drawn & truth_mask))
+        truth_px += int(truth_mask.sum())
+        union = ndimage.binary_erosion(drawn | truth_mask, np.ones((3, 3), bool), border_value=1)
+        d = render8[union].astype(np.float64) - photo8[union].astype(np.float64)
+        sq += float(np.sum(d**2)) / 3.0
+        union_px += int(union.sum())
+        if sheet is None:
+            sheet = (photo8, render8, view["shot"])
+    if picture is not None and sheet is not None:
+        _picture(*sheet, picture)
+    return {
+        "coverage_pct": round(100 * covered / max(truth_px, 1), 2),
+        "psnr_union_db": round(10 * np.log10(255.0**2 / max(sq / max(union_px, 1), 1e-12)), 3),
+        "render_run": name,
+    }
+
+
+def _picture(photo8: np.ndarray, render8: np.ndarray, shot: int, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    diff = np.abs(render8.astype(np.float64) - photo8.astype(np.float64)).mean(axis=2)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    axes[0].imshow(photo8)
+    axes[0].set_title(f"held-out photo (shot {shot})")
+    axes[1].imshow(render8)
+    axes[1].set_title("render of the light field")
+    shown = axes[2].imshow(diff, cmap="magma", vmin=0, vmax=64)
+    axes[2].set_title("|render - photo| (8-bit levels)")
+    fig.colorbar(shown, ax=axes[2], fraction=0.046)
+    for ax in axes:
+        ax.axis("off")
+    fig.suptitle(path.stem.replace("gallery-", ""))
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _seconds(session, stage: str) -> float:
+    record = json.loads(session.path("session.json").read_text())["stages"][stage]
+    return round(float(record["seconds"]), 1)
+
+
+def _chain(folder: Path, name: str, size: str, out: Path) -> list[dict]:
+    """The whole chain on one object at one size: a row per stage."""
+    from capture import CaptureOptions, Session, run_capture
+    from estimate import run_estimate
+    from reconstruct import load_scans
+    from reconstruct._stages import run_basemesh, run_cameras, run_merge, run_register
+    from render._views import ViewSpec, render_session
+    from rigs import load_rig
+    from tests.gallery import gallery_rig
+
+    overrides, base_faces = SIZES[size]
+    path = folder / "session"
+    if not (path / "ground_truth" / "cameras.json").is_file():
+        print(f"gallery: capturing {name} ({size}) ...", flush=True)
+        rig = gallery_rig(folder / "rigs", name, **overrides)
+        run_capture(path, load_rig(rig), CaptureOptions())
+    session = Session.open(path)
+    rows = {}
+    capture = json.loads(session.path("session.json").read_text())["stages"]["capture"]
+    rows["capture"] = {"n": capture["summary"]["num_shots"]}
+    run_register(session, force=True)
+    samples = sum(len(s.points_scan) for s in load_scans(session))
+    rows["register"] = {"n": samples, **_register_errors(session)}
+    merge = run_merge(session, force=True).summary
+    rows["merge"] = {"n": samples, **_merge_errors(session, merge)}
+    basemesh = run_basemesh(session, base_faces=base_faces, force=True).summary
+    rows["basemesh"] = {
+        "n": merge["faces"],
+        "finest_faces": basemesh["finest_faces"],
+        "normals_within_pct": basemesh["normals_within_pct"],
+        "flipped_faces": basemesh["flipped_faces"],
+    }
+    run_cameras(session, force=True)
+    rows["cameras"] = {"n": rows["capture"]["n"], **_camera_errors(session)}
+    result = run_estimate(session, method="pfa", force=True)
+    report = json.loads(session.path(result.outputs[-1]).read_text())
+    rows["estimate"] = {
+        "n": report["num_photos_used"] * report["num_grid_points"],
+        "grid_points": report["num_grid_points"],
+        "psnr_heldout_db": report["psnr_heldout_db"],
+        "psnr_truth_db": report["psnr_truth_db"],
+        "unseen_points": report["points"]["unseen"],
+    }
+    run = result.outputs[-1].split("/")[1]
+    t0 = time.perf_counter()
+    rendered = render_session(session, ViewSpec(heldout=True), run=run)
+    render_s = round(time.perf_counter() - t0, 1)
+    pixels = sum(int(np.prod(rendered["size"])) for _ in rendered["images"])
+    picture = out / f"gallery-{name}.png" if size == "default" else None
+    rows["render"] = {"n": pixels, **_render_errors(session, run, picture)}
+    out_rows = []
+    for stage in STAGES:
+        seconds = render_s if stage == "render" else _seconds(session, stage)
+        out_rows.append({"object": name, "size": size, "stage": stage, "seconds": seconds,
+                         **rows[stage]})  # fmt: skip
+    return out_rows
+
+
+def _exponents(rows: list[dict]) -> list[dict]:
+    """Per object and stage: log(t_default / t_half) / log(n_default / n_half)."""
+    out = []
+    by = {(r["object"], r["size"], r["stage"]): r for r in rows}
+    for (name, size, stage), big in by.items():
+        small = by.get((name, "half", stage))
+        if size != "default" or small is None:
+            continue
+        ratio_n = big["n"] / small["n"]
+        exponent = (
+            np.log(max(big["seconds"], 0.05) / max(small["seconds"], 0.05)) / np.log(ratio_n)
+            if ratio_n > 1.05
+            else None
+        )
+        out.append({
+            "object": name, "stage": stage, "n_half": small["n"], "n_default": big["n"],
+            "seconds_half": small["seconds"], "seconds_default": big["seconds"],
+            "exponent": None if exponent is None else round(float(exponent), 2),
+        })  # fmt: skip
+    return out
+
+
+def _markdown(rows: list[dict], exponents: list[dict]) -> str:
+    """The two tables of the README: the chain per object (default size), the times
+    relative to the blob, and the exponents."""
+    default = [r for r in rows if r["size"] == "default"]
+    names = list(dict.fromkeys(r["object"] for r in default))
+    get = {(r["object"], r["stage"]): r for r in default}
+    blob = {r["stage"]: r["seconds"] for r in default if r["object"] == "blob"}
+
+    def cell(stage, name):
+        r = get.get((name, stage))
+        if r is None:
+            return "-"
+        ratio = r["seconds"] / max(blob.get(stage, r["seconds"]), 0.05)
+        figures = {
+            "capture": "",
+            "register": f"{r['max_rotation_deg']} deg / {r['max_shift_mm']} mm",
+            "merge": f"{r['seen_median_mm']} / {r['seen_p90_mm']} mm, "
+            f"filled {r['filled_area_pct']} %",
+            "basemesh": f"{r['normals_within_pct']} % within 60 deg, {r['flipped_faces']} flipped",
+            "cameras": f"{r['registered']}, {r['median_deg']} deg / {r['median_mm']} mm",
+            "estimate": f"{r['psnr_heldout_db']} dB held out",
+            "render": f"{r['coverage_pct']} % covered, {r['psnr_union_db']} dB union",
+        }[stage]
+        return f"{r['seconds']} s ({ratio:.1f}x){'; ' + figures if figures else ''}"
+
+    lines = ["| stage | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for stage in STAGES:
+        lines.append(f"| {stage} | " + " | ".join(cell(stage, n) for n in names) + " |")
+    lines += ["", "| stage | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    exp = {(e["object"], e["stage"]): e["exponent"] for e in exponents}
+    for stage in STAGES:
+        lines.append(
+            f"| {stage} | " + " | ".join(str(exp.get((n, stage), "-")) for n in names) + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def run(out: Path, names: list[str] | None = None, sizes: list[str] | None = None) -> dict:
+    from tests.bench.bench_estimate import _csv
+    from tests.gallery import GALLERY
+
+    rows = []
+    for name in names or list(GALLERY):
+        for size in sizes or list(SIZES):
+            started = time.perf_counter()
+            stage_rows = _chain(out / "work" / "gallery" / f"{name}-{size}", name, size, out)
+            print(f"gallery: {name} ({size}) in {time.perf_counter() - started:.0f} s", flush=True)
+            for r in stage_rows:
+                shown = {k: v for k, v in r.items() if k not in ("object", "size")}
+                print("  " + " | ".join(f"{k} {v}" for k, v in shown.items()), flush=True)
+            rows += stage_rows
+    exponents = _exponents(rows)
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    _csv(out / "gallery.csv", [{k: r.get(k, "") for k in keys} for r in rows])
+    if exponents:
+        _csv(out / "gallery_exponents.csv", exponents)
+    (out / "gallery.md").write_text(_markdown(rows, exponents))
+    print(_markdown(rows, exponents))
+    return {"benchmark": "gallery", "rows": rows, "exponents": exponents}
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="bench-results")
+    parser.add_argument("--objects", nargs="*")
+    parser.add_argument("--sizes", nargs="*", choices=list(SIZES))
+    args = parser.parse_args()
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    run(Path(args.out), args.objects, args.sizes)
