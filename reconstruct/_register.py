@@ -12,7 +12,9 @@
    fit is reported as failed, never placed.
 3. All placed scans are then refined together: point-to-plane ICP of every overlapping
    pair, solved as one least-squares problem over every pose but the anchor's
-   (simultaneous registration: Neugebauer 1997, Pulli 1999).
+   (simultaneous registration: Neugebauer 1997, Pulli 1999). A scan that found no place
+   is tried once more against the refined poses (the earlier rounds' poses of a nearly
+   round object slide along it), and the joint fit runs again if it joins.
 
 Why, as measured on the simulated blob (``tests/system/test_sim_reconstruct.py``: ten
 scans 60 degrees apart, 0.2 mm range noise, truth known) and on the Stanford bunny
@@ -275,7 +277,9 @@ class ScanPose:
         unfixed (the pose keeps its prior along it; the message names the direction);
         or why it failed (``"failed: no overlap found"``, ``world_from_scan`` None).
     how : str
-        ``"anchor"``, ``"prior"`` (ICP from its prior) or ``"global"`` (FPFH + RANSAC).
+        ``"anchor"``, ``"prior"`` (ICP from its prior), ``"global"`` (FPFH + RANSAC) or
+        ``"after the joint fit"`` (it found no place until the others were refined), and
+        ``", re-placed"`` after it when the re-check moved it.
     """
 
     name: str
@@ -730,7 +734,13 @@ def register_scans(
     replaced = _recheck_placements(
         prepared, placed, refined, priors, anchor, spacing, schedule, margin, options
     )
-    if replaced:
+    joined = _retry_failed(prepared, refined, priors, sorted(status), spacing, schedule, margin,
+                           options, seed)  # fmt: skip
+    for i in joined:
+        how[i] = "after the joint fit"
+        status.pop(i)
+    placed = sorted(refined)
+    if replaced or joined:
         for i in replaced:
             how[i] = f"{how[i]}, re-placed"
         refined, ill_posed = _refine_jointly(
@@ -755,6 +765,51 @@ def register_scans(
             )
         )
     return results
+
+
+def _retry_failed(
+    prepared, poses, priors, failed, spacing, schedule, margin, options, seed
+) -> list[int]:
+    """Fit the scans that found no place once more, against the others' jointly refined
+    poses (``poses``, which gains those that fit), from the prior and, where that does
+    not fit, by FPFH + RANSAC; returns those placed.
+
+    Scans join against the poses of earlier rounds, and on a nearly round object those
+    slide along it before the joint fit pulls them back: the simulated cup's scans were
+    1 to 13 degrees off when its top view, the only one that sees the inside floor, was
+    tried, and it was refused with 28 % of its points in space the slid scans saw
+    through; against the refined poses it fits from its prior with 0.1 %. The test is the
+    join's: fitness at least ``min_fitness`` and at most ``max_free_space`` seen
+    through."""
+    joined = []
+    for i in failed:
+        placed = sorted(poses)
+        union = _union([prepared[j].coarse for j in placed], [poses[j] for j in placed])
+        union_fine = _union([prepared[j].fine for j in placed], [poses[j] for j in placed])
+        starts = [priors[i]]
+        best, best_score = None, 0.0
+        for attempt in range(2):
+            for start in starts:
+                transform, _ = _icp(prepared[i].coarse, union, start, schedule[attempt:])
+                fitness = _reg.evaluate_registration(
+                    prepared[i].coarse, union_fine, 2 * spacing, transform
+                ).fitness
+                if fitness < options.min_fitness:
+                    continue
+                through = _seen_through(prepared, i, transform, placed, poses, margin)
+                score = fitness * (1.0 - through / options.max_free_space)
+                if through <= options.max_free_space and score > best_score:
+                    best, best_score = transform, score
+            if best is not None:
+                break
+            target_down, target_feature = _fpfh(union, 2 * schedule[-1])
+            starts = [
+                _global(prepared[i].coarse, target_down, target_feature, 2 * schedule[-1], seed)
+            ]
+        if best is not None:
+            poses[i] = best
+            joined.append(i)
+    return joined
 
 
 def _recheck_placements(

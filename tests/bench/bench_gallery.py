@@ -148,34 +148,38 @@ def _render_errors(session, run: str, picture: Path | None) -> dict:
         sq += float(np.sum(d**2)) / 3.0
         union_px += int(union.sum())
         if sheet is None:
-            sheet = (photo8, render8, view["shot"])
+            sheet = (photo8, render8, drawn | truth_mask, view["shot"])
     if picture is not None and sheet is not None:
         _picture(*sheet, picture)
     return {
         "coverage_pct": round(100 * covered / max(truth_px, 1), 2),
-        "psnr_union_db": round(10 * np.log10(255.0**2 / max(sq / max(union_px, 1), 1e-12)), 3),
+        "psnr_union_db": round(
+            float(10 * np.log10(255.0**2 / max(sq / max(union_px, 1), 1e-12))), 3
+        ),
         "render_run": name,
     }
 
 
-def _picture(photo8: np.ndarray, render8: np.ndarray, shot: int, path: Path) -> None:
+def _picture(photo8, render8, union: np.ndarray, shot: int, path: Path) -> None:
+    """Photo | render | difference over the union of the true and rendered object."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     diff = np.abs(render8.astype(np.float64) - photo8.astype(np.float64)).mean(axis=2)
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    diff = np.where(union, diff, np.nan)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.9))
     axes[0].imshow(photo8)
     axes[0].set_title(f"held-out photo (shot {shot})")
     axes[1].imshow(render8)
     axes[1].set_title("render of the light field")
     shown = axes[2].imshow(diff, cmap="magma", vmin=0, vmax=64)
-    axes[2].set_title("|render - photo| (8-bit levels)")
-    fig.colorbar(shown, ax=axes[2], fraction=0.046)
+    axes[2].set_title("|render - photo|, true or rendered object")
+    fig.colorbar(shown, ax=axes[2], fraction=0.046, label="8-bit levels")
     for ax in axes:
         ax.axis("off")
-    fig.suptitle(path.stem.replace("gallery-", ""))
+    fig.suptitle(f"{path.stem.replace('gallery-', '')}: whole chain, default gantry")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -238,7 +242,8 @@ def _chain(folder: Path, name: str, size: str, out: Path) -> list[dict]:
     rows["render"] = {"n": pixels, **_render_errors(session, run, picture)}
     out_rows = []
     for stage in STAGES:
-        seconds = render_s if stage == "render" else _seconds(session, stage)
+        record = f"estimate:{run}" if stage == "estimate" else stage
+        seconds = render_s if stage == "render" else _seconds(session, record)
         out_rows.append({"object": name, "size": size, "stage": stage, "seconds": seconds,
                          **rows[stage]})  # fmt: skip
     return out_rows

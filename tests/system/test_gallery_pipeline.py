@@ -53,11 +53,9 @@ def test_scans_register_and_merge_onto_the_true_surface(chain):
 
     name, session, summaries = chain
     register = _register_errors(session)
-    placed, scans = map(int, register["scans_placed"].split("/"))
-    # The cup's top view, which alone sees the inside floor, is refused by the free-space
-    # test (its floor lies along lines of sight the side views saw down the inner wall):
-    # a known limit of the registration; the floor is then filled, not scanned.
-    assert placed >= (9 if name == "cup" else 10), register
+    # The cup's top view, the only one that sees its inside floor, joins only after the
+    # joint fit (before it, the side views had slid 1 to 13 degrees about the cup).
+    assert register["scans_placed"] == "10/10", register
     assert register["max_rotation_deg"] <= 0.15 and register["max_shift_mm"] <= 0.25, register
     merge = _merge_errors(session, summaries["merge"])
     # Half a voxel (0.3 mm) is the bound; measured 0.02 mm on both.
