@@ -13,8 +13,9 @@
 3. All placed scans are then refined together: point-to-plane ICP of every overlapping
    pair, solved as one least-squares problem over every pose but the anchor's
    (simultaneous registration: Neugebauer 1997, Pulli 1999). A scan that found no place
-   is tried once more against the refined poses (the earlier rounds' poses of a nearly
-   round object slide along it), and the joint fit runs again if it joins.
+   is tried once more from its prior against the refined poses (the earlier rounds'
+   poses of a nearly round object slide along it), and the joint fit runs again if it
+   joins.
 
 Why, as measured on the simulated blob (``tests/system/test_sim_reconstruct.py``: ten
 scans 60 degrees apart, 0.2 mm range noise, truth known) and on the Stanford bunny
@@ -734,8 +735,9 @@ def register_scans(
     replaced = _recheck_placements(
         prepared, placed, refined, priors, anchor, spacing, schedule, margin, options
     )
-    joined = _retry_failed(prepared, refined, priors, sorted(status), spacing, schedule, margin,
-                           options, seed)  # fmt: skip
+    joined = _retry_failed(
+        prepared, refined, priors, sorted(status), spacing, schedule, margin, options
+    )
     for i in joined:
         how[i] = "after the joint fit"
         status.pop(i)
@@ -767,12 +769,10 @@ def register_scans(
     return results
 
 
-def _retry_failed(
-    prepared, poses, priors, failed, spacing, schedule, margin, options, seed
-) -> list[int]:
-    """Fit the scans that found no place once more, against the others' jointly refined
-    poses (``poses``, which gains those that fit), from the prior and, where that does
-    not fit, by FPFH + RANSAC; returns those placed.
+def _retry_failed(prepared, poses, priors, failed, spacing, schedule, margin, options) -> list[int]:
+    """Fit the scans that found no place once more, from their priors, against the
+    others' jointly refined poses (``poses``, which gains those that fit); returns those
+    placed.
 
     Scans join against the poses of earlier rounds, and on a nearly round object those
     slide along it before the joint fit pulls them back: the simulated cup's scans were
@@ -780,34 +780,22 @@ def _retry_failed(
     tried, and it was refused with 28 % of its points in space the slid scans saw
     through; against the refined poses it fits from its prior with 0.1 %. The test is the
     join's: fitness at least ``min_fitness`` and at most ``max_free_space`` seen
-    through."""
+    through. From the prior only: a second RANSAC draw has nothing to keep it near the
+    prior (on the simulated torus it turned a scan 127 degrees about the axis, which no
+    overlap can see)."""
     joined = []
     for i in failed:
         placed = sorted(poses)
         union = _union([prepared[j].coarse for j in placed], [poses[j] for j in placed])
         union_fine = _union([prepared[j].fine for j in placed], [poses[j] for j in placed])
-        starts = [priors[i]]
-        best, best_score = None, 0.0
-        for attempt in range(2):
-            for start in starts:
-                transform, _ = _icp(prepared[i].coarse, union, start, schedule[attempt:])
-                fitness = _reg.evaluate_registration(
-                    prepared[i].coarse, union_fine, 2 * spacing, transform
-                ).fitness
-                if fitness < options.min_fitness:
-                    continue
-                through = _seen_through(prepared, i, transform, placed, poses, margin)
-                score = fitness * (1.0 - through / options.max_free_space)
-                if through <= options.max_free_space and score > best_score:
-                    best, best_score = transform, score
-            if best is not None:
-                break
-            target_down, target_feature = _fpfh(union, 2 * schedule[-1])
-            starts = [
-                _global(prepared[i].coarse, target_down, target_feature, 2 * schedule[-1], seed)
-            ]
-        if best is not None:
-            poses[i] = best
+        transform, _ = _icp(prepared[i].coarse, union, priors[i], schedule)
+        fitness = _reg.evaluate_registration(
+            prepared[i].coarse, union_fine, 2 * spacing, transform
+        ).fitness
+        if fitness < options.min_fitness:
+            continue
+        if _seen_through(prepared, i, transform, placed, poses, margin) <= options.max_free_space:
+            poses[i] = transform
             joined.append(i)
     return joined
 

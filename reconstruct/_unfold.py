@@ -237,7 +237,8 @@ def polish(
 ) -> int:
     """Move the vertices of faces that oppose the surface under them (``facing`` below
     0) to the surface point nearest the centre of their ring of neighbours, where that
-    leaves fewer such faces around them; in place. Returns how many vertices moved.
+    leaves fewer such faces around them and none without area; in place. Returns how
+    many vertices moved.
 
     What is left for this is small and local: a face of a level that a sub-millimetre
     crease of the merged surface turns against (where a hole's fill meets what the scans
@@ -267,6 +268,8 @@ def polish(
     if len(bad) == 0:
         return 0
     edges, _ = unique_edges(faces)
+    # A move may not squeeze a face to nothing (the base mesh refuses degenerate faces).
+    smallest = 1e-6 * float(np.median(np.linalg.norm(normal, axis=1)))
     corners = faces.ravel()
     order = np.argsort(corners, kind="stable")
     start = np.searchsorted(corners[order], np.arange(len(vertices) + 1))
@@ -282,7 +285,7 @@ def polish(
             counts.sum()
         )
         around = np.unique(order[slots] // 3)
-        before = int(np.sum(facing(scene, vertices, faces[around]) < 0))
+        cos_before = facing(scene, vertices, faces[around])
         ring_sum = np.zeros((len(vertices), 3))
         ring_count = np.zeros(len(vertices))
         np.add.at(ring_sum, edges[:, 0], vertices[edges[:, 1]])
@@ -292,12 +295,30 @@ def polish(
         target = scene.compute_closest_points(o3d.core.Tensor(centre.astype(np.float32)))
         old = vertices[movable].copy()
         vertices[movable] = target["points"].numpy()
-        cos = facing(scene, vertices, faces[around])
-        if int(np.sum(cos < 0)) >= before:
-            vertices[movable] = old
+        # Keep the moves whose faces got no worse and none squeezed to nothing: per
+        # vertex, the faces around it that oppose the surface, before and after.
+        for _ in range(3):
+            cos = facing(scene, vertices, faces[around])
+            tri = vertices[faces[around]]
+            area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+            worse = np.zeros(len(vertices))
+            np.add.at(
+                worse,
+                faces[around].ravel(),
+                np.repeat((cos < 0).astype(float) - (cos_before < 0), 3),
+            )
+            np.add.at(
+                worse, faces[around].ravel(), np.repeat(np.where(area <= smallest, 1e6, 0.0), 3)
+            )
+            undo = worse[movable] > 0
+            if not np.any(undo & np.any(vertices[movable] != old, axis=1)):
+                break
+            vertices[movable[undo]] = old[undo]
+        kept = np.any(vertices[movable] != old, axis=1)
+        if not np.any(kept):
             break
-        moved.update(movable.tolist())
-        bad = around[cos < 0]
+        moved.update(movable[kept].tolist())
+        bad = around[facing(scene, vertices, faces[around]) < 0]
         if len(bad) == 0:
             break
     return len(moved)

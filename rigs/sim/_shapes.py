@@ -277,7 +277,7 @@ def _leaf(num_triangles: int) -> tuple[np.ndarray, np.ndarray]:
     p = d / scale[:, None]
     x, y, z = 0.3 * p[:, 0], 0.015 * p[:, 1], 0.5 * p[:, 2]
     x = x * (1.0 + 0.35 * z)  # wider above the middle, like a leaf
-    y = y + 0.6 * x**2 + 0.15 * z**2  # cupped across and bent along
+    y = y + 1.5 * x**2 + 0.3 * z**2 + 0.4 * x * z  # curled across, bent along, twisted
     return np.stack([x, y, z], 1), faces
 
 

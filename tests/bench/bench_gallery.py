@@ -6,13 +6,15 @@ photo held out) and render (the held-out views), each stage on the one before's 
 Per stage it writes its seconds and its error against the simulator's truth:
 
 - register: each scan's pose relative to the anchor against the true one, the largest
-  rotation (degrees) and shift at the scan's samples (mm);
+  rotation (degrees) and shift at the scan's samples (mm); for the torus after each
+  scan's best turn about its axis of symmetry, which no overlap fixes;
 - merge: the merged surface against the true one (through the anchor's frame), median
   and 90th percentile (mm) over what the scans saw (vertices within one voxel of a
   sample), and the part of the area that no scan saw and the merge filled;
 - basemesh: finest faces within 60 degrees of the merged surface's normals, and flipped;
 - cameras: photos registered, median rotation (degrees) and centre (mm) error in the
-  merged mesh's frame, median reprojection RMS (px);
+  merged mesh's frame (the torus's after the photos' best common turn about its axis),
+  median reprojection RMS (px);
 - estimate: held-out PSNR over the rendered object pixels (the report's), against the
   noise-free truth too;
 - render: over the held-out views, the coverage (true object pixels the render draws)
@@ -20,8 +22,8 @@ Per stage it writes its seconds and its error against the simulator's truth:
   the render misses counts as error).
 
 Sizes: ``default`` is ``rigs/sim.toml`` (120 photos at 640 x 480, ten 320 x 240 scans,
-K0 of 1000 faces, r = 4); ``half`` has half the photos, a quarter of the scan samples
-(160 x 120) and K0 of 500 faces. From the two, each stage's exponent of its time against
+K0 of 1000 faces, r = 4); ``half`` has half the photos, half the scan samples
+(226 x 170) and K0 of 500 faces. From the two, each stage's exponent of its time against
 its input's size: photos (capture, cameras), scan samples (register, merge), merged faces
 (basemesh), photos used times grid points (estimate), pixels drawn (render).
 
@@ -41,7 +43,7 @@ import numpy as np
 
 SIZES = {
     "default": ({}, 1000),
-    "half": ({"num_shots": "60", "grid_cols": "160", "grid_rows": "120"}, 500),
+    "half": ({"num_shots": "60", "grid_cols": "226", "grid_rows": "170"}, 500),
 }
 STAGES = ["capture", "register", "merge", "basemesh", "cameras", "estimate", "render"]
 
@@ -57,17 +59,40 @@ def _truth_of(session):
     return registration, truth, _anchor_correction(registration, truth)
 
 
-def _register_errors(session) -> dict:
+# Objects with an axis of symmetry (the true frame's z through the bounding box's centre):
+# no scan or photo can fix a turn about it, so errors are read after the best such turn.
+SYMMETRIC = {"torus"}
+
+
+def _true_axis(session) -> np.ndarray:
+    """The true mesh's bounding-box centre (3,): its axis of symmetry runs along z."""
+    from rigs._ply import read_mesh
+
+    vertices, _ = read_mesh(session.path("ground_truth/mesh.ply"))
+    return (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+
+
+def _about_axis(estimate: np.ndarray, truth: np.ndarray, centre) -> np.ndarray:
+    """``estimate`` (n, 4, 4), true frame, after the best turn about the symmetry axis."""
+    from tests.bench.bench_cameras_turntable import turn_about_axis
+
+    return turn_about_axis(estimate, truth, centre, np.array([0.0, 0.0, 1.0]))[1]
+
+
+def _register_errors(session, symmetric: bool = False) -> dict:
     from rigs import rotation_angle_deg
     from rigs._ply import read_ply
 
     registration, truth, correction = _truth_of(session)
+    centre = _true_axis(session) if symmetric else None
     rotation, shift = [], []
     for entry in registration["scans"]:
         if entry.get("world_from_scan") is None or entry["file"] == registration["anchor"]:
             continue
         estimate = correction @ np.array(entry["world_from_scan"])
         true = truth[entry["file"]]
+        if symmetric:  # each scan may slide about the axis on its own
+            estimate = _about_axis(estimate[None], true[None], centre)[0]
         centroid = read_ply(session.path(entry["file"])).vertices.mean(axis=0)
         error = estimate - true
         shift.append(1000 * float(np.linalg.norm(error[:3, :3] @ centroid + error[:3, 3])))
@@ -97,13 +122,22 @@ def _merge_errors(session, summary: dict) -> dict:
     }
 
 
-def _camera_errors(session) -> dict:
+def _camera_errors(session, symmetric: bool = False) -> dict:
     from tests.bench.bench_cameras import _errors, _mesh_fit_correction
 
     _, _, correction = _truth_of(session)
     mesh_fit, _ = _mesh_fit_correction(session, correction)
     solved = json.loads(session.path("reconstruct/cameras.json").read_text())
     truth = json.loads(session.path("ground_truth/cameras.json").read_text())
+    if symmetric:  # the photos together, after their best common turn about the axis
+        true = {s["index"]: np.asarray(s["world_from_cam"]) for s in truth["shots"]}
+        ok = [s for s in solved["shots"] if s["world_from_cam"] is not None]
+        estimate = np.array([mesh_fit @ np.asarray(s["world_from_cam"]) for s in ok])
+        turned = _about_axis(estimate, np.array([true[s["index"]] for s in ok]),
+                             _true_axis(session))  # fmt: skip
+        for s, pose in zip(ok, turned, strict=True):
+            s["world_from_cam"] = pose.tolist()
+        mesh_fit = np.eye(4)
     e = _errors(solved, truth, mesh_fit)
     return {
         "registered": e["registered"],
@@ -212,7 +246,8 @@ def _chain(folder: Path, name: str, size: str, out: Path) -> list[dict]:
     rows["capture"] = {"n": capture["summary"]["num_shots"]}
     run_register(session, force=True)
     samples = sum(len(s.points_scan) for s in load_scans(session))
-    rows["register"] = {"n": samples, **_register_errors(session)}
+    symmetric = name in SYMMETRIC
+    rows["register"] = {"n": samples, **_register_errors(session, symmetric)}
     merge = run_merge(session, force=True).summary
     rows["merge"] = {"n": samples, **_merge_errors(session, merge)}
     basemesh = run_basemesh(session, base_faces=base_faces, force=True).summary
@@ -223,7 +258,7 @@ def _chain(folder: Path, name: str, size: str, out: Path) -> list[dict]:
         "flipped_faces": basemesh["flipped_faces"],
     }
     run_cameras(session, force=True)
-    rows["cameras"] = {"n": rows["capture"]["n"], **_camera_errors(session)}
+    rows["cameras"] = {"n": rows["capture"]["n"], **_camera_errors(session, symmetric)}
     result = run_estimate(session, method="pfa", force=True)
     report = json.loads(session.path(result.outputs[-1]).read_text())
     rows["estimate"] = {
@@ -246,6 +281,7 @@ def _chain(folder: Path, name: str, size: str, out: Path) -> list[dict]:
         seconds = render_s if stage == "render" else _seconds(session, record)
         out_rows.append({"object": name, "size": size, "stage": stage, "seconds": seconds,
                          **rows[stage]})  # fmt: skip
+    (folder / "rows.json").write_text(json.dumps(out_rows, indent=1) + "\n")
     return out_rows
 
 
@@ -312,7 +348,6 @@ def run(out: Path, names: list[str] | None = None, sizes: list[str] | None = Non
     from tests.bench.bench_estimate import _csv
     from tests.gallery import GALLERY
 
-    rows = []
     for name in names or list(GALLERY):
         for size in sizes or list(SIZES):
             started = time.perf_counter()
@@ -321,7 +356,15 @@ def run(out: Path, names: list[str] | None = None, sizes: list[str] | None = Non
             for r in stage_rows:
                 shown = {k: v for k, v in r.items() if k not in ("object", "size")}
                 print("  " + " | ".join(f"{k} {v}" for k, v in shown.items()), flush=True)
-            rows += stage_rows
+    # The tables take every object and size measured so far (a run of some of them
+    # keeps the others' rows, written by the same code or not: see each folder's
+    # rows.json and the run's fingerprint in gallery.json).
+    rows = []
+    for name in GALLERY:
+        for size in SIZES:
+            saved = out / "work" / "gallery" / f"{name}-{size}" / "rows.json"
+            if saved.is_file():
+                rows += json.loads(saved.read_text())
     exponents = _exponents(rows)
     keys = list(dict.fromkeys(k for r in rows for k in r))
     _csv(out / "gallery.csv", [{k: r.get(k, "") for k in keys} for r in rows])
