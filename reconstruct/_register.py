@@ -780,9 +780,9 @@ def _retry_failed(prepared, poses, priors, failed, spacing, schedule, margin, op
     tried, and it was refused with 28 % of its points in space the slid scans saw
     through; against the refined poses it fits from its prior with 0.1 %. The test is the
     join's: fitness at least ``min_fitness`` and at most ``max_free_space`` seen
-    through. From the prior only: a second RANSAC draw has nothing to keep it near the
-    prior (on the simulated torus it turned a scan 127 degrees about the axis, which no
-    overlap can see)."""
+    through. From the prior only: where the rounds' FPFH + RANSAC found nothing, a
+    second draw against the same surface has no better chance, and nothing keeps it near
+    the prior."""
     joined = []
     for i in failed:
         placed = sorted(poses)
@@ -906,9 +906,11 @@ def _normal_equations(
     over the free poses (``column``: scan -> first of its 6 columns, omega then shift);
     ``shape``: point-to-plane with the wide windows' normals (the conditioning test);
     ``power``: residuals weighted by the pair's confidences to that power
-    (``RegistrationOptions.fine_weight_power``; not in the conditioning test)."""
+    (``RegistrationOptions.fine_weight_power``; not in the conditioning test). Also
+    returns how many residual rows went in."""
     h = np.zeros((6 * len(column), 6 * len(column)))
     b = np.zeros(6 * len(column))
+    count = 0
     for i, j in pairs:
         for s, t in ((i, j), (j, i)):
             src, tgt = prepared[s], prepared[t]
@@ -945,6 +947,7 @@ def _normal_equations(
                 res = res * np.sqrt(weight)[:, None]
             jtj = np.einsum("nki,nkj->ij", jac, jac)
             jtr = np.einsum("nki,nk->i", jac, res)
+            count += res.size
             # The residual moves with s's pose (+) and against t's (-).
             for u, sign_u in ((s, 1.0), (t, -1.0)):
                 if u not in column:
@@ -955,7 +958,7 @@ def _normal_equations(
                     if v in column:
                         cv = column[v]
                         h[cu : cu + 6, cv : cv + 6] += sign_u * sign_v * jtj
-    return h, b
+    return h, b, count
 
 
 @dataclass(frozen=True)
@@ -1094,7 +1097,7 @@ def _refine_jointly(
     plane = options.fine_method == "point-to-plane"
     # Which directions the geometry fixes, from the wide windows' normals at the
     # join's poses (a pose moves little from here on).
-    h, _ = _normal_equations(
+    h, _, _ = _normal_equations(
         prepared, pairs, poses, column, centre, options.fine_schedule[0] * spacing, plane, True
     )
     cond = _conditioning(h, radius, options.min_constraint)
@@ -1114,7 +1117,7 @@ def _refine_jointly(
         strong /= cond.scale[:, None]
     for step in options.fine_schedule:
         for _ in range(options.fine_iterations):
-            h, b = _normal_equations(
+            h, b, count = _normal_equations(
                 prepared, pairs, poses, column, centre, step * spacing, plane,
                 power=options.fine_weight_power,
             )  # fmt: skip
@@ -1135,7 +1138,14 @@ def _refine_jointly(
                 largest = max(largest, 0.1 * np.linalg.norm(omega), np.linalg.norm(shift))
             # Partners change between steps, so the steps do not shrink to nothing; at a
             # hundredth of a sample spacing (10 cm lever for rotations) they are noise.
-            if largest < 0.01 * spacing:
+            # So are steps that move the residuals by a thousandth of a spacing (RMS,
+            # from the normal equations), however far they turn the poses: a slide along
+            # a direction the overlaps hardly fix. The simulated torus slid about its
+            # axis for all 60 iterations (79 s; now 13 s, the same poses within 0.002
+            # degrees after the turn about the axis); the blob's worst scan ends 0.005
+            # degrees from where the 60 iterations took it (0.090 against 0.085).
+            moved = float(np.sqrt(max(delta @ h @ delta, 0.0) / max(count, 1)))
+            if largest < 0.01 * spacing or moved < 0.001 * spacing:
                 break
     return poses, _describe_weak(cond, free, centre, options.min_constraint)
 

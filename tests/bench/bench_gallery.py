@@ -97,7 +97,7 @@ def _register_errors(session, symmetric: bool = False) -> dict:
         error = estimate - true
         shift.append(1000 * float(np.linalg.norm(error[:3, :3] @ centroid + error[:3, 3])))
         rotation.append(rotation_angle_deg(estimate, true))
-    placed = sum(e["status"] == "ok" for e in registration["scans"])
+    placed = sum(e.get("world_from_scan") is not None for e in registration["scans"])
     return {
         "scans_placed": f"{placed}/{len(registration['scans'])}",
         "max_rotation_deg": round(max(rotation), 4),
