@@ -10,7 +10,7 @@ default gantry), so that each object goes through the same rig, photos and scans
   chin, holes in its base where the scanner never saw;
 - ``cup``: a deep concavity, its floor seen only from high up;
 - ``leaf``: a thin, bent part (3.6 mm thick at 0.12 m), both sides seen;
-- ``bumpy``: fine surface detail, 600 bumps of 1.5 mm on an ellipsoid.
+- ``bumpy``: fine surface detail, the blob with 600 bumps of 1.5 mm.
 
 The materials differ too (glossy glaze, textures a feature matcher can hold on to, or
 not), each within what the simulator's renderer models.

@@ -307,8 +307,8 @@ def make_shape(name: str, *, size_m: float, num_triangles: int) -> tuple[np.ndar
     ----------
     name : {"blob", "torus", "sphere", "cup", "leaf", "bumpy"}
         ``cup``: a deep concavity (an oval mug with a lip and a handle); ``leaf``: a thin
-        part seen from both sides; ``bumpy``: fine surface detail (600 bumps of 3 % of
-        its radius).
+        part seen from both sides; ``bumpy``: fine surface detail (the blob with 600
+        bumps of 3 % of its radius).
     size_m : float
         Largest bounding-box extent.
     num_triangles : int
@@ -328,8 +328,10 @@ def make_shape(name: str, *, size_m: float, num_triangles: int) -> tuple[np.ndar
             scaled = directions * _blob_radius(directions)[:, None]
             vertices = scaled * np.array([1.0, 0.78, 0.68])
         elif name == "bumpy":
-            # Squashed and stretched so that its bumps are not all alike to registration.
-            vertices = directions * _bumpy_radius(directions)[:, None] * np.array([1.0, 0.8, 0.7])
+            # The blob's body, bumps on it: on a plain ellipsoid, whose half turns map its
+            # bumps nearly onto one another, one scan registered 177 degrees off.
+            radius = _blob_radius(directions) + _bumpy_radius(directions) - 1.0
+            vertices = directions * radius[:, None] * np.array([1.0, 0.78, 0.68])
         else:
             vertices = directions
     elif name == "torus":
