@@ -254,6 +254,28 @@ def _harmonic(known: np.ndarray, unknown: np.ndarray, outside: float) -> np.ndar
     return solution
 
 
+# The grid's size at most (its arrays take some 30 bytes a voxel): a scan placed far off
+# by its registration spanned a leaf's grid over 11 m, 59 billion voxels.
+MAX_VOXELS = 4e8
+
+
+def _too_big(scans, world_points, shape, voxel: float) -> str:
+    """Why the grid would be too big, naming the scan farthest from the others."""
+    centres = np.array([p.mean(axis=0) for p in world_points])
+    middle = np.median(centres, axis=0)
+    far = int(np.argmax(np.linalg.norm(centres - middle, axis=1)))
+    extent = np.ptp(np.vstack([p.min(axis=0) for p in world_points] +
+                              [p.max(axis=0) for p in world_points]), axis=0)  # fmt: skip
+    return (
+        f"merge: the scans span {extent[0]:.3g} x {extent[1]:.3g} x {extent[2]:.3g} m, "
+        f"{np.prod(np.asarray(shape, float)):.3g} voxels of {1000 * voxel:.3g} mm, more than "
+        f"{MAX_VOXELS:.0e}; {scans[far].name} lies "
+        f"{np.linalg.norm(centres[far] - middle):.3g} m from the others' centre (a pose its "
+        "registration got wrong? see reconstruct/registration.json), or the voxel is too "
+        "small for the object (--voxel-mm)"
+    )
+
+
 def merge_scans(
     scans: Sequence[RangeGrid],
     world_from_scans: Sequence[np.ndarray],
@@ -304,6 +326,8 @@ def merge_scans(
     lo = np.min([p.min(axis=0) for p in world_points], axis=0) - 2 * trunc
     hi = np.max([p.max(axis=0) for p in world_points], axis=0) + 2 * trunc
     shape = tuple(np.ceil((hi - lo) / voxel).astype(int) + 1)
+    if float(np.prod(np.asarray(shape, float))) > MAX_VOXELS:
+        raise ReconstructError(_too_big(scans, world_points, shape, voxel))
     sum_wd = np.zeros(shape, np.float32)
     sum_w = np.zeros(shape, np.float32)
     steps = np.arange(-truncation_voxels, truncation_voxels + 0.5, 0.5) * voxel

@@ -225,12 +225,9 @@ def _seconds(session, stage: str) -> float:
 
 
 def _chain(folder: Path, name: str, size: str, out: Path) -> list[dict]:
-    """The whole chain on one object at one size: a row per stage."""
+    """The whole chain on one object at one size: a row per stage. A stage that fails
+    ends the chain with a row holding its error (a result, not a crash of the bench)."""
     from capture import CaptureOptions, Session, run_capture
-    from estimate import run_estimate
-    from reconstruct import load_scans
-    from reconstruct._stages import run_basemesh, run_cameras, run_merge, run_register
-    from render._views import ViewSpec, render_session
     from rigs import load_rig
     from tests.gallery import gallery_rig
 
@@ -241,54 +238,96 @@ def _chain(folder: Path, name: str, size: str, out: Path) -> list[dict]:
         rig = gallery_rig(folder / "rigs", name, **overrides)
         run_capture(path, load_rig(rig), CaptureOptions())
     session = Session.open(path)
-    rows = {}
     capture = json.loads(session.path("session.json").read_text())["stages"]["capture"]
-    rows["capture"] = {"n": capture["summary"]["num_shots"]}
-    run_register(session, force=True)
-    samples = sum(len(s.points_scan) for s in load_scans(session))
-    symmetric = name in SYMMETRIC
-    rows["register"] = {"n": samples, **_register_errors(session, symmetric)}
-    merge = run_merge(session, force=True).summary
-    rows["merge"] = {"n": samples, **_merge_errors(session, merge)}
-    basemesh = run_basemesh(session, base_faces=base_faces, force=True).summary
-    rows["basemesh"] = {
-        "n": merge["faces"],
-        "finest_faces": basemesh["finest_faces"],
-        "normals_within_pct": basemesh["normals_within_pct"],
-        "flipped_faces": basemesh["flipped_faces"],
-    }
-    run_cameras(session, force=True)
-    rows["cameras"] = {"n": rows["capture"]["n"], **_camera_errors(session, symmetric)}
-    result = run_estimate(session, method="pfa", force=True)
-    report = json.loads(session.path(result.outputs[-1]).read_text())
-    rows["estimate"] = {
-        "n": report["num_photos_used"] * report["num_grid_points"],
-        "grid_points": report["num_grid_points"],
-        "psnr_heldout_db": report["psnr_heldout_db"],
-        "psnr_truth_db": report["psnr_truth_db"],
-        "unseen_points": report["points"]["unseen"],
-    }
-    run = result.outputs[-1].split("/")[1]
-    t0 = time.perf_counter()
-    rendered = render_session(session, ViewSpec(heldout=True), run=run)
-    render_s = round(time.perf_counter() - t0, 1)
-    pixels = sum(int(np.prod(rendered["size"])) for _ in rendered["images"])
-    picture = out / f"gallery-{name}.png" if size == "default" else None
-    rows["render"] = {"n": pixels, **_render_errors(session, run, picture)}
-    out_rows = []
-    for stage in STAGES:
-        record = f"estimate:{run}" if stage == "estimate" else stage
-        seconds = render_s if stage == "render" else _seconds(session, record)
-        out_rows.append({"object": name, "size": size, "stage": stage, "seconds": seconds,
-                         **rows[stage]})  # fmt: skip
+    rows = {"capture": {"n": capture["summary"]["num_shots"]}}
+    seconds = {"capture": round(float(capture["seconds"]), 1)}
+    context = {"session": session, "name": name, "size": size, "out": out,
+               "base_faces": base_faces, "symmetric": name in SYMMETRIC}  # fmt: skip
+    failed = None
+    for stage in STAGES[1:]:
+        t0 = time.perf_counter()
+        try:
+            rows[stage] = _STAGE_RUNS[stage](context)
+        except Exception as exc:  # noqa: BLE001 - a stage that fails is this row's result
+            failed = {"stage": stage, "seconds": round(time.perf_counter() - t0, 1),
+                      "error": f"{type(exc).__name__}: {exc}"[:300]}  # fmt: skip
+            break
+        record = f"estimate:{context['run']}" if stage == "estimate" else stage
+        seconds[stage] = context.pop("render_s") if stage == "render" else _seconds(session, record)
+    out_rows = [{"object": name, "size": size, "stage": stage, "seconds": seconds[stage],
+                 **rows[stage]} for stage in rows]  # fmt: skip
+    if failed is not None:
+        out_rows.append({"object": name, "size": size, **failed})
     (folder / "rows.json").write_text(json.dumps(out_rows, indent=1) + "\n")
     return out_rows
+
+
+def _register(c: dict) -> dict:
+    from reconstruct import load_scans
+    from reconstruct._stages import run_register
+
+    run_register(c["session"], force=True)
+    c["samples"] = sum(len(s.points_scan) for s in load_scans(c["session"]))
+    return {"n": c["samples"], **_register_errors(c["session"], c["symmetric"])}
+
+
+def _merge(c: dict) -> dict:
+    from reconstruct._stages import run_merge
+
+    c["merge"] = run_merge(c["session"], force=True).summary
+    return {"n": c["samples"], **_merge_errors(c["session"], c["merge"])}
+
+
+def _basemesh(c: dict) -> dict:
+    from reconstruct._stages import run_basemesh
+
+    basemesh = run_basemesh(c["session"], base_faces=c["base_faces"], force=True).summary
+    return {"n": c["merge"]["faces"], "finest_faces": basemesh["finest_faces"],
+            "normals_within_pct": basemesh["normals_within_pct"],
+            "flipped_faces": basemesh["flipped_faces"]}  # fmt: skip
+
+
+def _cameras(c: dict) -> dict:
+    from reconstruct._stages import run_cameras
+
+    run_cameras(c["session"], force=True)
+    shots = json.loads(c["session"].path("session.json").read_text())
+    photos = shots["stages"]["capture"]["summary"]["num_shots"]
+    return {"n": photos, **_camera_errors(c["session"], c["symmetric"])}
+
+
+def _estimate(c: dict) -> dict:
+    from estimate import run_estimate
+
+    result = run_estimate(c["session"], method="pfa", force=True)
+    report = json.loads(c["session"].path(result.outputs[-1]).read_text())
+    c["run"] = result.outputs[-1].split("/")[1]
+    return {"n": report["num_photos_used"] * report["num_grid_points"],
+            "grid_points": report["num_grid_points"],
+            "psnr_heldout_db": report["psnr_heldout_db"],
+            "psnr_truth_db": report["psnr_truth_db"],
+            "unseen_points": report["points"]["unseen"]}  # fmt: skip
+
+
+def _render(c: dict) -> dict:
+    from render._views import ViewSpec, render_session
+
+    t0 = time.perf_counter()
+    rendered = render_session(c["session"], ViewSpec(heldout=True), run=c["run"])
+    c["render_s"] = round(time.perf_counter() - t0, 1)
+    pixels = sum(int(np.prod(rendered["size"])) for _ in rendered["images"])
+    picture = c["out"] / f"gallery-{c['name']}.png" if c["size"] == "default" else None
+    return {"n": pixels, **_render_errors(c["session"], c["run"], picture)}
+
+
+_STAGE_RUNS = {"register": _register, "merge": _merge, "basemesh": _basemesh,
+               "cameras": _cameras, "estimate": _estimate, "render": _render}  # fmt: skip
 
 
 def _exponents(rows: list[dict]) -> list[dict]:
     """Per object and stage: log(t_default / t_half) / log(n_default / n_half)."""
     out = []
-    by = {(r["object"], r["size"], r["stage"]): r for r in rows}
+    by = {(r["object"], r["size"], r["stage"]): r for r in rows if "error" not in r}
     for (name, size, stage), big in by.items():
         small = by.get((name, "half", stage))
         if size != "default" or small is None:
@@ -319,6 +358,8 @@ def _markdown(rows: list[dict], exponents: list[dict]) -> str:
         r = get.get((name, stage))
         if r is None:
             return "-"
+        if "error" in r:
+            return f"**failed** after {r['seconds']} s: {r['error'][:160]}"
         ratio = r["seconds"] / max(blob.get(stage, r["seconds"]), 0.05)
         figures = {
             "capture": "",

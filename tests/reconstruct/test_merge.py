@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from skimage.measure import marching_cubes
 
 from reconstruct._merge import _band_voxels, cube_mask
@@ -140,3 +141,22 @@ def test_band_voxels_are_the_samples_and_their_face_neighbours_once_in_order():
     assert got.dtype == np.int64
     np.testing.assert_array_equal(got, want)
     assert _band_voxels(np.zeros((0, 3), np.int64), shape).shape == (0, 3)
+
+
+def test_a_scan_placed_far_off_is_named_instead_of_filling_the_memory():
+    """Three scans of a plane, one of them 17 m away (a registration gone wrong): the grid
+    would take a trillion voxels; the error names the far scan."""
+    from reconstruct import ReconstructError
+    from reconstruct._merge import merge_scans
+    from reconstruct._scans import RangeGrid
+
+    ij = np.stack(np.meshgrid(np.arange(40), np.arange(30), indexing="ij"), -1).reshape(-1, 2)
+    points = np.concatenate([ij * 0.001, np.full((len(ij), 1), 0.4)], 1)
+    scans = [
+        RangeGrid(f"capture/scans/00{k}.ply", points, np.arange(len(points)), (30, 40), None)
+        for k in range(3)
+    ]
+    far = np.eye(4)
+    far[:3, 3] = [10.0, 10.0, 10.0]
+    with pytest.raises(ReconstructError, match=r"capture/scans/002.ply lies 17.3 m from"):
+        merge_scans(scans, [np.eye(4), np.eye(4), far])
