@@ -756,6 +756,14 @@ def register_scans(
         others = [j for j in placed if j != i]
         union = _union([prepared[j].fine for j in others], [refined[j] for j in others])
         ev = _reg.evaluate_registration(prepared[i].fine, union, 2 * spacing, refined[i])
+        if i != anchor and ev.fitness < options.min_fitness:
+            # The joint fit can carry a pose the overlaps barely hold far away (the
+            # simulated leaf's top view: 5.8 m, fitness 0): never report it placed.
+            results.append(ScanPose(scans[i].name, None, float(ev.fitness), float("nan"),
+                                    f"failed: after the joint fit only {ev.fitness:.0%} of it "
+                                    f"lies within {2000 * spacing:.1f} mm of the other scans "
+                                    f"(minimum {options.min_fitness:.0%})", how[i]))  # fmt: skip
+            continue
         results.append(
             ScanPose(
                 scans[i].name,

@@ -200,3 +200,25 @@ def test_the_re_check_replaces_only_a_contradicted_pose(seed13_scans):
     poses[2] = turn @ truth[2]
     assert _recheck_placements(*args) == [2]
     assert rotation_angle_deg(poses[2], truth[2]) <= 0.5
+
+
+def test_a_pose_the_joint_fit_carried_away_is_reported_failed(registered, monkeypatch):
+    """If the joint fit leaves a scan where it overlaps nothing (the simulated leaf's top
+    view ended 5.8 m away with fitness 0), the scan is failed, not placed."""
+    import reconstruct._register as register
+    from reconstruct import load_scans
+
+    session = registered[0]
+    joint = register._refine_jointly
+
+    def carried_away(prepared, placed, poses, *args):
+        refined, ill_posed = joint(prepared, placed, poses, *args)
+        refined[3] = refined[3].copy()
+        refined[3][:3, 3] += [2.0, 5.0, 1.0]
+        return refined, ill_posed
+
+    monkeypatch.setattr(register, "_refine_jointly", carried_away)
+    results = register.register_scans(load_scans(session), anchor=0)
+    assert results[3].world_from_scan is None
+    assert results[3].status.startswith("failed: after the joint fit only 0% of it")
+    assert all(r.world_from_scan is not None for k, r in enumerate(results) if k != 3)
