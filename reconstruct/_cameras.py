@@ -60,6 +60,7 @@ __all__ = [
     "PoseUncertainty",
     "RefineOptions",
     "RefineResult",
+    "OutlineCheck",
     "coarse_placement",
     "neighbour_pairs",
     "platform_tracks",
@@ -458,6 +459,61 @@ def _icp_point_to_plane(
     return transform
 
 
+@dataclass(frozen=True)
+class OutlineCheck:
+    """The photos' backgrounds, to rule out placements that put the mesh onto them.
+
+    A shape nearly symmetric about the rig's axis (a mug: its body is, its handle is
+    not) gives the triangulated features the same fit at any yaw; on the simulated cup
+    at 480 x 360 the coarse placement chose the handle's mirror image, 179.5 degrees
+    off, and no refinement comes back from there. The handle's outline does tell.
+
+    Attributes
+    ----------
+    background : (n, h, w) bool
+        Pixels well clear of the object and the platform in each photo (dark backdrop,
+        eroded so that a few pixels of prior pose error do not count against a start).
+    rig_from_cams : (n, 4, 4)
+        The photos' prior poses in the rig frame.
+    intrinsics : CameraIntrinsics
+    """
+
+    background: np.ndarray
+    rig_from_cams: np.ndarray
+    intrinsics: CameraIntrinsics
+
+    @classmethod
+    def from_photos(cls, grey, rig_from_cams, intrinsics, *, level=0, margin_px=3,
+                    max_photos=12) -> OutlineCheck:  # fmt: skip
+        """From grey photos (n, h, w), ``max_photos`` of them evenly spread."""
+        import cv2
+
+        pick = np.unique(np.linspace(0, len(grey) - 1, min(max_photos, len(grey))).astype(int))
+        kernel = np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8)
+        background = np.array(
+            [
+                cv2.erode((np.asarray(grey[k]) <= level).astype(np.uint8), kernel) > 0 for k in pick
+            ]  # fmt: skip
+        )
+        return cls(background, np.asarray(rig_from_cams, float)[pick], intrinsics)
+
+    def misfit(self, world_from_rig: np.ndarray, points_world: np.ndarray) -> float:
+        """Fraction of the projections of ``points_world`` (m, 3), on the mesh, that fall
+        on background for the placement ``world_from_rig``; points behind a camera or off
+        its image do not count either way."""
+        h, w = self.background.shape[1:]
+        cam_from_world = _inv(world_from_rig @ self.rig_from_cams)
+        hits = total = 0
+        for mask, pose in zip(self.background, cam_from_world, strict=True):
+            cam = points_world @ pose[:3, :3].T + pose[:3, 3]
+            front = cam[:, 2] > 1e-6
+            uv = np.rint(self.intrinsics.project(cam[front])).astype(int)
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+            hits += int(mask[uv[inside, 1], uv[inside, 0]].sum())
+            total += int(inside.sum())
+        return hits / max(total, 1)
+
+
 def coarse_placement(
     points_rig: np.ndarray,
     surface: MeshSurface,
@@ -466,6 +522,8 @@ def coarse_placement(
     keep_starts: int = 3,
     coarse_points: int = 600,
     seed: int = 0,
+    outlines: OutlineCheck | None = None,
+    misfit_slack: float = 0.003,
 ) -> tuple[np.ndarray, float]:
     """``world_from_rig`` that puts triangulated points onto the mesh.
 
@@ -483,6 +541,10 @@ def coarse_placement(
     coarse_points : int
         The coarse ICP uses an even subsample of this many points (every k-th): it only
         has to find the basin, and it was 90 % of the placement's time on all of them.
+    outlines : OutlineCheck, optional
+        Starts whose mesh falls on the photos' background more than the best start's
+        does (by ``misfit_slack``, a fraction of the mesh's projected points) are dropped
+        before the fits are compared.
 
     Returns
     -------
@@ -517,6 +579,11 @@ def coarse_placement(
             transform = _icp_point_to_plane(coarse, target, normals, tree, distance, transform)
         fitness, rmse = score(transform)
         starts.append((-fitness, rmse, k, transform))
+    if outlines is not None:
+        probe = target[:: max(1, len(target) // 5000)]
+        misfits = [outlines.misfit(s[3], probe) for s in starts]
+        starts = [s for s, m in zip(starts, misfits, strict=True)
+                  if m <= min(misfits) + misfit_slack]  # fmt: skip
     refined = []
     # Sorted by fitness, then RMSE, then yaw index: a fixed order, so ties break alike
     # (max keeps the first of equals).

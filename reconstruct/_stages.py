@@ -552,6 +552,7 @@ def run_cameras(
 
     from ._cameras import (
         MeshSurface,
+        OutlineCheck,
         PoseModel,
         _inv,
         coarse_placement,
@@ -717,7 +718,12 @@ def run_cameras(
                     f"cameras: only {int(ok.sum())} triangulated points on the object; "
                     "cannot place it on the mesh"
                 )
-            world_from_rig, placement_fitness = coarse_placement(points[ok], surface)
+            check = None
+            if background_fraction(grey, background_level) >= ContourOptions().min_background:
+                check = OutlineCheck.from_photos(grey, priors, intrinsics, level=background_level)
+            world_from_rig, placement_fitness = coarse_placement(
+                points[ok], surface, outlines=check
+            )
         timings["placement_s"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
         if surface is None:

@@ -16,6 +16,7 @@ import pytest
 from capture._plan import fibonacci_zone
 from reconstruct._cameras import (
     MeshSurface,
+    OutlineCheck,
     PoseModel,
     RefineOptions,
     _inv,
@@ -115,6 +116,49 @@ def test_coarse_placement_finds_the_yaw(world, placement):
     # transform on every call), and the refinement carried that to 0.003 degrees.
     again, _ = coarse_placement(points, surface)
     np.testing.assert_array_equal(again, world_from_rig)
+
+
+def test_the_outlines_tell_a_mug_from_its_mirror_image():
+    """A mug's body fits its triangulated points equally at any yaw; only the handle,
+    which few features land on, breaks the tie (the simulated cup at 480 x 360 was placed
+    179.5 degrees off). The handle's outline against the background does it."""
+    import cv2
+
+    intrinsics = CameraIntrinsics(320, 240, 700.0, 700.0, 159.5, 119.5, (0, 0, 0, 0, 0))
+    kinematics = RigKinematics.from_config("gantry", load_rig(RIGS / "sim.toml").kinematics)
+    local, faces = make_shape("cup", size_m=0.1, num_triangles=20000)
+    local = local + np.array([0.0, 0.0, 0.005])  # on the platform
+    world = local @ TRUE_PLACEMENT[:3, :3].T + TRUE_PLACEMENT[:3, 3]
+    surface = MeshSurface(world, faces)
+    azimuth, elevation = fibonacci_zone(24, np.radians(5), np.radians(60))
+    rig_from_cams = np.stack([kinematics.rig_from_cam(a, e) for a, e in
+                              np.degrees(np.stack([azimuth, elevation], 1))])  # fmt: skip
+    dense = np.asarray(surface.sample(300_000, seed=1).points)
+    grey = np.zeros((len(rig_from_cams), 240, 320), np.uint8)
+    for image, cam_from_world in zip(grey, _inv(TRUE_PLACEMENT @ rig_from_cams), strict=True):
+        uv = np.rint(intrinsics.project(dense @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]))
+        uv = uv.astype(int)
+        inside = np.all((uv >= 0) & (uv < [320, 240]), axis=1)
+        image[uv[inside, 1], uv[inside, 0]] = 200
+        image[:] = cv2.dilate(image, np.ones((3, 3), np.uint8))
+    check = OutlineCheck.from_photos(grey, rig_from_cams, intrinsics)
+    # The points features give: on the body (the handle is at local x < -0.037 m).
+    rng = np.random.default_rng(0)
+    samples = np.asarray(surface.sample(3000, seed=2).points)
+    in_local = (samples - TRUE_PLACEMENT[:3, 3]) @ TRUE_PLACEMENT[:3, :3]
+    body = samples[in_local[:, 0] > -0.036] + rng.normal(0, 0.0002, (1, 3))
+    points_rig = (body - TRUE_PLACEMENT[:3, 3]) @ TRUE_PLACEMENT[:3, :3]
+    # The mirror image: half a turn about the body's axis (local x = 0.003 m).
+    half = _transform(np.array([0, 0, np.pi]), np.zeros(3))
+    half[:3, 3] = np.array([0.003, 0, 0]) - half[:3, :3] @ np.array([0.003, 0, 0])
+    mirror = TRUE_PLACEMENT @ half
+    probe = np.asarray(surface.sample(5000, seed=3).points)
+    assert check.misfit(TRUE_PLACEMENT, probe) < 0.001
+    assert check.misfit(mirror, probe) > 0.003
+    found, fitness = coarse_placement(points_rig, surface, outlines=check)
+    assert fitness > 0.9
+    assert rotation_angle_deg(found, TRUE_PLACEMENT) < 1.0
+    assert np.linalg.norm(found[:3, 3] - TRUE_PLACEMENT[:3, 3]) < 0.002
 
 
 def _refine_rig(world, world_from_rig):
