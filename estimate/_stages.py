@@ -62,6 +62,7 @@ from ._fit import (
 from ._gather import check_photos, default_depth_tolerance, depth_images, gather, load_photo
 from ._grid import finest_face_parameters, grid_points
 from ._lumisphere import EstimateError, LumisphereBasis
+from ._photograph import PHOTOGRAPH, encode_photograph, photograph_section_bytes
 from ._views import ViewRenderer, psnr_db, to_srgb8
 
 __all__ = ["run_estimate", "run_name"]
@@ -1005,6 +1006,9 @@ def run_estimate(
         bytes_color = field.color_bytes()
         bytes_geometry = int(sum(a.nbytes for a in geometry_arrays.values()) + field.normals.nbytes)
         bytes_faired = int(grid.num_points * values_per_point)
+        photograph = encode_photograph(field, geometry_arrays)
+        coded = photograph_section_bytes(photograph)
+        bytes_photos = int(sum(cameras[k][0].width * cameras[k][0].height * 3 for k in used))
         report = {
             "schema": 1,
             "method": method,
@@ -1023,6 +1027,13 @@ def run_estimate(
             "bytes_geometry": bytes_geometry,
             "bytes_faired": bytes_faired,
             "compression_ratio": round(bytes_faired / bytes_color, 2),
+            # The deliverable (estimate._photograph): its bytes on disk, split as coded,
+            # and against the 8-bit RGB photos the estimate used.
+            "file": PHOTOGRAPH,
+            "bytes_file": len(photograph),
+            "bytes_file_geometry": coded["geometry"],
+            "bytes_file_color": coded["color"],
+            "ratio_to_photos": round(bytes_photos / len(photograph), 1),
             "points": {
                 "fitted": int(len(fitted)),
                 "diffuse_median_only": int(np.sum(diffuse & (counts > 0))),
@@ -1049,6 +1060,7 @@ def run_estimate(
         atomic_write_files(
             [
                 (session.path(f"{out_dir}/slf.npz"), field.encode_npz(geometry_arrays)),
+                (session.path(f"{out_dir}/{PHOTOGRAPH}"), photograph),
                 (session.path(f"{out_dir}/report.json"), _report_bytes(report)),
             ]
         )
@@ -1063,12 +1075,14 @@ def run_estimate(
             "psnr_truth_db": report["psnr_truth_db"],
             "bytes_color": bytes_color,
             "compression_ratio": report["compression_ratio"],
+            "bytes_file": report["bytes_file"],
             "diffuse_points": report["points"]["diffuse_median_only"],
             "gather_cache": cache_state,
             "seconds": report["seconds"]["total_s"],
         }
         return StageOutput(
-            outputs=[f"{out_dir}/slf.npz", f"{out_dir}/report.json"], summary=summary
+            outputs=[f"{out_dir}/slf.npz", f"{out_dir}/{PHOTOGRAPH}", f"{out_dir}/report.json"],
+            summary=summary,
         )
 
     return run_stage(

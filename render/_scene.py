@@ -203,6 +203,12 @@ class SlfScene:
 
     @classmethod
     def load(cls, path: str | Path, occluders=()) -> SlfScene:
+        """From ``slf.npz`` or a ``photograph.slf`` container (by its suffix)."""
+        if str(path).endswith(".slf"):
+            from estimate._photograph import read_photograph
+
+            field, geometry = read_photograph(path)
+            return cls(field, geometry, occluders, path)
         field, geometry = read_slf_npz(path)
         return cls(field, geometry, occluders, path)
 
