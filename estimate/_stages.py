@@ -971,6 +971,7 @@ def run_estimate(
         if session.path("ground_truth/world.json").exists() and session.path("rig.toml").exists():
             world = _truth_camera(session)
         per_view, sq_photo, sq_truth, num_px, num_px_truth = [], 0.0, 0.0, 0, 0
+        outline = _OutlineScore()
         for k in held_idx:
             intrinsics, world_from_cam = cameras[k]
             view = renderer.render(field, basis, intrinsics, world_from_cam)
@@ -986,8 +987,10 @@ def run_estimate(
                 "rms": round(rms8, 3),
             }
             sq_photo += rms8**2 * mask.sum()
+            entry.update(outline.add("photo", view, rendered8, photo8, _photo_object(photo8, view)))
             if world is not None:
                 truth8, truth_mask = world(shot_indices[k], intrinsics)
+                entry.update(outline.add("truth", view, rendered8, photo8, truth_mask))
                 both = mask & truth_mask
                 psnr_t, _ = psnr_db(rendered8, truth8, both)
                 entry["psnr_truth_db"] = round(psnr_t, 3)
@@ -1023,6 +1026,9 @@ def run_estimate(
             "psnr_heldout_db": psnr_of(sq_photo / num_px) if num_px else None,
             "rms_heldout": round(float(np.sqrt(sq_photo / num_px)), 3) if num_px else None,
             "psnr_truth_db": psnr_of(sq_truth / num_px_truth) if num_px_truth else None,
+            # Over the photos' object (backdrop, less the platform) and, on simulated
+            # sessions, the true outline: a missing part of the object counts as error.
+            **outline.pooled(),
             "bytes_color": bytes_color,
             "bytes_geometry": bytes_geometry,
             "bytes_faired": bytes_faired,
@@ -1073,6 +1079,8 @@ def run_estimate(
             "heldout": report["num_photos_heldout"],
             "psnr_heldout_db": report["psnr_heldout_db"],
             "psnr_truth_db": report["psnr_truth_db"],
+            "coverage_pct": report.get("coverage_pct"),
+            "psnr_union_db": report.get("psnr_union_db"),
             "bytes_color": bytes_color,
             "compression_ratio": report["compression_ratio"],
             "bytes_file": report["bytes_file"],
@@ -1138,6 +1146,64 @@ def _heldout_photos(
         cos_limit = np.cos(np.radians(exclude_within_deg))
         excluded = np.any(dirs @ dirs[held].T > cos_limit, axis=1) & ~held
     return held, excluded
+
+
+# A photo's pixel at or below this grey level is backdrop (the simulated rigs' is 0;
+# reconstruct._contours.ContourOptions.background_level for the outline fitting).
+BACKGROUND_LEVEL = 0
+MIN_BACKGROUND = 0.05
+
+
+def _photo_object(photo8: np.ndarray, view) -> np.ndarray | None:
+    """The object's pixels in a photo (h, w) bool: brighter than the backdrop and not the
+    platform where the rendered occluders put it; None when the photo has too little
+    backdrop to tell (a lit background)."""
+    lit = photo8.max(axis=2) > BACKGROUND_LEVEL
+    if np.mean(~lit) < MIN_BACKGROUND:
+        return None
+    if view.occluder_mask is not None:
+        lit &= ~view.occluder_mask
+    return lit
+
+
+class _OutlineScore:
+    """Coverage (the reference object pixels the render draws) and PSNR against the photo
+    over the union of the reference and rendered object, both eroded by one pixel (a
+    pixel at the outline mixes object and backdrop); per view and pooled, for each kind
+    of reference ("photo": from the backdrop; "truth": the simulator's outline)."""
+
+    NAMES = {"photo": ("coverage_pct", "psnr_union_db"),
+             "truth": ("coverage_true_outline_pct", "psnr_union_true_outline_db")}  # fmt: skip
+
+    def __init__(self):
+        self.sums = {k: [0, 0, 0.0, 0] for k in self.NAMES}  # covered, reference, sq, union
+
+    def add(self, kind, view, rendered8, photo8, reference) -> dict:
+        if reference is None:
+            return {}
+        drawn = view.object_mask
+        union = _interior(drawn | reference)
+        covered, total = int(np.sum(drawn & reference)), int(reference.sum())
+        d = rendered8[union].astype(np.float64) - photo8[union].astype(np.float64)
+        sq, n = float(np.sum(d**2)) / 3.0, int(union.sum())
+        acc = self.sums[kind]
+        for i, value in enumerate((covered, total, sq, n)):
+            acc[i] += value
+        return self._figures(kind, covered, total, sq, n)
+
+    def _figures(self, kind, covered, total, sq, n) -> dict:
+        cov, psnr = self.NAMES[kind]
+        return {
+            cov: round(100.0 * covered / total, 2) if total else None,
+            psnr: round(float(10 * np.log10(255.0**2 / max(sq / n, 1e-12))), 3) if n else None,
+        }
+
+    def pooled(self) -> dict:
+        out = {}
+        for kind, acc in self.sums.items():
+            if acc[1] or acc[3]:
+                out.update(self._figures(kind, *acc))
+        return out
 
 
 def _interior(mask: np.ndarray) -> np.ndarray:

@@ -1,0 +1,61 @@
+"""The estimate report's coverage and union PSNR: an object pixel the render misses
+counts, against the photo's object (backdrop less the platform) and the true outline."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from estimate._stages import _OutlineScore, _photo_object
+from estimate._views import View
+
+
+def _view(mask, occluder=None):
+    h, w = mask.shape
+    return View(np.zeros((h, w, 3), np.float32), mask, np.full((h, w), -1), occluder)
+
+
+def test_a_part_the_render_misses_costs_coverage_and_psnr():
+    h, w = 60, 80
+    reference = np.zeros((h, w), bool)
+    reference[10:50, 10:70] = True
+    drawn = reference.copy()
+    drawn[30:50] = False  # the lower half of the object is not drawn
+    photo8 = np.zeros((h, w, 3), np.uint8)
+    photo8[reference] = 200
+    rendered8 = np.zeros_like(photo8)
+    rendered8[drawn] = 200  # perfect where drawn
+    score = _OutlineScore()
+    figures = score.add("photo", _view(drawn), rendered8, photo8, reference)
+    assert 45 < figures["coverage_pct"] < 55
+    # The missed half counts as 200 levels of error: about 10 log10(255^2 / (200^2 / 2)).
+    assert 4.0 < figures["psnr_union_db"] < 6.0
+    whole = _OutlineScore().add("photo", _view(reference), photo8, photo8, reference)
+    assert whole["coverage_pct"] == 100.0 and whole["psnr_union_db"] > 100
+    pooled = score.pooled()
+    assert pooled["coverage_pct"] == figures["coverage_pct"]
+
+
+def test_the_photos_object_leaves_out_the_platform_and_needs_a_backdrop():
+    photo8 = np.zeros((40, 40, 3), np.uint8)
+    photo8[5:20, 5:20] = 150  # the object
+    photo8[20:40] = 90  # the platform, lit
+    platform = np.zeros((40, 40), bool)
+    platform[20:40] = True
+    mask = _photo_object(photo8, _view(np.zeros((40, 40), bool), platform))
+    assert mask.sum() == 15 * 15 and mask[5:20, 5:20].all()
+    lit = np.full((40, 40, 3), 30, np.uint8)  # a lit backdrop: no outline to score
+    assert _photo_object(lit, _view(np.zeros((40, 40), bool))) is None
+
+
+def test_the_report_scores_the_union_on_a_simulated_session(small_pfa_estimate):
+    session, run = small_pfa_estimate
+    report = json.loads(session.path(f"estimate/{run}/report.json").read_text())
+    # True geometry: the render draws nearly all of the object, by either reference.
+    assert report["coverage_true_outline_pct"] > 97, report
+    assert report["coverage_pct"] > 95, report
+    # The union adds the outline's missed pixels to the rendered ones' error.
+    assert report["psnr_union_db"] <= report["psnr_heldout_db"] + 0.5, report
+    for view in report["views"]:
+        assert {"coverage_pct", "psnr_union_db", "coverage_true_outline_pct"} <= set(view)
