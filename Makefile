@@ -6,8 +6,9 @@ STAMP  := $(VENV)/.installed
 # Debian libraries the open3d wheel loads at import time.
 DEBS   := libusb-1.0-0 libgl1 libegl1 libgomp1
 # Debian packages only the tests need: headless Chromium for the slf-view browser test
-# (WebGL2 through its bundled SwiftShader, no GPU).
-TEST_DEBS := chromium
+# (WebGL2 through its bundled SwiftShader, no GPU); Node.js to run the page's reader of
+# photograph.slf against the Python one.
+TEST_DEBS := chromium nodejs
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 
 .PHONY: demo test test-heavy bench lint setup system-deps test-deps clean

@@ -49,6 +49,8 @@ from ._views import _report_of, find_slf
 __all__ = [
     "TEXTURE_WIDTH",
     "PageFrame",
+    "export_viewer",
+    "view_settings",
     "ViewerServer",
     "main",
     "pack_scene",
@@ -66,6 +68,7 @@ _STATIC_FILES = {
     "/": ("index.html", "text/html; charset=utf-8"),
     "/index.html": ("index.html", "text/html; charset=utf-8"),
     "/viewer.js": ("viewer.js", "text/javascript; charset=utf-8"),
+    "/photograph.js": ("photograph.js", "text/javascript; charset=utf-8"),
 }
 # texture format -> (numpy dtype, channels), as WebGL2 reads them (viewer.js FORMATS)
 _FORMATS = {
@@ -324,6 +327,77 @@ def session_payload(session: Session, run: str | None = None) -> tuple[dict, byt
     return header, blob, scene
 
 
+def view_settings(session: Session, run: str | None = None) -> tuple[dict, Path, SlfScene]:
+    """What the page needs beside ``photograph.slf`` to draw it (``slf.json`` in
+    photograph mode): the camera and orbit of :func:`session_payload`, the occluders'
+    triangles (the platform), and the tables that depend only on the lumisphere basis's
+    subdivision (its lattice, the sRGB decode table). The file itself is sent as it is
+    on disk and decoded by the page (``viewer/photograph.js``).
+
+    Returns
+    -------
+    settings : dict, JSON-able, with ``photograph`` the file's name on the server
+    path : Path of the run's ``photograph.slf``
+    scene : SlfScene, read from that file (with its occluders), for a reference render
+    """
+    from estimate._photograph import PHOTOGRAPH
+
+    name, slf_path = find_slf(session, run)
+    path = slf_path.with_name(PHOTOGRAPH)
+    if not path.is_file():
+        raise RenderError(
+            f"{path}: no such file (the run was estimated before the estimate wrote one; "
+            f"rerun slf-estimate with --force)"
+        )
+    report = _report_of(session, slf_path)
+    geometry = report.get("settings", {}).get("geometry", "reconstruct")
+    scene = SlfScene.load(path)
+    scene.occluders = scene_occluders(session, geometry, scene.vertices)
+    cameras_rel = GT_CAMERAS if geometry == "ground-truth" else CAMERAS
+    cameras, _images, _shots, world_from_rig = _cameras(session, cameras_rel)
+    intrinsics = pinhole(cameras[0][0])
+    centre, radius = scene.centre_and_radius()
+    up = world_from_rig[:3, 2] if world_from_rig is not None else np.array([0.0, 0.0, 1.0])
+    distances = [np.linalg.norm(w[:3, 3] - centre) for _, w in cameras]
+    occluder = [np.asarray(v, np.float64)[np.asarray(f, np.int64).reshape(-1)]
+                for v, f in scene.occluders]  # fmt: skip
+    settings = {
+        "schema": SCHEMA,
+        "photograph": path.name,
+        "run": name,
+        "method": scene.field.method,
+        "slf": str(path),
+        "camera": {k: getattr(intrinsics, k) for k in ("width", "height", "fx", "fy", "cx", "cy")},
+        "centre": centre.tolist(),
+        "radius": float(radius),
+        "up": (np.asarray(up, np.float64) / np.linalg.norm(up)).tolist(),
+        "distance": float(np.median(distances)),
+        "elevation_deg": 20.0,
+        "texture_width": TEXTURE_WIDTH,
+        "lumisphere_vertices": int(scene.basis.num_vertices),
+        "lattice": np.asarray(scene.basis.lattice).tolist(),
+        "srgb_decode": srgb_to_linear(np.arange(256) / 255.0).astype(np.float32).tolist(),
+        "occluder": (np.vstack(occluder) if occluder else np.zeros((0, 3)))
+        .astype(np.float32)
+        .tolist(),
+    }
+    return settings, path, scene
+
+
+def export_viewer(session: Session, folder: Path, run: str | None = None) -> Path:
+    """Write a folder any static web server can host: the page, its scripts,
+    ``slf.json`` (:func:`view_settings`) and the run's ``photograph.slf`` as it is."""
+    settings, path, _ = view_settings(session, run)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in ("index.html", "viewer.js", "photograph.js"):
+        (folder / name).write_bytes((STATIC / name).read_bytes())
+    settings["slf"] = path.name
+    (folder / "slf.json").write_text(json.dumps(settings))
+    (folder / path.name).write_bytes(path.read_bytes())
+    return folder
+
+
 def pinhole(intrinsics: CameraIntrinsics) -> CameraIntrinsics:
     """The same camera without lens distortion: what the page draws."""
     return replace(intrinsics, dist=(0.0, 0.0, 0.0, 0.0, 0.0))
@@ -370,9 +444,10 @@ class ViewerServer(ThreadingHTTPServer):
 
     daemon_threads = True
 
-    def __init__(self, header: dict, blob: bytes, port: int = 8000, *, on_log=None):
+    def __init__(self, header: dict, blob: bytes, port: int = 8000, *, on_log=None, files=None):
         self.header_bytes = json.dumps(header).encode()
         self.blob = blob
+        self.files = dict(files or {})  # path -> bytes served as they are (photograph.slf)
         self.logs: list[tuple[str, str]] = []
         self.frames: list[PageFrame] = []
         self.frame_event = threading.Event()
@@ -422,6 +497,8 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(HTTPStatus.OK, self.server.header_bytes, "application/json")
         elif path == "/slf.bin":
             self._send(HTTPStatus.OK, self.server.blob, "application/octet-stream")
+        elif path in self.server.files:
+            self._send(HTTPStatus.OK, self.server.files[path], "application/octet-stream")
         elif path == "/favicon.ico":
             self._send(HTTPStatus.NO_CONTENT, b"", "image/x-icon")
         else:
@@ -482,6 +559,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--slf", metavar="RUN", help="estimate/RUN/slf.npz (default: the newest)")
     p.add_argument("--port", type=int, default=8000, help="port (0: any free one)")
     p.add_argument(
+        "--export", metavar="DIR",
+        help="write the page, its scripts, slf.json and the run's photograph.slf into DIR "
+        "(for any static web server) and exit",
+    )  # fmt: skip
+    p.add_argument(
         "--open-browser", type=_yes_no, default=True, metavar="yes|no",
         help="open the page in the default browser (default yes)",
     )  # fmt: skip
@@ -494,23 +576,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not 0 <= args.port <= 65535:
         print(f"slf-view: --port: expected 0..65535, found {args.port}", file=sys.stderr)
         return 2
+
+    def on_log(level, message):
+        print(f"slf-view: page {level}: {message}", file=sys.stderr, flush=True)
+
     try:
         session = Session.open(args.session)
-        header, blob, _scene = session_payload(session, args.slf)
-        server = ViewerServer(
-            header,
-            blob,
-            args.port,
-            on_log=lambda level, message: print(
-                f"slf-view: page {level}: {message}", file=sys.stderr, flush=True
-            ),
-        )
-    except (EstimateError, CaptureError, RigError) as exc:
+        if args.export:
+            folder = export_viewer(session, Path(args.export), args.slf)
+            print(f"slf-view: wrote {folder} (serve it with any static web server, e.g. "
+                  f"python -m http.server -d {folder})")  # fmt: skip
+            return 0
+        try:
+            settings, path, _scene = view_settings(session, args.slf)
+        except RenderError as exc:
+            if "no such file" not in str(exc):
+                raise
+            # A run estimated before the container existed: the packed arrays instead.
+            header, blob, _scene = session_payload(session, args.slf)
+            server = ViewerServer(header, blob, args.port, on_log=on_log)
+            what = f"{header['bytes']['sent']} bytes packed from slf.npz"
+        else:
+            data = path.read_bytes()
+            server = ViewerServer(settings, b"", args.port, on_log=on_log,
+                                  files={f"/{path.name}": data})  # fmt: skip
+            header = {"run": settings["run"], "method": _scene.field.method,
+                      "faces": len(_scene.faces[-1])}  # fmt: skip
+            what = f"{path.name}, {len(data)} bytes, decoded in the browser"
+    except (EstimateError, CaptureError, RigError, OSError) as exc:
         print(f"slf-view: error: {exc}", file=sys.stderr)
         return 1
     print(
-        f"slf-view: {header['run']} ({header['method']}, {header['faces']} faces, "
-        f"{header['bytes']['color']} bytes of colour, {header['bytes']['sent']} sent) at "
+        f"slf-view: {header['run']} ({header['method']}, {header['faces']} faces; {what}) at "
         f"{server.url} (Ctrl-C to stop)",
         flush=True,
     )

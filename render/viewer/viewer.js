@@ -387,11 +387,17 @@ function formatBytes(n) {
 
 async function main() {
   const params = new URLSearchParams(location.search);
-  const header = await fetchOk("slf.json", "json");
+  let header = await fetchOk("slf.json", "json");
   if (header.schema !== 1) throw new Error(`slf.json: schema: expected 1, found ${header.schema}`);
-  const blob = await fetchOk("slf.bin", "binary");
-  if (blob.byteLength !== header.bytes.sent) {
-    throw new Error(`slf.bin: expected ${header.bytes.sent} bytes, found ${blob.byteLength}`);
+  let blob;
+  if (header.photograph) {
+    // The 3D photograph as it is on disk, decoded here (photograph.js).
+    ({ header, blob } = await decodePhotograph(await fetchOk(header.photograph, "binary"), header));
+  } else {
+    blob = await fetchOk("slf.bin", "binary");
+    if (blob.byteLength !== header.bytes.sent) {
+      throw new Error(`slf.bin: expected ${header.bytes.sent} bytes, found ${blob.byteLength}`);
+    }
   }
   let camera = header.camera;
   if (params.has("size")) {
@@ -487,8 +493,10 @@ async function main() {
   const status = document.getElementById("status");
   function showStatus() {
     status.textContent =
-      `${header.run} | ${header.method} | colour ${formatBytes(header.bytes.color)} stored, ` +
-      `${formatBytes(header.bytes.sent)} sent | ${header.faces} faces | ` +
+      `${header.run} | ${header.method} | ` +
+      (header.bytes.file ? `${formatBytes(header.bytes.file)} file, decoded here | `
+        : `colour ${formatBytes(header.bytes.color)} stored, ${formatBytes(header.bytes.sent)} sent | `) +
+      `${header.faces} faces | ` +
       `${camera.width}x${camera.height} | frame ${median(times).toFixed(1)} ms | ` +
       `az ${view.az.toFixed(1)} el ${view.el.toFixed(1)} dist ${view.dist.toFixed(3)}`;
   }

@@ -61,7 +61,8 @@ def test_the_light_field_and_its_report_are_replaced_together_or_not_at_all(
     full_disk("report.json", after_bytes=200)
     code, err = run(estimate_main, [broken, *ESTIMATE_ARGS], capsys)
     assert code == 1 and "report.json: cannot write" in err and FULL in err, err
-    assert "the file written with it was not replaced either" in err
+    # slf.npz and photograph.slf were written with it.
+    assert "none of the 2 files written with it was replaced" in err
     assert_nothing_lost(broken, *state)
 
 

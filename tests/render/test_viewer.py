@@ -405,14 +405,16 @@ def test_the_command_serves_the_page_until_stopped(small_pfa_estimate):
                                text=True, cwd=ROOT)  # fmt: skip
     try:
         line = process.stdout.readline()
-        assert line.startswith(f"slf-view: {run} (pfa, 12800 faces,"), (line, process.poll())
+        assert line.startswith(f"slf-view: {run} (pfa, 12800 faces; photograph.slf,"), line
         url = line.split(" at ")[1].split()[0]
         with urllib.request.urlopen(url + "slf.json", timeout=10) as response:
             header = json.loads(response.read())
         assert header["method"] == "pfa" and header["run"] == run
-        with urllib.request.urlopen(url + "slf.bin", timeout=10) as response:
-            assert len(response.read()) == header["bytes"]["sent"]
-        for page in ("", "viewer.js"):
+        # The 3D photograph as it is on disk, for the page to decode.
+        assert header["photograph"] == "photograph.slf"
+        with urllib.request.urlopen(url + "photograph.slf", timeout=10) as response:
+            assert response.read() == session.path(f"estimate/{run}/photograph.slf").read_bytes()
+        for page in ("", "viewer.js", "photograph.js"):
             with urllib.request.urlopen(url + page, timeout=10) as response:
                 assert response.status == 200 and b"slf-view" in response.read()
         with pytest.raises(urllib.error.HTTPError) as missing:
