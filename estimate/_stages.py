@@ -972,6 +972,7 @@ def run_estimate(
             world = _truth_camera(session)
         per_view, sq_photo, sq_truth, num_px, num_px_truth = [], 0.0, 0.0, 0, 0
         outline = _OutlineScore()
+        footprint = _Footprint(finest[0], occluders[0]) if occluders else None
         for k in held_idx:
             intrinsics, world_from_cam = cameras[k]
             view = renderer.render(field, basis, intrinsics, world_from_cam)
@@ -987,7 +988,11 @@ def run_estimate(
                 "rms": round(rms8, 3),
             }
             sq_photo += rms8**2 * mask.sum()
-            entry.update(outline.add("photo", view, rendered8, photo8, _photo_object(photo8, view)))
+            entry.update(
+                outline.add(
+                    "photo", view, rendered8, photo8, _photo_object(photo8, view, footprint)
+                )
+            )
             if world is not None:
                 truth8, truth_mask = world(shot_indices[k], intrinsics)
                 entry.update(outline.add("truth", view, rendered8, photo8, truth_mask))
@@ -1154,16 +1159,59 @@ BACKGROUND_LEVEL = 0
 MIN_BACKGROUND = 0.05
 
 
-def _photo_object(photo8: np.ndarray, view) -> np.ndarray | None:
-    """The object's pixels in a photo (h, w) bool: brighter than the backdrop and not the
-    platform where the rendered occluders put it; None when the photo has too little
-    backdrop to tell (a lit background)."""
+def _photo_object(photo8: np.ndarray, view, footprint=None) -> np.ndarray | None:
+    """The object's pixels in a photo (h, w) bool: brighter than the backdrop, less the
+    platform where the rendered occluders put it, except where they put it under the
+    object's base (``footprint``): a part of the object the mesh lacks shows the platform
+    there, which no camera above the platform can see. None when the photo has too
+    little backdrop to tell (a lit background)."""
     lit = photo8.max(axis=2) > BACKGROUND_LEVEL
     if np.mean(~lit) < MIN_BACKGROUND:
         return None
     if view.occluder_mask is not None:
-        lit &= ~view.occluder_mask
+        platform = view.occluder_mask.copy()
+        if footprint is not None and view.occluder_points is not None:
+            platform[platform] = ~footprint.under(view.occluder_points)
+        lit &= ~platform
     return lit
+
+
+class _Footprint:
+    """Where the object stands on the platform: the convex hull, in the platform's
+    plane, of the mesh's lowest part (its vertices within ``band`` of its height above
+    the plane), grown by ``grow`` of the object's size.
+
+    Parameters
+    ----------
+    vertices : (n, 3) the object's mesh, world frame
+    platform : ((v, 3), (f, 3)) the platform occluder (its top is a plane)
+    """
+
+    def __init__(self, vertices, platform, band: float = 0.03, grow: float = 0.0):
+        from scipy.spatial import Delaunay
+
+        points = np.asarray(platform[0], np.float64)
+        self.origin = points.mean(axis=0)
+        _, _, vt = np.linalg.svd(points - self.origin, full_matrices=False)
+        self.axes, normal = vt[:2], vt[2]
+        v = np.asarray(vertices, np.float64)
+        height = (v - self.origin) @ normal
+        if np.median(height) < 0:
+            height = -height
+        size = float(np.linalg.norm(np.ptp(v, axis=0)))
+        low = v[height <= height.min() + band * np.ptp(height)]
+        flat = (low - self.origin) @ self.axes.T
+        centre = flat.mean(axis=0)
+        offset = flat - centre
+        radius = np.linalg.norm(offset, axis=1, keepdims=True)
+        flat = centre + offset * (1 + grow * size / np.maximum(radius, 1e-9))
+        self.hull = Delaunay(flat) if len(flat) >= 3 else None
+
+    def under(self, points: np.ndarray) -> np.ndarray:
+        """(k,) bool: platform points (k, 3) inside the footprint."""
+        if self.hull is None or len(points) == 0:
+            return np.zeros(len(points), bool)
+        return self.hull.find_simplex((np.asarray(points) - self.origin) @ self.axes.T) >= 0
 
 
 class _OutlineScore:

@@ -36,12 +36,14 @@ class View:
     point_idx : (h, w) int64, the nearest grid point per object pixel (-1 elsewhere)
     occluder_mask : (h, w) bool or None, pixel centre ray hits an occluder (the
         platform) first
+    occluder_points : (k, 3) float64 or None, where, for the occluder pixels (row-major)
     """
 
     linear: np.ndarray
     object_mask: np.ndarray
     point_idx: np.ndarray
     occluder_mask: np.ndarray | None = None
+    occluder_points: np.ndarray | None = None
 
 
 class ViewRenderer:
@@ -103,9 +105,12 @@ class ViewRenderer:
         )
         geometry = cast["geometry_ids"].numpy().astype(np.int64)
         hit = geometry == self.object_id
-        self.last_occluder_mask = (
-            (geometry != self.object_id) & (geometry != o3d.t.geometry.RaycastingScene.INVALID_ID)
-        ).reshape(h, w)
+        occluded = (geometry != self.object_id) & (
+            geometry != o3d.t.geometry.RaycastingScene.INVALID_ID
+        )
+        self.last_occluder_mask = occluded.reshape(h, w)
+        t = cast["t_hit"].numpy().astype(np.float64)[occluded]
+        self.last_occluder_points = origins[occluded] + t[:, None] * rays[occluded]
         face = cast["primitive_ids"].numpy().astype(np.int64)[hit]
         uv = cast["primitive_uvs"].numpy().astype(np.float64)[hit]
         local = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], 1)
@@ -128,7 +133,7 @@ class ViewRenderer:
         linear[mask] = colour
         point_idx = np.full(mask.shape, -1, np.int64)
         point_idx[mask] = ids[np.arange(len(ids)), np.argmax(weights, axis=1)]
-        return View(linear, mask, point_idx, self.last_occluder_mask)
+        return View(linear, mask, point_idx, self.last_occluder_mask, self.last_occluder_points)
 
 
 def blend_grid_points(field, basis, ids, weights, view_dirs) -> np.ndarray:

@@ -59,3 +59,30 @@ def test_the_report_scores_the_union_on_a_simulated_session(small_pfa_estimate):
     assert report["psnr_union_db"] <= report["psnr_heldout_db"] + 0.5, report
     for view in report["views"]:
         assert {"coverage_pct", "psnr_union_db", "coverage_true_outline_pct"} <= set(view)
+
+
+def test_platform_under_the_objects_base_counts_as_object():
+    """Where the mesh lacks its lower part, the render shows the platform under the
+    object's base: no camera above the platform sees it there, so it is a missed part of
+    the object, not platform."""
+    from estimate._stages import _Footprint
+
+    angles = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    disc = np.vstack([[0, 0, 0], np.stack([np.cos(angles), np.sin(angles), 0 * angles], 1)])
+    faces = np.array([[0, 1 + k, 1 + (k + 1) % 32] for k in range(32)])
+    # A box standing on the platform: 0.1 m wide, 0.2 m tall, centred at (0.3, 0).
+    box = np.array([[x, y, z] for x in (0.25, 0.35) for y in (-0.05, 0.05) for z in (0.0, 0.2)])
+    footprint = _Footprint(box, (disc * 1.0, faces))
+    under = footprint.under(np.array([[0.3, 0.0, 0.0], [0.34, 0.04, 0.0], [0.5, 0.0, 0.0],
+                                      [0.0, 0.0, 0.0]]))  # fmt: skip
+    assert under.tolist() == [True, True, False, False]
+    h, w = 4, 4
+    photo8 = np.full((h, w, 3), 120, np.uint8)
+    photo8[0] = 0  # backdrop row
+    occluder = np.zeros((h, w), bool)
+    occluder[2:] = True  # the render shows the platform in the two lower rows
+    points = np.array([[0.3, 0.0, 0.0]] * 4 + [[0.6, 0.0, 0.0]] * 4)  # row 2 under the box
+    view = View(np.zeros((h, w, 3), np.float32), np.zeros((h, w), bool),
+                np.full((h, w), -1), occluder, points)  # fmt: skip
+    mask = _photo_object(photo8, view, footprint)
+    assert mask[1].all() and mask[2].all() and not mask[3].any() and not mask[0].any()
