@@ -373,14 +373,17 @@ class _Samples:
     def cache_statistics(self, max_bytes: int = _CACHE_BYTES) -> None:
         """Keep every point's statistics in memory when they fit in ``max_bytes``: a
         training set is projected and refitted many times over."""
-        per_point = 8 * (self.num_pairs + 3 * self.num_vertices + 2)
-        if "all" in self.cache or self.num_points * per_point > max_bytes:
+        # At most 6 pairs and 9 (vertex, channel) entries a sample, 12 bytes each.
+        upper = 12 * 15 * int(self.offsets[-1]) + 24 * self.num_points
+        if "all" in self.cache or upper > max_bytes:
             return
         parts = [
             self._statistics(p0, p1)
             for p0, p1 in _point_chunks(self.offsets, max_samples=1 << 18, max_points=1 << 30)
         ]
-        self.cache["all"] = tuple(np.concatenate(arrays) for arrays in zip(*parts, strict=True))
+        gram, rhs, c0, counts = zip(*parts, strict=True)
+        self.cache["all"] = (sp.vstack(gram, format="csr"), sp.vstack(rhs, format="csr"),
+                             np.concatenate(c0), np.concatenate(counts))  # fmt: skip
 
     def statistics(self, p0: int, p1: int):
         """Sufficient statistics of points p0:p1 for every quadratic energy below.
@@ -391,8 +394,8 @@ class _Samples:
 
         Returns
         -------
-        gram : (p, P) float64, G on the vertex pairs
-        rhs : (p, V, 3) float64, A^T c
+        gram : (p, P) float64 CSR matrix, G on the vertex pairs
+        rhs : (p, 3 V) float64 CSR matrix, A^T c, column v * 3 + channel
         c0 : (p,) float64
         counts : (p,) int64
         """
@@ -408,18 +411,22 @@ class _Samples:
         w = self.weights[r0:r1]
         col = self.colors[r0:r1]
         pair_w = w[:, _TRI_T] * w[:, _TRI_U] * _TRI_FACTOR
-        gram = np.bincount(
-            (owner[:, None] * self.num_pairs + self.pairs[r0:r1]).ravel(),
-            pair_w.ravel(),
-            minlength=num * self.num_pairs,
-        ).reshape(num, self.num_pairs)
-        # One bincount for the three channels: key (point, vertex, channel).
-        keys = (owner[:, None] * self.num_vertices + self.ids[r0:r1])[:, :, None] * 3 + np.arange(3)
-        rhs = np.bincount(
-            keys.ravel(),
-            (w[:, :, None] * col[:, None, :]).ravel(),
-            minlength=num * self.num_vertices * 3,
-        ).reshape(num, self.num_vertices, 3)
+        # Sparse rows: a point's samples touch a few of the basis's triangles (at s = 4
+        # about 200 of its 4,000 pairs and 3,000 vertex channels); dense rows made these
+        # statistics half of the s = 4 fit and kept them out of the cache.
+        gram = sp.csr_matrix(
+            (pair_w.ravel(), (np.repeat(owner, pair_w.shape[1]), self.pairs[r0:r1].ravel())),
+            shape=(num, self.num_pairs),
+        )
+        # Columns (vertex, channel) as vertex * 3 + channel.
+        keys = self.ids[r0:r1][:, :, None] * 3 + np.arange(3)
+        rhs = sp.csr_matrix(
+            (
+                (w[:, :, None] * col[:, None, :]).ravel(),
+                (np.repeat(owner, keys[0].size), keys.ravel()),
+            ),
+            shape=(num, 3 * self.num_vertices),
+        )
         c0 = _segment_sum(np.sum(col * col, axis=1), counts)
         return gram, rhs, c0, counts
 
@@ -706,16 +713,9 @@ def _fair_kernel(samples, points, basis, lam, out):
         rhs[:, :width] = col
         sol = np.linalg.solve(system, rhs)
         alpha, offset = sol[:, :width], sol[:, width]
-        keys = (np.arange(num)[:, None, None] * num_vertices + ids).ravel()
-        scatter = w[..., None] * alpha[:, :, None, :]  # (num, width, 3 vertices, 3 channels)
-        at_alpha = np.stack(
-            [
-                np.bincount(keys, scatter[..., c].ravel(), minlength=num * num_vertices)
-                for c in range(3)
-            ],
-            axis=1,
-        ).reshape(num, num_vertices, 3)
-        out[chunk] = np.matmul(g_pinv, at_alpha) + offset[:, None, :]
+        # F = G+ A^T alpha = (A G+)^T alpha, G+ being symmetric: the rows of A G+ are at
+        # hand, so no (V x V) product per point (at s = 4 that was a fifth of the fit).
+        out[chunk] = np.matmul(b.transpose(0, 2, 1), alpha) + offset[:, None, :]
 
 
 def _fair_dense(samples, points, basis, lam, out):
@@ -1078,7 +1078,7 @@ def _project(
         num = p1 - p0
         inv = 1.0 / np.maximum(counts, 1)
         h = (gram @ products).reshape(num, k, q, q) * inv[:, None, None, None] + thin[None]
-        g = (rhs.reshape(num, v * 3) @ flat).reshape(num, k, q) * inv[:, None, None]
+        g = (rhs @ flat).reshape(num, k, q) * inv[:, None, None]
         beta, value = _simplex_qp(h.reshape(-1, q, q), g.reshape(-1, q), np.repeat(c0 * inv, k))
         value = value.reshape(num, k)
         total = value + subspace_cost[None, :]
@@ -1152,10 +1152,10 @@ def _update_prototypes(
 
         def weighted_sum(weights, values, rows=rows, cols=cols):
             matrix = sp.csr_matrix((weights, (rows, cols)), shape=(nb, len(cols)))
-            return matrix @ values
+            return (matrix @ values).toarray()
 
         gram_keep = gram[keep]
-        rhs_keep = rhs[keep].reshape(len(keep), v * 3)
+        rhs_keep = rhs[keep]
         for kq in range(q):
             for lq in range(kq, q):
                 gram_sum[:, kq, lq] += weighted_sum(inv * coef[:, kq] * coef[:, lq], gram_keep)

@@ -155,33 +155,40 @@ def _unplanar(raw: bytes, dtype, shape) -> np.ndarray:
     return np.ascontiguousarray(a.T).reshape(shape)
 
 
-def _lattice_order(resolution: np.ndarray) -> list:
-    """For each distinct N_f: (the grid points of its faces at each lattice position,
-    (p, faces) int64; the left and lower neighbour positions of each position, (p,) with
-    -1 for none). Position (i, j) of row j has left (i - 1, j) and lower (i, j - 1), both
-    stored before it."""
+def _lattice_neighbours(resolution: np.ndarray):
+    """Per grid point (storage order: base face by base face, row j by row, i along it)
+    its left (i - 1, j) and lower (i, j - 1) neighbours' indices (-1 for none) and its
+    diagonal i + j: both neighbours are on the diagonal before."""
+    resolution = np.asarray(resolution, np.int64)
     offsets = np.zeros(len(resolution) + 1, np.int64)
     np.cumsum((resolution + 1) * (resolution + 2) // 2, out=offsets[1:])
-    out = []
-    for n in np.unique(resolution):
-        n = int(n)
-        faces = np.flatnonzero(resolution == n)
-        j = np.concatenate([np.full(n + 1 - r, r) for r in range(n + 1)])
-        i = np.concatenate([np.arange(n + 1 - r) for r in range(n + 1)])
-        start = j * (n + 1) - j * (j - 1) // 2
-        left = np.where(i > 0, start + i - 1, -1)
-        below = np.where(j > 0, start - (n + 2 - j) + i, -1)
-        rows = np.arange(len(i))[:, None] + offsets[faces][None, :]
-        out.append((rows, left, below))
-    return out
+    n = int(offsets[-1])
+    left, below, diagonal = (np.empty(n, np.int64) for _ in range(3))
+    for size in np.unique(resolution):
+        size = int(size)
+        j = np.concatenate([np.full(size + 1 - r, r) for r in range(size + 1)])
+        i = np.concatenate([np.arange(size + 1 - r) for r in range(size + 1)])
+        start = j * (size + 1) - j * (j - 1) // 2
+        local_left = np.where(i > 0, start + i - 1, -1)
+        local_below = np.where(j > 0, start - (size + 2 - j) + i, -1)
+        firsts = offsets[:-1][resolution == size]
+        rows = (firsts[:, None] + np.arange(len(i))[None, :]).ravel()
+        base = np.repeat(firsts, len(i))
+        count = len(firsts)
+        local_left, local_below = np.tile(local_left, count), np.tile(local_below, count)
+        left[rows] = np.where(local_left >= 0, base + local_left, -1)
+        below[rows] = np.where(local_below >= 0, base + local_below, -1)
+        diagonal[rows] = np.tile(i + j, count)
+    return left, below, diagonal
 
 
-def _predict(x, valid, left_rows, below_rows):
-    """Mean of the valid neighbours (left, below) of a set of points; 0 where none."""
-    a_ok = (left_rows >= 0) & valid[np.maximum(left_rows, 0)]
-    b_ok = (below_rows >= 0) & valid[np.maximum(below_rows, 0)]
-    a = np.where(a_ok[:, None], x[np.maximum(left_rows, 0)], 0).astype(np.int64)
-    b = np.where(b_ok[:, None], x[np.maximum(below_rows, 0)], 0).astype(np.int64)
+def _predict(x, valid, left, below):
+    """Mean (floored) of the valid neighbours (left, below) of a set of points; the one
+    where only one is valid, 0 where none."""
+    a_ok = (left >= 0) & valid[np.maximum(left, 0)]
+    b_ok = (below >= 0) & valid[np.maximum(below, 0)]
+    a = np.where(a_ok[:, None], x[np.maximum(left, 0)], 0).astype(np.int64)
+    b = np.where(b_ok[:, None], x[np.maximum(below, 0)], 0).astype(np.int64)
     both = (a_ok & b_ok)[:, None]
     return np.where(both, (a + b) // 2, a + b)
 
@@ -191,13 +198,8 @@ def _lattice_code(values: np.ndarray, resolution: np.ndarray, valid: np.ndarray,
     """Residuals (n, c) uint8 of ``values`` (n, c) uint8 against their grid neighbours'
     mean, mod 256; with ``decorrelate`` (RGB) the residuals as (G, R - G, B - G)."""
     x = values.astype(np.int64)
-    residual = np.zeros_like(x)
-    for rows, left, below in _lattice_order(resolution):
-        for p in range(len(rows)):
-            here = rows[p]
-            lr = rows[left[p]] if left[p] >= 0 else np.full(len(here), -1)
-            br = rows[below[p]] if below[p] >= 0 else np.full(len(here), -1)
-            residual[here] = x[here] - _predict(x, valid, lr, br)
+    left, below, _ = _lattice_neighbours(resolution)
+    residual = x - _predict(x, valid, left, below)
     if decorrelate:
         residual = np.stack([residual[:, 1], residual[:, 0] - residual[:, 1],
                              residual[:, 2] - residual[:, 1]], 1)  # fmt: skip
@@ -206,17 +208,18 @@ def _lattice_code(values: np.ndarray, resolution: np.ndarray, valid: np.ndarray,
 
 def _lattice_decode(residual: np.ndarray, resolution: np.ndarray, valid: np.ndarray, *,
                     decorrelate: bool) -> np.ndarray:  # fmt: skip
+    """Inverse of :func:`_lattice_code`, one diagonal i + j at a time."""
     r = residual.astype(np.int64)
     if decorrelate:
         g = r[:, 0]
         r = np.stack([r[:, 1] + g, g, r[:, 2] + g], 1)
+    left, below, diagonal = _lattice_neighbours(resolution)
+    order = np.argsort(diagonal, kind="stable")
+    bounds = np.searchsorted(diagonal[order], np.arange(diagonal.max() + 2 if len(r) else 1))
     x = np.zeros_like(r)
-    for rows, left, below in _lattice_order(resolution):
-        for p in range(len(rows)):
-            here = rows[p]
-            lr = rows[left[p]] if left[p] >= 0 else np.full(len(here), -1)
-            br = rows[below[p]] if below[p] >= 0 else np.full(len(here), -1)
-            x[here] = (r[here] + _predict(x, valid, lr, br)) % 256
+    for d in range(len(bounds) - 1):
+        here = order[bounds[d] : bounds[d + 1]]
+        x[here] = (r[here] + _predict(x, valid, left[here], below[here])) % 256
     return x.astype(np.uint8)
 
 
