@@ -1234,15 +1234,36 @@ def _pca_simplex(samples: _Samples, basis: LumisphereBasis, q: int, lam: float) 
     if q == 0:
         return mean.reshape(1, basis.num_vertices, 3)
     centred = faired - mean
-    # Leading eigenvectors of the (3V x 3V) covariance: cheaper than an SVD of the data.
-    _, vectors = np.linalg.eigh(centred.T @ centred)
-    axes = vectors[:, ::-1][:, :q].T
+    axes = _leading_axes(centred, q)
     coords = centred @ axes.T  # (T, q)
     vertices = _regular_simplex(q)
     # y lies in the simplex of scale s iff e_k . y >= -s / q for every unit vertex e_k.
     scale = max(float(np.max(-q * coords @ vertices.T, initial=0.0)), 1e-6)
     protos = mean + scale * vertices @ axes
     return protos.reshape(q + 1, basis.num_vertices, 3)
+
+
+def _leading_axes(centred: np.ndarray, q: int) -> np.ndarray:
+    """The q leading principal directions (q, D) of rows ``centred`` (T, D), each signed
+    so that its largest component is positive (a convention independent of the solver).
+
+    Lanczos on X^T X through products with X: at s = 4 (D = 3,078) forming the D x D
+    covariance and its dense ``eigh`` took 8 s of a 55 s fit.
+    """
+    dim = centred.shape[1]
+    if 4 * q >= dim or dim < 200:
+        _, vectors = np.linalg.eigh(centred.T @ centred)
+        axes = vectors[:, ::-1][:, :q].T
+    else:
+        operator = scipy.sparse.linalg.LinearOperator(
+            (dim, dim), matvec=lambda v: centred.T @ (centred @ v), dtype=np.float64
+        )
+        values, vectors = scipy.sparse.linalg.eigsh(
+            operator, k=q, which="LA", v0=np.full(dim, dim**-0.5), tol=1e-12
+        )
+        axes = vectors[:, np.argsort(values)[::-1]].T
+    largest = np.argmax(np.abs(axes), axis=1)
+    return axes * np.sign(axes[np.arange(q), largest])[:, None]
 
 
 class _Engine:

@@ -361,16 +361,22 @@ def _markdown(rows: list[dict], exponents: list[dict]) -> str:
         if "error" in r:
             return f"**failed** after {r['seconds']} s: {r['error'][:160]}"
         ratio = r["seconds"] / max(blob.get(stage, r["seconds"]), 0.05)
+        # Lambdas: only the stage's own entry is formatted (its row has only its keys).
         figures = {
-            "capture": "",
-            "register": f"{r['max_rotation_deg']} deg / {r['max_shift_mm']} mm",
-            "merge": f"{r['seen_median_mm']} / {r['seen_p90_mm']} mm, "
-            f"filled {r['filled_area_pct']} %",
-            "basemesh": f"{r['normals_within_pct']} % within 60 deg, {r['flipped_faces']} flipped",
-            "cameras": f"{r['registered']}, {r['median_deg']} deg / {r['median_mm']} mm",
-            "estimate": f"{r['psnr_heldout_db']} dB held out",
-            "render": f"{r['coverage_pct']} % covered, {r['psnr_union_db']} dB union",
-        }[stage]
+            "capture": lambda: "",
+            "register": lambda: (
+                f"{r['scans_placed']} placed, {r['max_rotation_deg']} deg / {r['max_shift_mm']} mm"
+            ),
+            "merge": lambda: (
+                f"{r['seen_median_mm']} / {r['seen_p90_mm']} mm, filled {r['filled_area_pct']} %"
+            ),
+            "basemesh": lambda: (
+                f"{r['normals_within_pct']} % within 60 deg, {r['flipped_faces']} flipped"
+            ),
+            "cameras": lambda: f"{r['registered']}, {r['median_deg']} deg / {r['median_mm']} mm",
+            "estimate": lambda: f"{r['psnr_heldout_db']} dB held out",
+            "render": lambda: f"{r['coverage_pct']} % covered, {r['psnr_union_db']} dB union",
+        }[stage]()
         return f"{r['seconds']} s ({ratio:.1f}x){'; ' + figures if figures else ''}"
 
     lines = ["| stage | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
