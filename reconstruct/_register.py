@@ -85,12 +85,14 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import open3d as o3d
 from scipy import ndimage
 from scipy.spatial import cKDTree
+
+from rigs import rotation_angle_deg
 
 from ._scans import RangeGrid, edge_distance, grid_normals, sample_weights, sight_directions
 
@@ -163,6 +165,17 @@ class RegistrationOptions:
         Side of the grid windows of the normals that test the poses' conditioning (odd;
         wide, so that range noise, which tilts small windows' normals at random and so
         feigns constraint along a plane, hardly counts).
+    max_prior_turn_deg, max_prior_shift_m : float or None
+        A scan with a prior ends no further from it than this turn or this shift of its
+        samples' centroid (None: no limit): no rig's kinematics are that wrong, and where
+        the geometry cannot tell two places apart it can send ICP or RANSAC anywhere (the
+        simulated leaf's top view, its thin edge 1,009 samples, was re-placed 40 degrees
+        from a 0.3-degree prior; the half-size leaf ended 178 degrees from a 3-degree
+        one). A re-placement or a retry further away is not taken; a scan the joint fit
+        leaves further away is reported failed. Off when the priors are all alike. Not
+        applied while scans join: there ICP against the few placed ones slides a thin
+        part's scans 20 to 55 degrees, which the joint fit, keeping the priors along the
+        directions nothing fixes, undoes.
     """
 
     coarse_voxel_m: float | None = None
@@ -182,6 +195,8 @@ class RegistrationOptions:
     min_constraint: float = 3e-5
     recheck_through: float | None = 0.02
     shape_cells: int = 21
+    max_prior_turn_deg: float | None = 25.0
+    max_prior_shift_m: float | None = 0.1
 
 
 @dataclass(frozen=True)
@@ -634,6 +649,11 @@ def register_scans(
             )
     n = len(scans)
     prepared = [prepare_scan(s, options) for s in scans]
+    given = [p.prior for p in prepared if p.prior is not None]
+    if len(given) < 2 or all(np.allclose(g, given[0]) for g in given):
+        # Priors all alike (the identity for scans imported without poses) say nothing of
+        # where a scan is: no limit on how far from them it may end.
+        options = replace(options, max_prior_turn_deg=None, max_prior_shift_m=None)
     spacing, margin, schedule = registration_scales(prepared, options)
     voxel = schedule[-1]
     priors = [p.prior if p.prior is not None else np.eye(4) for p in prepared]
@@ -756,6 +776,11 @@ def register_scans(
         others = [j for j in placed if j != i]
         union = _union([prepared[j].fine for j in others], [refined[j] for j in others])
         ev = _reg.evaluate_registration(prepared[i].fine, union, 2 * spacing, refined[i])
+        why = None if i == anchor else _off_prior(prepared[i], refined[i], options)
+        if why is not None:
+            results.append(ScanPose(scans[i].name, None, float(ev.fitness), float("nan"),
+                                    f"failed: the joint fit carried it {why}", how[i]))  # fmt: skip
+            continue
         if i != anchor and ev.fitness < options.min_fitness:
             # The joint fit can carry a pose the overlaps barely hold far away (the
             # simulated leaf's top view: 5.8 m, fitness 0): never report it placed.
@@ -775,6 +800,22 @@ def register_scans(
             )
         )
     return results
+
+
+def _off_prior(scan: PreparedScan, transform: np.ndarray, options: RegistrationOptions):
+    """Why ``transform`` is too far from the scan's prior (``max_prior_turn_deg``,
+    ``max_prior_shift_m``), or None when it is not (or the scan has no prior)."""
+    if scan.prior is None:
+        return None
+    turn = float(rotation_angle_deg(transform, scan.prior))
+    centroid = np.asarray(scan.fine.points).mean(axis=0)
+    shift = float(np.linalg.norm(_transform(transform, centroid[None])[0]
+                                 - _transform(scan.prior, centroid[None])[0]))  # fmt: skip
+    if options.max_prior_turn_deg is not None and turn > options.max_prior_turn_deg:
+        return f"{turn:.1f} degrees from its prior (limit {options.max_prior_turn_deg:g})"
+    if options.max_prior_shift_m is not None and shift > options.max_prior_shift_m:
+        return f"{1000 * shift:.0f} mm from its prior (limit {1000 * options.max_prior_shift_m:g})"
+    return None
 
 
 def _retry_failed(prepared, poses, priors, failed, spacing, schedule, margin, options) -> list[int]:
@@ -800,7 +841,7 @@ def _retry_failed(prepared, poses, priors, failed, spacing, schedule, margin, op
         fitness = _reg.evaluate_registration(
             prepared[i].coarse, union_fine, 2 * spacing, transform
         ).fitness
-        if fitness < options.min_fitness:
+        if fitness < options.min_fitness or _off_prior(prepared[i], transform, options):
             continue
         if _seen_through(prepared, i, transform, placed, poses, margin) <= options.max_free_space:
             poses[i] = transform
@@ -858,7 +899,8 @@ def _recheck_placements(
         union = _union([prepared[j].coarse for j in others], [poses[j] for j in others])
         transform, _ = _icp(prepared[i].coarse, union, priors[i], schedule)
         new_fitness, new_through = judged(i, transform, others, union_fine)
-        if new_through <= through - options.recheck_through and new_fitness >= fitness - 0.05:
+        better = new_through <= through - options.recheck_through and new_fitness >= fitness - 0.05
+        if better and _off_prior(prepared[i], transform, options) is None:
             poses[i] = transform
             replaced.append(i)
     return replaced
