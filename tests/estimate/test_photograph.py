@@ -143,3 +143,36 @@ def test_the_renderer_reads_the_file(stored):
     assert scene.field.num_points == npz_field.num_points
     assert [len(f) for f in scene.faces] == [len(f) for f in reference.faces]
     assert np.abs(scene.vertices - reference.vertices).max() <= DEFAULT_STEP_M
+
+
+def test_the_held_out_views_from_the_file_score_within_a_tenth_of_a_db(stored):
+    """The file's round trip against the unquantised field, as the report scores it: the
+    held-out photos against the render, over the rendered object."""
+    from capture import Session
+    from estimate import load_photo
+    from estimate._stages import CAMERAS, GT_CAMERAS, _cameras, _interior, scene_occluders
+    from estimate._views import to_srgb8
+    from render._scene import SlfScene
+
+    folder, _, _, report = stored
+    session = Session.open(folder.parents[1])
+    geometry = report["settings"].get("geometry", "reconstruct")
+    cameras, images, shots, _ = _cameras(
+        session, GT_CAMERAS if geometry == "ground-truth" else CAMERAS
+    )
+    psnr = {}
+    for name in ("slf.npz", PHOTOGRAPH):
+        scene = SlfScene.load(folder / name)
+        scene.occluders = scene_occluders(session, geometry, scene.vertices)
+        sq = count = 0.0
+        for view in report["views"]:
+            k = shots.index(view["shot"])
+            intrinsics, pose = cameras[k]
+            frame = scene.render(intrinsics, pose, None)
+            photo = to_srgb8(load_photo(session.path(images[k]), intrinsics))
+            mask = _interior(frame.object_mask)
+            d = to_srgb8(frame.linear)[mask].astype(float) - photo[mask]
+            sq, count = sq + float(np.sum(d**2)) / 3, count + int(mask.sum())
+        psnr[name] = 10 * np.log10(255.0**2 / (sq / count))
+    # Measured on the demo's session: 0.003 dB at s = 3, 0.010 dB at s = 4.
+    assert abs(psnr["slf.npz"] - psnr[PHOTOGRAPH]) <= 0.1, psnr
