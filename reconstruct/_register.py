@@ -165,9 +165,10 @@ class RegistrationOptions:
         Side of the grid windows of the normals that test the poses' conditioning (odd;
         wide, so that range noise, which tilts small windows' normals at random and so
         feigns constraint along a plane, hardly counts).
-    max_prior_turn_deg, max_prior_shift_m : float or None
-        A scan with a prior ends no further from it than this turn or this shift of its
-        samples' centroid (None: no limit): no rig's kinematics are that wrong, and where
+    max_prior_turn_deg, max_prior_shift : float or None
+        A scan with a prior ends no further from it than this turn, or a shift of its
+        samples' centroid by this fraction of their extent (bounding-box diagonal; so in
+        any unit of length); None: no limit. No rig's kinematics are that wrong, and where
         the geometry cannot tell two places apart it can send ICP or RANSAC anywhere (the
         simulated leaf's top view, its thin edge 1,009 samples, was re-placed 40 degrees
         from a 0.3-degree prior; the half-size leaf ended 178 degrees from a 3-degree
@@ -196,7 +197,7 @@ class RegistrationOptions:
     recheck_through: float | None = 0.02
     shape_cells: int = 21
     max_prior_turn_deg: float | None = 25.0
-    max_prior_shift_m: float | None = 0.1
+    max_prior_shift: float | None = 0.5
 
 
 @dataclass(frozen=True)
@@ -653,7 +654,7 @@ def register_scans(
     if len(given) < 2 or all(np.allclose(g, given[0]) for g in given):
         # Priors all alike (the identity for scans imported without poses) say nothing of
         # where a scan is: no limit on how far from them it may end.
-        options = replace(options, max_prior_turn_deg=None, max_prior_shift_m=None)
+        options = replace(options, max_prior_turn_deg=None, max_prior_shift=None)
     spacing, margin, schedule = registration_scales(prepared, options)
     voxel = schedule[-1]
     priors = [p.prior if p.prior is not None else np.eye(4) for p in prepared]
@@ -804,17 +805,21 @@ def register_scans(
 
 def _off_prior(scan: PreparedScan, transform: np.ndarray, options: RegistrationOptions):
     """Why ``transform`` is too far from the scan's prior (``max_prior_turn_deg``,
-    ``max_prior_shift_m``), or None when it is not (or the scan has no prior)."""
+    ``max_prior_shift``), or None when it is not (or the scan has no prior)."""
     if scan.prior is None:
         return None
     turn = float(rotation_angle_deg(transform, scan.prior))
-    centroid = np.asarray(scan.fine.points).mean(axis=0)
+    points = np.asarray(scan.fine.points)
+    centroid = points.mean(axis=0)
     shift = float(np.linalg.norm(_transform(transform, centroid[None])[0]
                                  - _transform(scan.prior, centroid[None])[0]))  # fmt: skip
+    extent = float(np.linalg.norm(np.ptp(points, axis=0))) if len(points) else 0.0
     if options.max_prior_turn_deg is not None and turn > options.max_prior_turn_deg:
         return f"{turn:.1f} degrees from its prior (limit {options.max_prior_turn_deg:g})"
-    if options.max_prior_shift_m is not None and shift > options.max_prior_shift_m:
-        return f"{1000 * shift:.0f} mm from its prior (limit {1000 * options.max_prior_shift_m:g})"
+    if options.max_prior_shift is not None and shift > options.max_prior_shift * extent:
+        limit = options.max_prior_shift * extent
+        return (f"{1000 * shift:.0f} mm from its prior (limit {1000 * limit:.0f} mm, "
+                f"{options.max_prior_shift:g} of the scan's extent)")  # fmt: skip
     return None
 
 

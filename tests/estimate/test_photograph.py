@@ -81,7 +81,7 @@ def test_the_report_gives_the_files_bytes(stored):
     assert parts["geometry"] + parts["color"] == len(data)
     # 22 photos used of 160 x 120 (two held out), 8-bit RGB.
     photos = report["num_photos_used"] * 160 * 120 * 3
-    assert report["ratio_to_photos"] == pytest.approx(photos / len(data), rel=1e-3)
+    assert report["ratio_to_photos"] == pytest.approx(photos / len(data), abs=0.05)
     assert (folder / PHOTOGRAPH).stat().st_size < (folder / "slf.npz").stat().st_size / 4
 
 

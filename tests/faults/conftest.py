@@ -49,7 +49,11 @@ def finished_session(tmp_path_factory) -> Path:
     from rigs import load_rig
 
     folder = tmp_path_factory.mktemp("faults")
-    rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots=str(NUM_SHOTS))
+    # Scans of 120 x 90: at SMALL's 80 x 60 the blob's scans registered 60 to 130
+    # degrees from the truth and from their priors, which registration now refuses.
+    # These tests need every stage to run, not its accuracy (here 7 to 14 degrees).
+    rig = write_rig(folder / "rigs", "sim.toml", **{**SMALL, "grid_cols": "120", "grid_rows": "90"},
+                    num_shots=str(NUM_SHOTS))  # fmt: skip
     run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=True))
     session = Session.open(folder / "session")
     run_register(session)

@@ -221,11 +221,12 @@ def test_a_pose_the_joint_fit_carried_away_is_reported_failed(registered, monkey
     scans = load_scans(session)
     results = register.register_scans(scans, anchor=0)
     assert results[3].world_from_scan is None
-    assert results[3].status.startswith("failed: the joint fit carried it 5"), results[3]
-    assert "mm from its prior (limit 100)" in results[3].status
+    s3 = results[3].status
+    assert s3.startswith("failed: the joint fit carried it 5"), results[3]
+    assert "mm from its prior (limit" in results[3].status and "of the scan's extent" in s3
     assert all(r.world_from_scan is not None for k, r in enumerate(results) if k != 3)
     # Without the limit on the distance from the prior, its overlap tells.
-    unlimited = register.RegistrationOptions(max_prior_turn_deg=None, max_prior_shift_m=None)
+    unlimited = register.RegistrationOptions(max_prior_turn_deg=None, max_prior_shift=None)
     results = register.register_scans(scans, anchor=0, options=unlimited)
     assert results[3].world_from_scan is None
     assert results[3].status.startswith("failed: after the joint fit only 0% of it")
