@@ -142,7 +142,9 @@ def _smallest_int(values: np.ndarray) -> np.ndarray:
 def _planar(array: np.ndarray) -> np.ndarray:
     """Columns first, and each element's bytes as separate planes (deflate finds the
     runs of zero high bytes)."""
-    a = np.ascontiguousarray(np.asarray(array).reshape(len(array), -1).T)
+    array = np.asarray(array)
+    cols = int(np.prod(array.shape[1:], dtype=np.int64))  # no -1: an array may be empty
+    a = np.ascontiguousarray(array.reshape(len(array), cols).T)
     return np.ascontiguousarray(a.view(np.uint8).reshape(*a.shape, a.itemsize).transpose(2, 0, 1))
 
 

@@ -176,3 +176,18 @@ def test_the_held_out_views_from_the_file_score_within_a_tenth_of_a_db(stored):
         psnr[name] = 10 * np.log10(255.0**2 / (sq / count))
     # Measured on the demo's session: 0.003 dB at s = 3, 0.010 dB at s = 4.
     assert abs(psnr["slf.npz"] - psnr[PHOTOGRAPH]) <= 0.1, psnr
+
+
+def test_a_median_only_field_comes_back(stored):
+    """Every point median only (``--diffuse-rms`` large): the per-point arrays are empty."""
+    _, (npz_field, npz_geometry), _, _ = stored
+    v = len(LumisphereBasis.build(npz_field.subdivision).directions)
+    arrays = {"codewords": np.zeros((16, v, 3), np.float16), "indices": np.zeros(0, np.uint16)}
+    diffuse = np.ones(npz_field.num_points, bool)
+    field = SurfaceLightField("fq", npz_field.subdivision, npz_field.normals,
+                              npz_field.medians_srgb, diffuse, arrays)  # fmt: skip
+    path = stored[0].parent / "median-only.slf"
+    path.write_bytes(encode_photograph(field, npz_geometry))
+    back, _ = read_photograph(path)
+    assert back.diffuse.all() and len(back.arrays["indices"]) == 0
+    np.testing.assert_array_equal(back.medians_srgb, npz_field.medians_srgb)
