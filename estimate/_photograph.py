@@ -96,36 +96,34 @@ def _edge_frames(v: np.ndarray, f: np.ndarray, edges: np.ndarray):
     return mid, np.stack([n, along, across], 1)
 
 
-def _code_levels(base_vertices, base_faces, born: list, step_m: float):
-    """Quantised offsets (e_l, 3) int64 per level, and the decoded vertices (n_r, 3)."""
+def _walk_levels(base_vertices, base_faces, num_levels: int, offsets_of, step_m: float):
+    """Build the levels one by one from the decoded level below: ``offsets_of(level, mid,
+    frame)`` gives the level's rounded offsets (e_l, 3) from its edge midpoints (e_l, 3)
+    in their frames (e_l, 3, 3). The writer rounds the true positions there, the reader
+    returns what it read, so both build the same frames.
+
+    Returns
+    -------
+    codes : list of (e_l, 3) int64, per level
+    vertices : (n_r, 3) float64, every level's (level l uses a prefix)
+    faces : list of (m_l, 3) int64, levels 0..r
+    parents : list of (e_l, 2) int64, levels 1..r
+    """
     v = np.asarray(base_vertices, np.float32).astype(np.float64)
-    f = np.asarray(base_faces, np.int64)
-    codes = []
-    for positions in born:
-        edges, child = _children(f, len(v))
-        mid, frame = _edge_frames(v, f, edges)
-        q = np.rint(np.einsum("eij,ej->ei", frame, positions - mid) / step_m).astype(np.int64)
-        codes.append(q)
+    faces = [np.asarray(base_faces, np.int64)]
+    codes, parents = [], []
+    for level in range(1, num_levels + 1):
+        edges, child = _children(faces[-1], len(v))
+        mid, frame = _edge_frames(v, faces[-1], edges)
+        q = np.asarray(offsets_of(level, mid, frame), np.int64)
+        if q.shape != (len(edges), 3):
+            raise EstimateError(f"level {level}: expected {len(edges)} new vertices, found "
+                                f"{len(q)}")  # fmt: skip
         v = np.vstack([v, mid + np.einsum("eij,ei->ej", frame, q * step_m)])
-        f = child
-    return codes, v
-
-
-def _decode_levels(base_vertices, base_faces, codes: list, step_m: float):
-    """Every level's vertices (n_r, 3) float64 and the parents per level, from the codes."""
-    v = np.asarray(base_vertices, np.float32).astype(np.float64)
-    f = np.asarray(base_faces, np.int64)
-    parents = []
-    for q in codes:
-        edges, child = _children(f, len(v))
-        if len(q) != len(edges):
-            raise EstimateError(f"level {len(parents) + 1}: expected {len(edges)} new vertices, "
-                                f"found {len(q)}")  # fmt: skip
-        mid, frame = _edge_frames(v, f, edges)
-        v = np.vstack([v, mid + np.einsum("eij,ei->ej", frame, np.asarray(q, np.float64) * step_m)])
+        codes.append(q)
         parents.append(edges)
-        f = child
-    return v, parents
+        faces.append(child)
+    return codes, v, faces, parents
 
 
 # -- sections ----------------------------------------------------------------------------
@@ -258,7 +256,13 @@ def encode_photograph(field: SurfaceLightField, geometry: dict, *,
     """
     levels = int(geometry["levels"])
     born = [np.asarray(geometry[f"vertices_{k}"], np.float64) for k in range(1, levels + 1)]
-    codes, _ = _code_levels(geometry["base_vertices"], geometry["base_faces"], born, step_m)
+
+    def rounded(level, mid, frame):
+        offset = np.einsum("eij,ej->ei", frame, born[level - 1] - mid)
+        return np.rint(offset / step_m)
+
+    codes = _walk_levels(geometry["base_vertices"], geometry["base_faces"], levels, rounded,
+                         step_m)[0]  # fmt: skip
     sections: list[tuple[str, np.ndarray, str]] = [
         ("base_vertices", np.asarray(geometry["base_vertices"], "<f4"), "none"),
         ("base_faces", _smallest_int(np.asarray(geometry["base_faces"], np.int64)), "none"),
@@ -382,13 +386,11 @@ def read_photograph(path: str | Path) -> tuple[SurfaceLightField, dict]:
     if missing:
         raise EstimateError(f"{path}: expected sections {', '.join(missing)}, found none")
     codes = [a[f"offsets_{k}"] for k in range(1, levels + 1)]
-    vertices, parents = _decode_levels(a["base_vertices"], a["base_faces"], codes,
-                                       float(header["step_m"]))  # fmt: skip
-    faces = [np.asarray(a["base_faces"], np.int64)]
-    counts = [len(a["base_vertices"])]
-    for edges in parents:
-        faces.append(_children(faces[-1], counts[-1])[1])
-        counts.append(counts[-1] + len(edges))
+    _, vertices, faces, parents = _walk_levels(
+        a["base_vertices"], a["base_faces"], levels, lambda level, *_: codes[level - 1],
+        float(header["step_m"]),
+    )  # fmt: skip
+    counts = np.cumsum([len(a["base_vertices"])] + [len(e) for e in parents]).tolist()
     mesh = SubdivisionMesh([vertices[:c] for c in counts], faces, parents, None, None, 0, 0)
     resolution = np.asarray(a["face_resolution"], np.int64)
     grid = grid_points(mesh, resolution=resolution)

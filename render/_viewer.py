@@ -217,9 +217,7 @@ def pack_scene(scene: SlfScene) -> tuple[dict, bytes]:
     p.buffer("position", scene.vertices[faces.reshape(-1)], "f32")
     p.buffer("bary", scene.corner_bary[:, :, 1:].reshape(-1, 2), "f32")
     p.buffer("base_face", np.repeat(scene.finest_base_face, 3), "i32")
-    occluder = [np.asarray(v, np.float64)[np.asarray(f, np.int64).reshape(-1)]
-                for v, f in scene.occluders]  # fmt: skip
-    p.buffer("occluder", np.vstack(occluder) if occluder else np.zeros((0, 3)), "f32")
+    p.buffer("occluder", _occluder_corners(scene), "f32")
 
     # Indices the shader computes in int32 and texture heights the browser must allow.
     largest = max(field_.num_points, num_tables * q * nv, num_active * q)
@@ -303,9 +301,20 @@ def session_payload(session: Session, run: str | None = None) -> tuple[dict, byt
         No ``slf.npz``, a bad one (``estimate.read_slf_npz``'s messages), no cameras.
     """
     name, slf_path = find_slf(session, run)
+    scene, orbit = _scene_and_orbit(session, slf_path, slf_path)
+    header, blob = pack_scene(scene)
+    header.update(run=name, slf=str(slf_path), **orbit)
+    return header, blob, scene
+
+
+def _scene_and_orbit(session: Session, slf_path: Path, path: Path) -> tuple[SlfScene, dict]:
+    """The scene in ``path`` (``slf.npz`` or ``photograph.slf``) with its occluders, and
+    the camera and orbit the page starts from (``camera``, ``centre``, ``radius``,
+    ``up``, ``distance``, ``elevation_deg``), as ``render._views.render_session`` chooses
+    them; ``slf_path`` is the run's ``slf.npz`` (its report names the geometry)."""
     report = _report_of(session, slf_path)
     geometry = report.get("settings", {}).get("geometry", "reconstruct")
-    scene = SlfScene.load(slf_path)
+    scene = SlfScene.load(path)
     scene.occluders = scene_occluders(session, geometry, scene.vertices)
     cameras_rel = GT_CAMERAS if geometry == "ground-truth" else CAMERAS
     cameras, _images, _shots, world_from_rig = _cameras(session, cameras_rel)
@@ -313,18 +322,21 @@ def session_payload(session: Session, run: str | None = None) -> tuple[dict, byt
     centre, radius = scene.centre_and_radius()
     up = world_from_rig[:3, 2] if world_from_rig is not None else np.array([0.0, 0.0, 1.0])
     distances = [np.linalg.norm(w[:3, 3] - centre) for _, w in cameras]
-    header, blob = pack_scene(scene)
-    header.update(
-        run=name,
-        slf=str(slf_path),
-        camera={k: getattr(intrinsics, k) for k in ("width", "height", "fx", "fy", "cx", "cy")},
-        centre=centre.tolist(),
-        radius=float(radius),
-        up=(np.asarray(up, np.float64) / np.linalg.norm(up)).tolist(),
-        distance=float(np.median(distances)),
-        elevation_deg=20.0,
-    )
-    return header, blob, scene
+    return scene, {
+        "camera": {k: getattr(intrinsics, k) for k in ("width", "height", "fx", "fy", "cx", "cy")},
+        "centre": centre.tolist(),
+        "radius": float(radius),
+        "up": (np.asarray(up, np.float64) / np.linalg.norm(up)).tolist(),
+        "distance": float(np.median(distances)),
+        "elevation_deg": 20.0,
+    }
+
+
+def _occluder_corners(scene: SlfScene) -> np.ndarray:
+    """The occluders' triangles unrolled, (3 t, 3) float64 (drawn for depth only)."""
+    corners = [np.asarray(v, np.float64)[np.asarray(f, np.int64).reshape(-1)]
+               for v, f in scene.occluders]  # fmt: skip
+    return np.vstack(corners) if corners else np.zeros((0, 3))
 
 
 def view_settings(session: Session, run: str | None = None) -> tuple[dict, Path, SlfScene]:
@@ -349,37 +361,19 @@ def view_settings(session: Session, run: str | None = None) -> tuple[dict, Path,
             f"{path}: no such file (the run was estimated before the estimate wrote one; "
             f"rerun slf-estimate with --force)"
         )
-    report = _report_of(session, slf_path)
-    geometry = report.get("settings", {}).get("geometry", "reconstruct")
-    scene = SlfScene.load(path)
-    scene.occluders = scene_occluders(session, geometry, scene.vertices)
-    cameras_rel = GT_CAMERAS if geometry == "ground-truth" else CAMERAS
-    cameras, _images, _shots, world_from_rig = _cameras(session, cameras_rel)
-    intrinsics = pinhole(cameras[0][0])
-    centre, radius = scene.centre_and_radius()
-    up = world_from_rig[:3, 2] if world_from_rig is not None else np.array([0.0, 0.0, 1.0])
-    distances = [np.linalg.norm(w[:3, 3] - centre) for _, w in cameras]
-    occluder = [np.asarray(v, np.float64)[np.asarray(f, np.int64).reshape(-1)]
-                for v, f in scene.occluders]  # fmt: skip
+    scene, orbit = _scene_and_orbit(session, slf_path, path)
     settings = {
         "schema": SCHEMA,
         "photograph": path.name,
         "run": name,
         "method": scene.field.method,
         "slf": str(path),
-        "camera": {k: getattr(intrinsics, k) for k in ("width", "height", "fx", "fy", "cx", "cy")},
-        "centre": centre.tolist(),
-        "radius": float(radius),
-        "up": (np.asarray(up, np.float64) / np.linalg.norm(up)).tolist(),
-        "distance": float(np.median(distances)),
-        "elevation_deg": 20.0,
+        **orbit,
         "texture_width": TEXTURE_WIDTH,
         "lumisphere_vertices": int(scene.basis.num_vertices),
         "lattice": np.asarray(scene.basis.lattice).tolist(),
         "srgb_decode": srgb_to_linear(np.arange(256) / 255.0).astype(np.float32).tolist(),
-        "occluder": (np.vstack(occluder) if occluder else np.zeros((0, 3)))
-        .astype(np.float32)
-        .tolist(),
+        "occluder": _occluder_corners(scene).astype(np.float32).tolist(),
     }
     return settings, path, scene
 
