@@ -962,10 +962,11 @@ def _normal_equations(
     ``shape``: point-to-plane with the wide windows' normals (the conditioning test);
     ``power``: residuals weighted by the pair's confidences to that power
     (``RegistrationOptions.fine_weight_power``; not in the conditioning test). Also
-    returns how many residual rows went in."""
+    returns how many residual rows went in and the sum of their squares (m^2)."""
     h = np.zeros((6 * len(column), 6 * len(column)))
     b = np.zeros(6 * len(column))
     count = 0
+    sse = 0.0
     for i, j in pairs:
         for s, t in ((i, j), (j, i)):
             src, tgt = prepared[s], prepared[t]
@@ -1003,6 +1004,7 @@ def _normal_equations(
             jtj = np.einsum("nki,nkj->ij", jac, jac)
             jtr = np.einsum("nki,nk->i", jac, res)
             count += res.size
+            sse += float(np.sum(res * res))
             # The residual moves with s's pose (+) and against t's (-).
             for u, sign_u in ((s, 1.0), (t, -1.0)):
                 if u not in column:
@@ -1013,7 +1015,7 @@ def _normal_equations(
                     if v in column:
                         cv = column[v]
                         h[cu : cu + 6, cv : cv + 6] += sign_u * sign_v * jtj
-    return h, b, count
+    return h, b, count, sse
 
 
 @dataclass(frozen=True)
@@ -1152,7 +1154,7 @@ def _refine_jointly(
     plane = options.fine_method == "point-to-plane"
     # Which directions the geometry fixes, from the wide windows' normals at the
     # join's poses (a pose moves little from here on).
-    h, _, _ = _normal_equations(
+    h, _, _, _ = _normal_equations(
         prepared, pairs, poses, column, centre, options.fine_schedule[0] * spacing, plane, True
     )
     cond = _conditioning(h, radius, options.min_constraint)
@@ -1171,8 +1173,9 @@ def _refine_jointly(
         strong[cond.active] = cond.vectors[:, ~cond.weak]
         strong /= cond.scale[:, None]
     for step in options.fine_schedule:
+        rms = []
         for _ in range(options.fine_iterations):
-            h, b, count = _normal_equations(
+            h, b, count, sse = _normal_equations(
                 prepared, pairs, poses, column, centre, step * spacing, plane,
                 power=options.fine_weight_power,
             )  # fmt: skip
@@ -1185,12 +1188,20 @@ def _refine_jointly(
             else:
                 h += np.eye(len(h)) * 1e-9 * max(np.trace(h) / max(len(h), 1), 1e-30)
                 delta = np.linalg.solve(h, b)
-            largest = 0.0
+            # A trust region: no pose moves further in one step than the partners'
+            # window, beyond which it would have none. A scan that only a sliver of
+            # overlap holds (the simulated leaf's top view) otherwise slid metres along
+            # the direction the sliver hardly fixes within a few steps.
+            largest = max(
+                max(0.1 * np.linalg.norm(delta[column[i] : column[i] + 3]),
+                    np.linalg.norm(delta[column[i] + 3 : column[i] + 6]))
+                for i in free
+            )  # fmt: skip
+            delta *= min(1.0, step * spacing / max(largest, 1e-300))
             for i in free:
                 omega = delta[column[i] : column[i] + 3]
                 shift = delta[column[i] + 3 : column[i] + 6]
                 poses[i] = _rigid(omega, shift, centre) @ poses[i]
-                largest = max(largest, 0.1 * np.linalg.norm(omega), np.linalg.norm(shift))
             # Partners change between steps, so the steps do not shrink to nothing; at a
             # hundredth of a sample spacing (10 cm lever for rotations) they are noise.
             # So are steps that move the residuals by a thousandth of a spacing (RMS,
@@ -1201,6 +1212,13 @@ def _refine_jointly(
             # degrees from where the 60 iterations took it (0.090 against 0.085).
             moved = float(np.sqrt(max(delta @ h @ delta, 0.0) / max(count, 1)))
             if largest < 0.01 * spacing or moved < 0.001 * spacing:
+                break
+            # And once the residuals stop falling: three steps that take the RMS down
+            # by less than a thousandth of a spacing in all. On a thin part the partners
+            # of both sides trade places from step to step and the steps never shrink
+            # (the simulated leaf ran every iteration, 48 s against the blob's 12).
+            rms.append(np.sqrt(sse / max(count, 1)))
+            if len(rms) > 3 and rms[-4] - min(rms[-3:]) < 0.001 * spacing:
                 break
     return poses, _describe_weak(cond, free, centre, options.min_constraint)
 
