@@ -1034,17 +1034,19 @@ def run_estimate(
             # Over the photos' object (backdrop, less the platform) and, on simulated
             # sessions, the true outline: a missing part of the object counts as error.
             **outline.pooled(),
-            "bytes_color": bytes_color,
-            "bytes_geometry": bytes_geometry,
-            "bytes_faired": bytes_faired,
-            "compression_ratio": round(bytes_faired / bytes_color, 2),
             # The deliverable (estimate._photograph): its bytes on disk, split as coded,
             # and against the 8-bit RGB photos the estimate used.
             "file": PHOTOGRAPH,
             "bytes_file": len(photograph),
-            "bytes_file_geometry": coded["geometry"],
-            "bytes_file_color": coded["color"],
+            "bytes_geometry": coded["geometry"],
+            "bytes_color": coded["color"],
             "ratio_to_photos": round(bytes_photos / len(photograph), 1),
+            # The paper's measure (Wood et al. 2000, Sec. 4.7): the colour arrays as
+            # stored before entropy coding (slf.npz), against the faired field.
+            "bytes_color_arrays": bytes_color,
+            "bytes_geometry_arrays": bytes_geometry,
+            "bytes_faired": bytes_faired,
+            "compression_ratio": round(bytes_faired / bytes_color, 2),
             "points": {
                 "fitted": int(len(fitted)),
                 "diffuse_median_only": int(np.sum(diffuse & (counts > 0))),
@@ -1055,7 +1057,7 @@ def run_estimate(
                 "filled_view_dependent": int(np.count_nonzero(~median_only & (counts == 0))),
                 # Median-only points skip the fit and the projection (the time saved
                 # shows in fit_s) and store 3 bytes and a bit (the bytes saved show in
-                # bytes_color).
+                # bytes_color_arrays).
             },
             "samples": int(counts.sum()),
             "visibility": totals,
@@ -1086,9 +1088,9 @@ def run_estimate(
             "psnr_truth_db": report["psnr_truth_db"],
             "coverage_pct": report.get("coverage_pct"),
             "psnr_union_db": report.get("psnr_union_db"),
-            "bytes_color": bytes_color,
-            "compression_ratio": report["compression_ratio"],
             "bytes_file": report["bytes_file"],
+            "bytes_color": report["bytes_color"],
+            "compression_ratio": report["compression_ratio"],
             "diffuse_points": report["points"]["diffuse_median_only"],
             "gather_cache": cache_state,
             "seconds": report["seconds"]["total_s"],
@@ -1280,7 +1282,7 @@ def _truth_camera(session: Session):
 
 
 def _geometry_arrays(mesh, grid) -> dict:
-    """Geometry stored beside the colour (and counted as ``bytes_geometry``): the base
+    """Geometry stored beside the colour (and counted as ``bytes_geometry_arrays``): the base
     mesh, every level's new vertex positions and parents, the grid layout and normals."""
     out = {
         "base_vertices": np.asarray(mesh.vertices[0], np.float32),

@@ -57,7 +57,7 @@ def _assert_identical(result, reference):
     for name, ref in ref_arrays.items():
         np.testing.assert_array_equal(arrays[name], ref, err_msg=name)
     for key in ("psnr_heldout_db", "psnr_truth_db", "samples", "points", "num_grid_points",
-                "depth_tolerance_m", "bytes_color"):  # fmt: skip
+                "depth_tolerance_m", "bytes_color_arrays", "bytes_color"):  # fmt: skip
         assert report[key] == ref_report[key], key
     drop = lambda v: {k: x for k, x in v.items() if k != "seconds"}  # noqa: E731
     assert drop(report["visibility"]) == drop(ref_report["visibility"])

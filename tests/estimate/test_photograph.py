@@ -77,7 +77,8 @@ def test_the_report_gives_the_files_bytes(stored):
     data = (folder / PHOTOGRAPH).read_bytes()
     assert report["file"] == PHOTOGRAPH and report["bytes_file"] == len(data)
     parts = photograph_section_bytes(data)
-    assert report["bytes_file_geometry"] == parts["geometry"]
+    assert report["bytes_geometry"] == parts["geometry"]
+    assert report["bytes_color"] == parts["color"]
     assert parts["geometry"] + parts["color"] == len(data)
     # 22 photos used of 160 x 120 (two held out), 8-bit RGB.
     photos = report["num_photos_used"] * 160 * 120 * 3

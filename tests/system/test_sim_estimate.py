@@ -57,7 +57,7 @@ def test_report_has_the_issue_fields_and_they_add_up(session, pfa):
     )
     assert report["bytes_faired"] == report["num_grid_points"] * 258 * 3
     assert report["compression_ratio"] == pytest.approx(
-        report["bytes_faired"] / report["bytes_color"], rel=1e-2
+        report["bytes_faired"] / report["bytes_color_arrays"], rel=1e-2
     )
     assert report["compression_ratio"] > 20
     v = report["visibility"]  # every (point, photo) pair counted once, by its outcome
@@ -108,7 +108,11 @@ def test_median_only_points_store_no_per_point_rows(session, pfa):
     assert active == points["fitted"] + points["filled_view_dependent"] < n
     assert field.arrays["coefficients"].shape == (active, 3)
     expected = 3 * n + (n + 7) // 8 + 3 * active + field.arrays["prototypes"].nbytes
-    assert report["bytes_color"] == expected
+    assert report["bytes_color_arrays"] == expected
+    # The file codes the same colour smaller; its sections (the header counted with the
+    # colour) add up to its size.
+    assert 0 < report["bytes_color"] < expected
+    assert report["bytes_color"] + report["bytes_geometry"] == report["bytes_file"]
 
 
 def test_fig4_cone_of_photos_left_out_around_a_held_out_view(session):
