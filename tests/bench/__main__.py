@@ -36,6 +36,7 @@ BENCHMARKS = [
     "tests.bench.bench_render",
     "tests.bench.bench_register",
     "tests.bench.bench_estimate",
+    "tests.bench.bench_front",
     "tests.bench.bench_slf_render",
     "tests.bench.bench_edit",
     "tests.bench.bench_skip",
