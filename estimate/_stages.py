@@ -972,7 +972,7 @@ def run_estimate(
             world = _truth_camera(session)
         per_view, sq_photo, sq_truth, num_px, num_px_truth = [], 0.0, 0.0, 0, 0
         outline = _OutlineScore()
-        footprint = _Footprint(finest[0], occluders[0]) if occluders else None
+        footprint = _Footprint(finest[0], finest[1], occluders[0]) if occluders else None
         for k in held_idx:
             intrinsics, world_from_cam = cameras[k]
             view = renderer.render(field, basis, intrinsics, world_from_cam)
@@ -1179,41 +1179,50 @@ def _photo_object(photo8: np.ndarray, view, footprint=None) -> np.ndarray | None
 
 
 class _Footprint:
-    """Where the object stands on the platform: the convex hull, in the platform's
-    plane, of the mesh's lowest part (its vertices within ``band`` of its height above
-    the plane), grown by ``grow`` of the object's size.
+    """Where the object stands over the platform: the platform points inside the mesh's
+    solid, by the parity of a vertical ray's crossings of the mesh.
+
+    A ray up from a platform point (lifted by ``lift`` of the object's size) crosses the
+    mesh an odd number of times when the point lies under the object: under a base the
+    mesh lacks, it crosses only the top. Under an overhang (a torus's outer rim) it
+    crosses twice and through an opening (the torus's hole) never: that platform is in
+    sight of the cameras and stays platform. (A convex hull of the object's lowest
+    part, used before, took the torus's hole for object: 82 % coverage on the true
+    geometry of the simulated turntable.)
 
     Parameters
     ----------
     vertices : (n, 3) the object's mesh, world frame
+    faces : (m, 3) int
     platform : ((v, 3), (f, 3)) the platform occluder (its top is a plane)
     """
 
-    def __init__(self, vertices, platform, band: float = 0.03, grow: float = 0.0):
-        from scipy.spatial import Delaunay
+    def __init__(self, vertices, faces, platform, lift: float = 0.005):
+        import open3d as o3d  # as the view renderer: its ray casting
 
+        self._tensor = o3d.core.Tensor
         points = np.asarray(platform[0], np.float64)
-        self.origin = points.mean(axis=0)
-        _, _, vt = np.linalg.svd(points - self.origin, full_matrices=False)
-        self.axes, normal = vt[:2], vt[2]
+        origin = points.mean(axis=0)
+        normal = np.linalg.svd(points - origin, full_matrices=False)[2][2]
         v = np.asarray(vertices, np.float64)
-        height = (v - self.origin) @ normal
-        if np.median(height) < 0:
-            height = -height
-        size = float(np.linalg.norm(np.ptp(v, axis=0)))
-        low = v[height <= height.min() + band * np.ptp(height)]
-        flat = (low - self.origin) @ self.axes.T
-        centre = flat.mean(axis=0)
-        offset = flat - centre
-        radius = np.linalg.norm(offset, axis=1, keepdims=True)
-        flat = centre + offset * (1 + grow * size / np.maximum(radius, 1e-9))
-        self.hull = Delaunay(flat) if len(flat) >= 3 else None
+        if np.median((v - origin) @ normal) < 0:
+            normal = -normal
+        self.up = normal
+        self.lift = lift * float(np.linalg.norm(np.ptp(v, axis=0)))
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(
+            o3d.core.Tensor(v.astype(np.float32)),
+            o3d.core.Tensor(np.asarray(faces).astype(np.uint32)),
+        )
 
     def under(self, points: np.ndarray) -> np.ndarray:
-        """(k,) bool: platform points (k, 3) inside the footprint."""
-        if self.hull is None or len(points) == 0:
-            return np.zeros(len(points), bool)
-        return self.hull.find_simplex((np.asarray(points) - self.origin) @ self.axes.T) >= 0
+        """(k,) bool: platform points (k, 3) under the object."""
+        points = np.asarray(points, np.float64).reshape(-1, 3)
+        if len(points) == 0:
+            return np.zeros(0, bool)
+        rays = np.hstack([points + self.lift * self.up, np.broadcast_to(self.up, points.shape)])
+        counts = self.scene.count_intersections(self._tensor(rays.astype(np.float32)))
+        return counts.numpy() % 2 == 1
 
 
 class _OutlineScore:

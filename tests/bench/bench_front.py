@@ -37,22 +37,22 @@ WORLDS = {
     "glossy": ("sim.toml", {"specular": "0.9", "roughness": "0.12"}),
 }
 # (label, slf-estimate flags). s is the lumisphere's subdivision (3: 258 vertices, 4:
-# 1026); l the thin-plate weight (each method's default where not given).
+# 1026); l the thin-plate weight (each method's default where not given). Left out, as
+# measured off the front on the gantry at two to five times the time: pointwise fairing
+# (the uncompressed reference, 254 MB; bench_estimate has it), FQ 1024 at s = 3, FQ 256
+# and PFA q = 5 at s = 4.
 RUNS = [
     ("median only", ["--method", "pfa", "--diffuse-rms", "1e9"]),
-    ("fair s3", ["--method", "fair", "--subdivision", "3"]),
     ("fq 256 s3", ["--method", "fq", "--codewords", "256", "--subdivision", "3"]),
-    ("fq 1024 s3", ["--method", "fq", "--codewords", "1024", "--subdivision", "3"]),
     ("pfa q1 s3", ["--method", "pfa", "--dim", "1", "--subdivision", "3"]),
     ("pfa q2 s3", ["--method", "pfa", "--dim", "2", "--subdivision", "3"]),
     ("pfa q3 s3", ["--method", "pfa", "--dim", "3", "--subdivision", "3"]),
     ("pfa q1 s4", ["--method", "pfa", "--dim", "1", "--subdivision", "4"]),
     ("pfa q2 s4", ["--method", "pfa", "--dim", "2", "--subdivision", "4"]),
     ("pfa q3 s4", ["--method", "pfa", "--dim", "3", "--subdivision", "4"]),
-    ("pfa q5 s4", ["--method", "pfa", "--dim", "5", "--subdivision", "4"]),
     ("pfa q2 s4 l0.1", ["--method", "pfa", "--dim", "2", "--subdivision", "4", "--lambda", "0.1"]),
     ("pfa q2 s4 l1", ["--method", "pfa", "--dim", "2", "--subdivision", "4", "--lambda", "1"]),
-    ("fq 256 s4", ["--method", "fq", "--codewords", "256", "--subdivision", "4"]),
+    ("fq 64 s4", ["--method", "fq", "--codewords", "64", "--subdivision", "4"]),
     ("hybrid 8 x q1 s4", ["--method", "hybrid", "--codewords", "8", "--dim", "1",
                           "--subdivision", "4"]),  # fmt: skip
 ]

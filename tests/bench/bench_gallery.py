@@ -335,7 +335,9 @@ def _exponents(rows: list[dict]) -> list[dict]:
         ratio_n = big["n"] / small["n"]
         exponent = (
             np.log(max(big["seconds"], 0.05) / max(small["seconds"], 0.05)) / np.log(ratio_n)
-            if ratio_n > 1.05
+            # The render's pixels drawn differ by a few per cent between the sizes: an
+            # exponent over so short a span is the machine's noise (2.4 on the torus).
+            if ratio_n > 1.5
             else None
         )
         out.append({

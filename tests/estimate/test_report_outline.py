@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import open3d as o3d
 
 from estimate._stages import _OutlineScore, _photo_object
 from estimate._views import View
@@ -70,9 +71,14 @@ def test_platform_under_the_objects_base_counts_as_object():
     angles = np.linspace(0, 2 * np.pi, 32, endpoint=False)
     disc = np.vstack([[0, 0, 0], np.stack([np.cos(angles), np.sin(angles), 0 * angles], 1)])
     faces = np.array([[0, 1 + k, 1 + (k + 1) % 32] for k in range(32)])
-    # A box standing on the platform: 0.1 m wide, 0.2 m tall, centred at (0.3, 0).
-    box = np.array([[x, y, z] for x in (0.25, 0.35) for y in (-0.05, 0.05) for z in (0.0, 0.2)])
-    footprint = _Footprint(box, (disc * 1.0, faces))
+    # A box standing on the platform, 0.1 m wide, 0.2 m tall, centred at (0.3, 0), its
+    # bottom missing (as a reconstruction that did not see it).
+    box = o3d.geometry.TriangleMesh.create_box(0.1, 0.1, 0.2)
+    box.translate((0.25, -0.05, 0.0))
+    v, f = np.asarray(box.vertices), np.asarray(box.triangles)
+    f = f[~np.all(np.isclose(v[f][:, :, 2], 0.0), axis=1)]
+    assert len(f) == 10
+    footprint = _Footprint(v, f, (disc * 1.0, faces))
     under = footprint.under(np.array([[0.3, 0.0, 0.0], [0.34, 0.04, 0.0], [0.5, 0.0, 0.0],
                                       [0.0, 0.0, 0.0]]))  # fmt: skip
     assert under.tolist() == [True, True, False, False]
@@ -86,3 +92,23 @@ def test_platform_under_the_objects_base_counts_as_object():
                 np.full((h, w), -1), occluder, points)  # fmt: skip
     mask = _photo_object(photo8, view, footprint)
     assert mask[1].all() and mask[2].all() and not mask[3].any() and not mask[0].any()
+
+
+def test_platform_seen_through_an_opening_or_under_an_overhang_stays_platform():
+    """A torus on the platform: under its tube is object; its hole and the ground under
+    its outer overhang are in the cameras' sight and stay platform."""
+    from estimate._stages import _Footprint
+
+    torus = o3d.geometry.TriangleMesh.create_torus(torus_radius=0.1, tube_radius=0.04,
+                                                   radial_resolution=60, tubular_resolution=30)  # fmt: skip
+    torus.translate((0.0, 0.0, 0.04))  # resting on z = 0
+    angles = np.linspace(0, 2 * np.pi, 32, endpoint=False)
+    disc = 0.3 * np.vstack([[0, 0, 0], np.stack([np.cos(angles), np.sin(angles), 0 * angles], 1)])
+    faces = np.array([[0, 1 + k, 1 + (k + 1) % 32] for k in range(32)])
+    footprint = _Footprint(np.asarray(torus.vertices), np.asarray(torus.triangles), (disc, faces))
+    points = np.array([[0.0, 0.0, 0.0],    # the hole's centre
+                       [0.1, 0.0, 0.0],    # under the tube's lowest line
+                       [0.0, -0.105, 0.0],  # under the tube, off its lowest line
+                       [0.135, 0.0, 0.0],  # under the outer overhang
+                       [0.2, 0.0, 0.0]])  # fmt: skip
+    assert footprint.under(points).tolist() == [False, True, True, False, False]
