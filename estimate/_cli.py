@@ -44,7 +44,11 @@ def _parser() -> argparse.ArgumentParser:
         "(default per method, measured: fair 3, fq 1, pfa 0.3, hybrid 1)",
     )
     p.add_argument("--mu", type=float, default=1e-3, help="PFA spring weight")
-    p.add_argument("--subdivision", type=int, default=3, help="lumisphere s (3: 258 vertices)")
+    p.add_argument(
+        "--subdivision", type=int, default=4,
+        help="lumisphere subdivision s (default 4: 1026 vertices; 3: 258, a faster fit and "
+        "about 3.5 dB lower on the simulated worlds, bench_front)",
+    )  # fmt: skip
     p.add_argument("--holdout", type=int, default=8, help="every K-th photo kept out (0: none)")
     p.add_argument(
         "--geometry",

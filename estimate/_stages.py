@@ -619,7 +619,7 @@ def run_estimate(
     dim: int = 2,
     lam: float | None = None,
     mu: float = 1e-3,
-    subdivision: int = 3,
+    subdivision: int = 4,
     holdout: int = 8,
     geometry: str = "reconstruct",
     spacing_px: float = 1.0,

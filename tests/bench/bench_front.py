@@ -205,10 +205,29 @@ def _capture_world(folder: Path, base: str, overrides: dict) -> Path:
     return session
 
 
+def redraw(out: Path) -> None:
+    """``front.md`` and ``front.png`` again from ``front.csv``, the default marked as the
+    code's parser gives it now (nothing is measured)."""
+    import csv
+
+    defaults, flags = _defaults(), dict(RUNS)
+    with (out / "front.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for key in KEYS[4:]:
+            r[key] = float(r[key])
+        r["default"] = r["label"] in flags and _is_default(flags[r["label"]], defaults)
+    for world in dict.fromkeys(r["world"] for r in rows):
+        _mark_front([r for r in rows if r["world"] == world])
+    (out / "front.md").write_text(_markdown(rows))
+    _plot(rows, out / "front.png")
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("bench-results"))
     parser.add_argument("--worlds", nargs="*", choices=list(WORLDS))
     parser.add_argument("--runs", nargs="*", help="labels of RUNS to run (default all)")
+    parser.add_argument("--redraw", action="store_true", help="only redraw from front.csv")
     ns = parser.parse_args()
-    run(ns.out, ns.worlds, ns.runs)
+    redraw(ns.out) if ns.redraw else run(ns.out, ns.worlds, ns.runs)

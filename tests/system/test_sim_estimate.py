@@ -55,7 +55,10 @@ def test_report_has_the_issue_fields_and_they_add_up(session, pfa):
         points["fitted"] + points["diffuse_median_only"] + points["unseen"]
         == (report["num_grid_points"])
     )
-    assert report["bytes_faired"] == report["num_grid_points"] * 258 * 3
+    # The default lumisphere, s = 4: 1026 vertices (258 at s = 3).
+    vertices = LumisphereBasis.build(report["settings"]["subdivision"]).num_vertices
+    assert report["settings"]["subdivision"] == 4 and vertices == 1026
+    assert report["bytes_faired"] == report["num_grid_points"] * vertices * 3
     assert report["compression_ratio"] == pytest.approx(
         report["bytes_faired"] / report["bytes_color_arrays"], rel=1e-2
     )
@@ -117,8 +120,10 @@ def test_median_only_points_store_no_per_point_rows(session, pfa):
 
 def test_fig4_cone_of_photos_left_out_around_a_held_out_view(session):
     """The paper's Fig. 4 set-up: one held-out view, the photos near it removed too."""
-    kept = _estimate(session, "pfa", heldout_shots=[12])
-    cone = _estimate(session, "pfa", heldout_shots=[12], exclude_within_deg=40.0)
+    # s = 3: the cone is what is tested, and the coarser lumisphere fits in a quarter of
+    # the time.
+    kept = _estimate(session, "pfa", heldout_shots=[12], subdivision=3)
+    cone = _estimate(session, "pfa", heldout_shots=[12], exclude_within_deg=40.0, subdivision=3)
     assert kept.summary["heldout"] == cone.summary["heldout"] == 1
     report = json.loads(session.path(f"estimate/{cone.summary['run']}/report.json").read_text())
     assert report["settings"]["heldout_shots"] == [12]
@@ -134,18 +139,20 @@ def test_fig4_cone_of_photos_left_out_around_a_held_out_view(session):
 
 @pytest.mark.heavy
 def test_fq_with_lambda_chosen_by_set_aside_photos_beats_the_median_alone(session):
-    fq = _estimate(session, "fq", codewords=16, lam="auto")
+    # s = 3: lambda's choice is what is tested (a fit per candidate), quicker at 258
+    # vertices than at the default 1026.
+    fq = _estimate(session, "fq", codewords=16, lam="auto", subdivision=3)
     report = json.loads(session.path(f"estimate/{fq.summary['run']}/report.json").read_text())
     curve = report["lambda_selection"]
     assert report["settings"]["lambda"] == "auto" and len(curve) == 7
     assert report["lambda_used"] == min(curve, key=lambda c: c["validation_rms"])["lambda"]
     # Every point forced onto the median-only path: the diffuse texture alone.
-    median = _estimate(session, "fq", codewords=16, diffuse_rms=1e9)
+    median = _estimate(session, "fq", codewords=16, diffuse_rms=1e9, subdivision=3)
     assert median.summary["diffuse_points"] > 0.8 * median.summary["grid_points"]
     # Measured: FQ 26.17 dB (lambda 0.01 chosen), the median alone 23.26 dB against the
     # truth; with the fixed default lambda = 1, 24.90.
     assert fq.summary["psnr_truth_db"] > median.summary["psnr_truth_db"] + 2.0
-    skipped = _estimate(session, "fq", codewords=16, lam="auto")
+    skipped = _estimate(session, "fq", codewords=16, lam="auto", subdivision=3)
     assert skipped.status == "skipped"  # same settings, inputs and code: not redone
 
 
