@@ -90,6 +90,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import open3d as o3d
 from scipy import ndimage
+from scipy.linalg import null_space
 from scipy.spatial import cKDTree
 
 from rigs import rotation_angle_deg
@@ -1158,19 +1159,36 @@ def _refine_jointly(
         prepared, pairs, poses, column, centre, options.fine_schedule[0] * spacing, plane, True
     )
     cond = _conditioning(h, radius, options.min_constraint)
+    x = np.concatenate([_twist(poses[i] @ np.linalg.inv(priors[i]), centre) for i in free])
+    hz = h / np.outer(cond.scale, cond.scale)
+    # Unit-free coordinates of the active poses (z = scale * delta), embedded.
+    embed = np.zeros((len(x), int(cond.active.sum())))
+    embed[cond.active] = np.eye(int(cond.active.sum()))
+    fixed = [embed @ cond.vectors[:, cond.weak]]
+    for k, i in enumerate(free):
+        # A scan the join carried beyond the prior limit, along a direction its overlaps,
+        # the others held, barely fix (up to ten times the limit): the simulated torus's
+        # turn about its axis, which pairwise ICP slid 49 to 127 degrees from six
+        # scans' priors. Its motion along it is undone too, as along the unfixed ones.
+        c = column[i]
+        if not cond.active[c] or _off_prior(prepared[i], poses[i], options) is None:
+            continue
+        values, vectors = np.linalg.eigh(hz[c : c + 6, c : c + 6])
+        local = np.zeros((len(x), int(np.sum(values < 10 * options.min_constraint))))
+        local[c : c + 6] = vectors[:, values < 10 * options.min_constraint]
+        fixed.append(local)
+    fixed = np.hstack(fixed)
     strong = None
-    if cond.weak.any():
+    if fixed.shape[1]:
         # Undo the join's motion (from the prior) along the unfixed directions, and
         # take Gauss-Newton steps only in the others: x = strong @ y.
-        x = np.concatenate([_twist(poses[i] @ np.linalg.inv(priors[i]), centre) for i in free])
-        weak = np.zeros((len(x), int(cond.weak.sum())))
-        weak[cond.active] = cond.vectors[:, cond.weak]
-        back = -(weak @ (weak.T @ (x * cond.scale))) / cond.scale
+        basis, _ = np.linalg.qr(fixed)
+        back = -(basis @ (basis.T @ (x * cond.scale))) / cond.scale
         for i in free:
             c = column[i]
             poses[i] = _rigid(back[c : c + 3], back[c + 3 : c + 6], centre) @ poses[i]
-        strong = np.zeros((len(x), int((~cond.weak).sum())))
-        strong[cond.active] = cond.vectors[:, ~cond.weak]
+        # The steps: orthogonal to those directions, none for a scan without pairs.
+        strong = null_space(np.vstack([basis.T, np.eye(len(x))[~cond.active]]))
         strong /= cond.scale[:, None]
     for step in options.fine_schedule:
         rms = []

@@ -100,8 +100,9 @@ def _register_errors(session, symmetric: bool = False) -> dict:
     placed = sum(e.get("world_from_scan") is not None for e in registration["scans"])
     return {
         "scans_placed": f"{placed}/{len(registration['scans'])}",
-        "max_rotation_deg": round(max(rotation), 4),
-        "max_shift_mm": round(max(shift), 4),
+        # None: no scan but the anchor placed, no error to give.
+        "max_rotation_deg": round(max(rotation), 4) if rotation else None,
+        "max_shift_mm": round(max(shift), 4) if shift else None,
     }
 
 
