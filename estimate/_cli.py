@@ -34,7 +34,11 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         help="FQ codebook size (default 256); hybrid: number of subspaces (default 8)",
     )
-    p.add_argument("--dim", type=int, default=2, help="PFA / hybrid dimension q (default 2)")
+    p.add_argument(
+        "--dim", type=int, default=1,
+        help="PFA / hybrid dimension q (default 1: on the front of file bytes against held-out "
+        "PSNR on the simulated worlds, bench_front; q = 2 the paper's)",
+    )  # fmt: skip
     p.add_argument(
         "--lambda",
         dest="lam",

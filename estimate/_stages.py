@@ -616,7 +616,7 @@ def run_estimate(
     *,
     method: str = "pfa",
     codewords: int = 256,
-    dim: int = 2,
+    dim: int = 1,
     lam: float | None = None,
     mu: float = 1e-3,
     subdivision: int = 4,

@@ -1165,7 +1165,7 @@ def _refine_jointly(
     embed = np.zeros((len(x), int(cond.active.sum())))
     embed[cond.active] = np.eye(int(cond.active.sum()))
     fixed = [embed @ cond.vectors[:, cond.weak]]
-    for k, i in enumerate(free):
+    for i in free:
         # A scan the join carried beyond the prior limit, along a direction its overlaps,
         # the others held, barely fix (up to ten times the limit): the simulated torus's
         # turn about its axis, which pairwise ICP slid 49 to 127 degrees from six

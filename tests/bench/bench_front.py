@@ -53,8 +53,10 @@ RUNS = [
     ("pfa q2 s4 l0.1", ["--method", "pfa", "--dim", "2", "--subdivision", "4", "--lambda", "0.1"]),
     ("pfa q2 s4 l1", ["--method", "pfa", "--dim", "2", "--subdivision", "4", "--lambda", "1"]),
     ("fq 64 s4", ["--method", "fq", "--codewords", "64", "--subdivision", "4"]),
-    ("hybrid 8 x q1 s4", ["--method", "hybrid", "--codewords", "8", "--dim", "1",
-                          "--subdivision", "4"]),  # fmt: skip
+    (
+        "hybrid 8 x q1 s4",
+        ["--method", "hybrid", "--codewords", "8", "--dim", "1", "--subdivision", "4"],
+    ),  # fmt: skip
 ]
 KEYS = ["world", "label", "default", "front", "mb_file", "mb_geometry", "mb_color",
         "ratio_to_photos", "psnr_union_db", "coverage_pct", "psnr_heldout_db",
@@ -74,7 +76,7 @@ def _defaults() -> dict:
 def _is_default(args: list[str], defaults: dict) -> bool:
     """Whether the flags ``args`` amount to ``slf-estimate``'s defaults (the codebook
     size counts only for the methods that have one)."""
-    given = {**defaults, **dict(zip(args[::2], args[1::2]))}
+    given = {**defaults, **dict(zip(args[::2], args[1::2], strict=True))}
     if given["--method"] not in ("fq", "hybrid"):
         given["--codewords"] = None
     return given == defaults
@@ -101,7 +103,7 @@ def _plot(rows: list[dict], path: Path) -> None:
     worlds = list(dict.fromkeys(r["world"] for r in rows))
     fig, axes = plt.subplots(1, len(worlds), figsize=(6 * len(worlds), 5), squeeze=False)
     top = max(r["fit_s"] for r in rows) or 1.0
-    for ax, world in zip(axes[0], worlds):
+    for ax, world in zip(axes[0], worlds, strict=True):
         mine = [r for r in rows if r["world"] == world]
         dots = ax.scatter([r["mb_file"] for r in mine], [r["psnr_union_db"] for r in mine],
                           c=[r["fit_s"] for r in mine], cmap="viridis", vmin=0, vmax=top,
@@ -114,10 +116,11 @@ def _plot(rows: list[dict], path: Path) -> None:
                         textcoords="offset points", fontsize=7)  # fmt: skip
             if r["default"]:
                 ax.scatter(r["mb_file"], r["psnr_union_db"], s=220, facecolors="none",
-                           edgecolors="red", lw=1.5, zorder=4, label="slf-estimate default")  # fmt: skip
-        ax.set_xscale("log")
+                           edgecolors="red", lw=1.5, zorder=4,
+                           label="slf-estimate default")  # fmt: skip
         ax.set_xlabel("photograph.slf (MB)")
-        ax.set_ylabel("held-out PSNR over the union of masks (dB)")
+        if ax is axes[0][0]:
+            ax.set_ylabel("held-out PSNR over the union of masks (dB)")
         ax.set_title(f"{world} (true geometry)")
         ax.grid(alpha=0.3)
         if any(r["default"] for r in mine):

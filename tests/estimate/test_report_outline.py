@@ -99,8 +99,9 @@ def test_platform_seen_through_an_opening_or_under_an_overhang_stays_platform():
     its outer overhang are in the cameras' sight and stay platform."""
     from estimate._stages import _Footprint
 
-    torus = o3d.geometry.TriangleMesh.create_torus(torus_radius=0.1, tube_radius=0.04,
-                                                   radial_resolution=60, tubular_resolution=30)  # fmt: skip
+    torus = o3d.geometry.TriangleMesh.create_torus(
+        torus_radius=0.1, tube_radius=0.04, radial_resolution=60, tubular_resolution=30
+    )
     torus.translate((0.0, 0.0, 0.04))  # resting on z = 0
     angles = np.linspace(0, 2 * np.pi, 32, endpoint=False)
     disc = 0.3 * np.vstack([[0, 0, 0], np.stack([np.cos(angles), np.sin(angles), 0 * angles], 1)])
