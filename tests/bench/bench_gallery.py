@@ -1,7 +1,7 @@
 """Every gallery object (``tests/gallery.py``) through the whole chain, at two sizes.
 
 Each object goes through the default gantry as a user runs it: capture (photos and range
-scans), register, merge, basemesh, cameras, estimate (PFA q = 2, the defaults, every 8th
+scans), register, merge, basemesh, cameras, estimate (the defaults, every 8th
 photo held out) and render (the held-out views), each stage on the one before's output.
 Per stage it writes its seconds and its error against the simulator's truth:
 
