@@ -1,5 +1,6 @@
 """Sessions: the session folder and its manifest, pose planning, the capture run engine."""
 
+from . import command, layout
 from ._atomic import (
     WriteError,
     append_jsonl,
@@ -25,19 +26,22 @@ from ._calib import (
 )
 from ._contact import contact_sheet
 from ._errors import CaptureError
-from ._import import (
+from ._import_common import perturb_poses
+from ._import_middlebury import (
     MiddleburyView,
+    import_photos_middlebury,
+    parse_middlebury_par,
+    write_middlebury_par,
+)
+from ._import_stanford import (
     StanfordConf,
     StanfordScan,
-    import_photos_middlebury,
     import_scans_stanford,
-    parse_middlebury_par,
     parse_stanford_conf,
-    perturb_poses,
-    write_middlebury_par,
     write_stanford_conf,
 )
 from ._plan import CapturePlan, PlannedShot, fibonacci_zone, order_poses, plan_capture
+from ._progress import ProgressPrinter
 from ._run import CaptureOptions, CapturePaused, CaptureStopped, plan_only, run_capture
 from ._session import (
     SESSION_SCHEMA,
@@ -51,6 +55,9 @@ from ._session import (
 )
 
 __all__ = [
+    "command",
+    "layout",
+    "ProgressPrinter",
     "CaptureError",
     "CaptureOptions",
     "CapturePaused",

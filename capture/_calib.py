@@ -27,8 +27,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from rigs import CameraIntrinsics, make_transform, rot_y, rot_z
-from rigs._kinematics import RigKinematics
+from rigs import CameraIntrinsics, RigKinematics, make_transform, rot_y, rot_z
 
 from ._errors import CaptureError
 

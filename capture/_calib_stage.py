@@ -15,8 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rigs import CameraIntrinsics, load_rig
-from rigs._kinematics import RigKinematics
+from rigs import CameraIntrinsics, RigKinematics, load_rig
 
 from ._atomic import atomic_write_json, read_jsonl, sha256_file
 from ._calib import (
@@ -28,11 +27,9 @@ from ._calib import (
 )
 from ._errors import CaptureError
 from ._session import Session, StageOutput, StageResult, code_version, run_stage
+from .layout import HAND_EYE, INTRINSICS
 
 __all__ = ["BoardSpec", "run_calibrate_hand_eye", "run_calibrate_intrinsics"]
-
-INTRINSICS = "capture/calib/intrinsics.json"
-HAND_EYE = "capture/calib/hand_eye.json"
 
 
 @dataclass(frozen=True)

@@ -9,9 +9,9 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from rigs import RigError, load_rig
+from rigs import SlfError, load_rig
 
-from ._errors import CaptureError
+from . import command
 from ._progress import ProgressPrinter
 from ._run import CaptureOptions, CapturePaused, plan_only, run_capture
 
@@ -19,9 +19,8 @@ __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="slf-capture",
-        description="Plan and run a capture (photos and range scans) into a session folder.",
+    p = command.make_parser(
+        "slf-capture", "Plan and run a capture (photos and range scans) into a session folder."
     )
     p.add_argument("session", help="session folder (created when missing)")
     p.add_argument("--rig", help="rig description file, e.g. rigs/sim.toml (capture runs)")
@@ -46,6 +45,12 @@ def _parser() -> argparse.ArgumentParser:
         help="simulated rigs: move on the wall clock instead of a virtual one",
     )
     sub = p.add_subparsers(dest="action", metavar="ACTION", help="instead of a capture run:")
+    sub_parser = sub.add_parser
+
+    def add_parser(name, **kw):  # every subcommand with the family's help formatter
+        return sub_parser(name, formatter_class=command.HelpFormatter, **kw)
+
+    sub.add_parser = add_parser
     scans = sub.add_parser(
         "import-scans", help="import range scans (Stanford layout) into the session"
     )
@@ -136,7 +141,8 @@ def _calibrate(args):
 
 
 def _import(args) -> int:
-    from ._import import import_photos_middlebury, import_scans_stanford
+    from ._import_middlebury import import_photos_middlebury
+    from ._import_stanford import import_scans_stanford
 
     if args.action.startswith("calibrate"):
         result = _calibrate(args)
@@ -213,20 +219,17 @@ def main(argv: Sequence[str] | None = None, *, own_process: bool = False) -> int
     # Drivers log retried packets and other recoverable faults as warnings.
     logging.basicConfig(level=logging.WARNING, format="slf-capture: %(name)s: %(message)s")
     if args.shots is not None and args.shots < 1:
-        print(
-            f"slf-capture: --shots: expected a positive integer, found {args.shots}",
-            file=sys.stderr,
+        return command.usage(
+            "slf-capture", f"--shots: expected a positive integer, found {args.shots}"
         )
-        return 2
     if args.action is not None:
         try:
             return _import(args)
-        except (CaptureError, RigError) as exc:
+        except SlfError as exc:
             print(f"slf-capture: error: {exc}", file=sys.stderr)
             return 1
     if not args.rig:
-        print("slf-capture: --rig is required for a capture run", file=sys.stderr)
-        return 2
+        return command.usage("slf-capture", "--rig: required for a capture run")
     stop = _StopOnInterrupt(restore=not own_process)
     # The handler stays installed while the outcome is reported, so a late second
     # Ctrl-C cannot kill the process between the stop and its message.
@@ -256,7 +259,7 @@ def _run_capture(args: argparse.Namespace, stop: _StopOnInterrupt) -> int:
     except CapturePaused as exc:
         print(f"slf-capture: {exc}", file=sys.stderr)
         return 3
-    except (CaptureError, RigError) as exc:
+    except SlfError as exc:
         print(f"slf-capture: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:

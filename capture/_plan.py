@@ -13,8 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rigs import RigConfig
-from rigs._kinematics import RigKinematics
+from rigs import RigConfig, RigKinematics
 
 from ._errors import CaptureError
 

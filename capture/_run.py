@@ -20,9 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rigs import RigConfig, RigError
-from rigs._devices import RigDevices, open_rig
-from rigs._ply import PlyError, encode_ply
+from rigs import PlyError, RigConfig, RigDevices, RigError, encode_ply, open_rig
 
 from ._atomic import (
     append_jsonl,
@@ -37,16 +35,12 @@ from ._contact import contact_sheet
 from ._errors import CaptureError
 from ._plan import CapturePlan, PlannedShot, plan_capture
 from ._session import Session, StageOutput, StageResult, run_stage, stage_status
+from .layout import CONTACT_SHEET, INTRINSICS, PLAN, SCANS, SHOTS
 
 __all__ = ["CaptureOptions", "CapturePaused", "CaptureStopped", "Progress", "run_capture"]
 
 Progress = Callable[[int, int, str], None]
 
-SHOTS = "capture/shots.jsonl"
-SCANS = "capture/scans.jsonl"
-PLAN = "capture/plan.json"
-INTRINSICS = "capture/calib/intrinsics.json"
-CONTACT_SHEET = "capture/contact-sheet.png"
 POLL_S = 0.02
 
 

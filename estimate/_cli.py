@@ -3,41 +3,39 @@ surface light field (Wood et al. 2000, Sec. 4), and report its quality and size.
 
 from __future__ import annotations
 
-import os
+import argparse
+from collections.abc import Sequence
 
-# Before numpy loads: one BLAS thread. The fits are many small dense solves, and with
-# OpenBLAS's threads they ran 10 to 30 times slower whenever another process shared the
-# 2-core machine (FQ training 88 s against 11 s). Set the variable to override.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+from capture import ProgressPrinter, Session, command
 
-import argparse  # noqa: E402
-import sys  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
-
-from capture import CaptureError, Session  # noqa: E402
-from capture._progress import ProgressPrinter  # noqa: E402
-from rigs import RigError  # noqa: E402
-
-from ._field import METHODS  # noqa: E402
-from ._lumisphere import EstimateError  # noqa: E402
-from ._stages import run_estimate  # noqa: E402
+from ._field import METHODS
+from ._stages import run_estimate
 
 __all__ = ["main"]
 
+PROG = "slf-estimate"
+
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="slf-estimate", description=__doc__.splitlines()[0])
+    p = command.make_parser(
+        PROG,
+        "Estimate and compress the surface light field (Wood et al. 2000, Sec. 4), "
+        "and report its quality and size.",
+    )
     p.add_argument("session", help="session folder")
-    p.add_argument("--method", choices=METHODS, default="pfa", help="default pfa")
+    p.add_argument(
+        "--method", choices=METHODS, default="hybrid",
+        help="default hybrid (a few PFA subspaces: on the front of file bytes against "
+        "held-out PSNR on the simulated worlds, bench_front)",
+    )  # fmt: skip
     p.add_argument(
         "--codewords",
         type=int,
-        help="FQ codebook size (default 256); hybrid: number of subspaces (default 8)",
+        help="FQ codebook size (default 256); hybrid: number of subspaces (default 3)",
     )
     p.add_argument(
         "--dim", type=int, default=1,
-        help="PFA / hybrid dimension q (default 1: on the front of file bytes against held-out "
-        "PSNR on the simulated worlds, bench_front; q = 2 the paper's)",
+        help="PFA / hybrid dimension q (default 1; q = 2 the paper's PFA)",
     )  # fmt: skip
     p.add_argument(
         "--lambda",
@@ -45,7 +43,7 @@ def _parser() -> argparse.ArgumentParser:
         type=_lambda,
         default=None,
         help="thin-plate weight, or 'auto' to choose it by photos left out of the fit "
-        "(default per method, measured: fair 3, fq 1, pfa 0.3, hybrid 1)",
+        "(default per method, measured: fair 3, fq 1, pfa 0.3, hybrid 0.3)",
     )
     p.add_argument("--mu", type=float, default=1e-3, help="PFA spring weight")
     p.add_argument(
@@ -145,46 +143,43 @@ def _shot_list(text: str) -> list[int]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code (0 ok, 1 error, 2 usage)."""
-    args = _parser().parse_args(argv)
+    """Entry point; returns the exit code (``capture.command``: 0 ok, 1 error, 2 usage)."""
+    args = command.parse(_parser(), argv)
     if args.spacing_px <= 0:
-        print(f"slf-estimate: --spacing-px: expected > 0, found {args.spacing_px}", file=sys.stderr)
-        return 2
+        return command.usage(PROG, f"--spacing-px: expected > 0, found {args.spacing_px}")
     if args.workers is not None and args.workers < 1:
-        print(f"slf-estimate: --workers: expected >= 1, found {args.workers}", file=sys.stderr)
-        return 2
+        return command.usage(PROG, f"--workers: expected >= 1, found {args.workers}")
     if args.workers is not None and args.scheduler is not None:
-        print("slf-estimate: --workers: not with --scheduler", file=sys.stderr)
-        return 2
-    try:
-        session = Session.open(args.session)
-        result = run_estimate(
-            session,
-            method=args.method,
-            codewords=args.codewords or (8 if args.method == "hybrid" else 256),
-            dim=args.dim,
-            lam=args.lam,
-            mu=args.mu,
-            subdivision=args.subdivision,
-            holdout=args.holdout,
-            geometry=args.geometry,
-            spacing_px=args.spacing_px,
-            base_faces=args.base_faces,
-            levels=args.levels,
-            training_size=args.training_size,
-            heldout_shots=args.heldout_shots,
-            **({} if args.diffuse_rms is None else {"diffuse_rms": args.diffuse_rms}),
-            exclude_within_deg=args.exclude_within,
-            fill_holes=not args.no_fill,
-            gather_cache=not args.no_gather_cache,
-            force=args.force,
-            progress=ProgressPrinter("estimate"),
-            workers=args.workers,
-            scheduler=args.scheduler,
-        )
-    except (EstimateError, CaptureError, RigError) as exc:
-        print(f"slf-estimate: error: {exc}", file=sys.stderr)
-        return 1
+        return command.usage(PROG, "--workers: not with --scheduler")
+    command.limit_blas_threads()
+    return command.run(PROG, lambda: _estimate(args))
+
+
+def _estimate(args: argparse.Namespace) -> int:
+    result = run_estimate(
+        Session.open(args.session),
+        method=args.method,
+        codewords=args.codewords,
+        dim=args.dim,
+        lam=args.lam,
+        mu=args.mu,
+        subdivision=args.subdivision,
+        holdout=args.holdout,
+        geometry=args.geometry,
+        spacing_px=args.spacing_px,
+        base_faces=args.base_faces,
+        levels=args.levels,
+        training_size=args.training_size,
+        heldout_shots=args.heldout_shots,
+        **({} if args.diffuse_rms is None else {"diffuse_rms": args.diffuse_rms}),
+        exclude_within_deg=args.exclude_within,
+        fill_holes=not args.no_fill,
+        gather_cache=not args.no_gather_cache,
+        force=args.force,
+        progress=ProgressPrinter("estimate"),
+        workers=args.workers,
+        scheduler=args.scheduler,
+    )
     if result.status == "skipped":
         print(f"estimate: skipped, {result.reason}")
     else:
@@ -193,4 +188,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rigs._color import linear_to_srgb, srgb_to_linear
+from rigs import linear_to_srgb, srgb_to_linear
 
-from ._fit import evaluate_faired
+from ._evaluate import evaluate_faired
 from ._lumisphere import EstimateError, LumisphereBasis
 
 __all__ = ["METHODS", "SurfaceLightField", "read_slf_npz", "reflect"]
@@ -45,7 +45,7 @@ __all__ = ["METHODS", "SurfaceLightField", "read_slf_npz", "reflect"]
 METHODS = ("fair", "fq", "pfa", "hybrid")
 SCHEMA = 2
 # Per-point arrays of each method: one row per active point.
-_PER_POINT = {"values", "indices", "coefficients", "assignments"}
+PER_POINT_ARRAYS = {"values", "indices", "coefficients", "assignments"}
 
 
 def reflect(directions: np.ndarray, normals: np.ndarray) -> np.ndarray:
@@ -59,7 +59,7 @@ def reflect(directions: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return 2.0 * dot * normals - directions
 
 
-def _encode_unit(values: np.ndarray) -> np.ndarray:
+def encode_unit(values: np.ndarray) -> np.ndarray:
     return np.round(np.clip(values, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
@@ -126,7 +126,7 @@ class SurfaceLightField:
         self.diffuse = np.asarray(self.diffuse, bool)
         num_active = int(np.count_nonzero(~self.diffuse))
         for name, array in self.arrays.items():
-            if name in _PER_POINT and len(array) != num_active:
+            if name in PER_POINT_ARRAYS and len(array) != num_active:
                 raise EstimateError(
                     f"{self.method} {name}: expected one row per active point "
                     f"({num_active} of {len(self.diffuse)}), found {len(array)}"
@@ -173,12 +173,12 @@ class SurfaceLightField:
             arrays["indices"] = np.asarray(fit["indices"], np.uint16)
         elif method == "pfa":
             arrays["prototypes"] = np.asarray(fit["prototypes"], np.float16)
-            arrays["coefficients"] = _encode_unit(fit["coefficients"])
+            arrays["coefficients"] = encode_unit(fit["coefficients"])
         else:
             arrays["prototypes"] = np.asarray(fit["prototypes"], np.float16)
             arrays["assignments"] = np.asarray(fit["assignments"], np.uint16)
-            arrays["coefficients"] = _encode_unit(fit["coefficients"])
-        medians = _encode_unit(linear_to_srgb(np.asarray(medians_linear, np.float64)))
+            arrays["coefficients"] = encode_unit(fit["coefficients"])
+        medians = encode_unit(linear_to_srgb(np.asarray(medians_linear, np.float64)))
         return cls(
             method,
             basis.subdivision,

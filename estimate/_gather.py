@@ -18,7 +18,6 @@ visible from occluded.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -28,10 +27,9 @@ import numba
 import numpy as np
 import open3d as o3d
 
-from rigs import CameraIntrinsics
-from rigs._color import srgb_to_linear
+from rigs import CameraIntrinsics, srgb_to_linear
 
-from ._fit import DataLumispheres
+from ._data import DataLumispheres
 from ._grid import GridPoints, _project, to_camera
 from ._lumisphere import EstimateError
 
@@ -46,7 +44,6 @@ __all__ = [
     "depth_images",
     "gather",
     "load_photo",
-    "read_cameras",
 ]
 
 # Depth images hold z along the camera axis of the first hit; nothing hit is +inf.
@@ -91,33 +88,6 @@ class GatherStats:
 
 
 # -- cameras and photos -------------------------------------------------------------------
-
-
-def read_cameras(path: str | Path) -> tuple[list[tuple[CameraIntrinsics, np.ndarray]], list[str]]:
-    """Cameras of a ``cameras.json`` (``reconstruct/`` or ``ground_truth/``).
-
-    Returns
-    -------
-    cameras : list of (CameraIntrinsics, (4, 4) float64 world_from_cam)
-    images : list of str
-        Each shot's image path relative to the session folder.
-    """
-    path = Path(path)
-    data = json.loads(path.read_text())
-    if data.get("schema") != 1:
-        raise ValueError(f"{path}: schema: expected 1, found {data.get('schema')}")
-    intrinsics = CameraIntrinsics.from_json(data.get("intrinsics"), f"{path}: intrinsics")
-    cameras, images = [], []
-    for shot in data["shots"]:
-        world_from_cam = np.asarray(shot["world_from_cam"], np.float64)
-        if world_from_cam.shape != (4, 4):
-            raise ValueError(
-                f"{path}: shot {shot.get('index')}: world_from_cam: expected 4x4, found "
-                f"{world_from_cam.shape}"
-            )
-        cameras.append((intrinsics, world_from_cam))
-        images.append(shot["image"])
-    return cameras, images
 
 
 _LUT8 = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)

@@ -25,9 +25,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from reconstruct._mesh import SubdivisionMesh, vertex_normals
-from rigs import CameraIntrinsics
-from rigs._arrays import unique_edges
+from reconstruct import SubdivisionMesh, vertex_normals
+from rigs import CameraIntrinsics, unique_edges
 
 __all__ = [
     "GridPoints",
@@ -205,7 +204,7 @@ def locate_finest(
 # -- texels -------------------------------------------------------------------------------
 
 
-def _lattice(n: int) -> np.ndarray:
+def face_lattice(n: int) -> np.ndarray:
     """((n+1)(n+2)/2, 3) barycentrics of the lattice vertices (i/n, j/n) of one base
     face, row by row (row j holds i = 0..n-j)."""
     rows = [np.stack([np.arange(n - j + 1), np.full(n - j + 1, j)], 1) for j in range(n + 1)]
@@ -491,7 +490,7 @@ def grid_points(
     bary = np.empty((int(offsets[-1]), 3))
     for n in np.unique(res):
         faces_n = np.flatnonzero(res == n)
-        lattice = _lattice(int(n))
+        lattice = face_lattice(int(n))
         rows = (offsets[faces_n][:, None] + np.arange(len(lattice))[None, :]).ravel()
         bary[rows] = np.tile(lattice, (len(faces_n), 1))
     finest, local = locate_finest(mesh, base_face, bary)

@@ -25,7 +25,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from rigs._arrays import unique_edges
+from rigs import SlfError, unique_edges
 
 __all__ = [
     "EstimateError",
@@ -37,7 +37,7 @@ __all__ = [
 _HALF_PI = 0.5 * np.pi
 
 
-class EstimateError(ValueError):
+class EstimateError(SlfError, ValueError):
     """An appearance-estimation input or result is not as expected; the message names the
     argument or field, what was expected and what was found."""
 

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rigs._arrays import unique_edges
+from rigs import unique_edges
 
 from ._field import SCHEMA, SurfaceLightField
 from ._lumisphere import EstimateError
@@ -369,7 +369,7 @@ def read_photograph(path: str | Path) -> tuple[SurfaceLightField, dict]:
     EstimateError
         Naming the file and the section that is missing, truncated or damaged.
     """
-    from reconstruct._mesh import SubdivisionMesh
+    from reconstruct import SubdivisionMesh
 
     from ._grid import grid_points
 

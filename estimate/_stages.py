@@ -35,32 +35,28 @@ from capture import (
     run_stage,
 )
 from capture import code_version as _code_version
-from rigs import CameraIntrinsics, load_rig
-from rigs._ply import PlyError, read_mesh
+from capture.layout import CAMERAS, GT_CAMERAS, GT_MESH, GT_PLATFORM, SUBDIV
+from reconstruct import read_cameras
+from rigs import CameraIntrinsics, PlyError, load_rig, read_mesh
 
 from . import _gather_cache
-from ._executor import ChunkExecutor, open_executor
-from ._field import METHODS, SurfaceLightField
-from ._fill import fill_unseen
-from ._fit import (
-    DataLumispheres,
-    _segment_sum,
-    evaluate_faired,
-    evaluate_fq,
-    evaluate_hybrid,
-    evaluate_pfa,
-    fair,
+from ._compress import (
     hybrid,
-    median_and_reflect,
     principal_functions,
     project_codebook,
     project_hybrid,
     project_prototypes,
     quantize,
-    select_lambda,
 )
+from ._data import DataLumispheres, _segment_sum, median_and_reflect
+from ._evaluate import evaluate_faired, evaluate_fq, evaluate_hybrid, evaluate_pfa
+from ._executor import ChunkExecutor, open_executor
+from ._fairing import fair
+from ._field import METHODS, SurfaceLightField
+from ._fill import fill_unseen
 from ._gather import check_photos, default_depth_tolerance, depth_images, gather, load_photo
 from ._grid import finest_face_parameters, grid_points
+from ._lambda import select_lambda
 from ._lumisphere import EstimateError, LumisphereBasis
 from ._photograph import PHOTOGRAPH, encode_photograph, photograph_section_bytes
 from ._views import ViewRenderer, psnr_db, to_srgb8
@@ -80,19 +76,19 @@ DEFAULT_DIFFUSE_RMS = 0.004
 # 0.051); codebooks chosen per point overfit at small lambda too (FQ 256: 0.065 at 1e-3,
 # 0.038 at 1); PFA's three prototypes are fitted to all points and need less (0.034 at
 # 0.3, 0.036 at 1e-3). ``--lambda auto`` measures it per session instead.
-DEFAULT_LAMBDA = {"fair": 3.0, "fq": 1.0, "pfa": 0.3, "hybrid": 1.0}
+# The hybrid at s = 4 takes PFA's: on the default gantry's own geometry its held-out
+# PSNR over the union was 33.74 dB at 0.3 and 33.51 at 1 (K = 3 and 4, q = 1).
+DEFAULT_LAMBDA = {"fair": 3.0, "fq": 1.0, "pfa": 0.3, "hybrid": 0.3}
+# Codebook size: FQ codewords; hybrid subspaces (3 of q = 1: on the front of all three of
+# bench_front's worlds, where 2 gained nothing on the gantry and 4 lost 0.3 dB on the
+# glossy world). Recorded, unused, for the other methods.
+DEFAULT_CODEWORDS = {"fq": 256, "hybrid": 3}
 
 # The default executor (no --workers): a process pool with one worker per core from this
 # many grid points, in-process below. Spawning the workers costs 1-4 s (imports, on a
 # loaded 2-core machine); two workers save about 0.05 ms a grid point (measured on the
 # gantry, README), so the pool pays from some 60,000 points.
 POOL_MIN_POINTS = 100_000
-
-GT_CAMERAS = "ground_truth/cameras.json"
-GT_MESH = "ground_truth/mesh.ply"
-GT_PLATFORM = "ground_truth/platform.ply"
-CAMERAS = "reconstruct/cameras.json"
-SUBDIV = "reconstruct/subdiv.npz"
 
 
 def _code() -> str:
@@ -135,40 +131,6 @@ def run_name(method: str, settings: dict) -> str:
     return "-".join(parts)
 
 
-def _cameras(session: Session, rel: str):
-    """Usable cameras of a cameras.json: [(intrinsics, world_from_cam)], image paths,
-    shot indices, world_from_rig (or None)."""
-    path = session.path(rel)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise EstimateError(f"{path}: cannot read ({exc})") from None
-    if data.get("schema") != 1:
-        raise EstimateError(f"{path}: schema: expected 1, found {data.get('schema')}")
-    try:
-        intrinsics = CameraIntrinsics.from_json(data.get("intrinsics"), f"{path}: intrinsics")
-    except ValueError as exc:
-        raise EstimateError(str(exc)) from None
-    cameras, images, indices = [], [], []
-    for shot in data.get("shots", []):
-        # Photos that could not be registered are excluded, never used with a wrong pose.
-        if shot.get("status", "ok") != "ok" or shot.get("world_from_cam") is None:
-            continue
-        world_from_cam = np.asarray(shot["world_from_cam"], np.float64)
-        if world_from_cam.shape != (4, 4) or not np.all(np.isfinite(world_from_cam)):
-            raise EstimateError(
-                f"{path}: shot {shot.get('index')}: world_from_cam: expected a finite 4x4 "
-                f"matrix, found {np.round(world_from_cam, 6).tolist()}"
-            )
-        cameras.append((intrinsics, world_from_cam))
-        images.append(shot["image"])
-        indices.append(int(shot["index"]))
-    if not cameras:
-        raise EstimateError(f"{path}: expected registered shots, found none")
-    wfr = data.get("world_from_rig")
-    return cameras, images, indices, None if wfr is None else np.asarray(wfr, np.float64)
-
-
 def scene_occluders(session: Session, geometry: str, object_vertices: np.ndarray) -> list:
     """What hides the object besides itself, as ((v, 3), (f, 3)) meshes: the simulator's
     platform mesh with ``--geometry ground-truth``, otherwise a disc at the rig's
@@ -178,7 +140,7 @@ def scene_occluders(session: Session, geometry: str, object_vertices: np.ndarray
         if session.path(GT_PLATFORM).exists():
             return [_read_mesh(session.path(GT_PLATFORM))]
         return []
-    world_from_rig = _cameras(session, CAMERAS)[3]
+    world_from_rig = read_cameras(session, CAMERAS).world_from_rig
     if world_from_rig is None:
         return []
     size = float(np.linalg.norm(np.ptp(object_vertices, axis=0)))
@@ -614,8 +576,8 @@ def _residual_rms(lumis: DataLumispheres) -> np.ndarray:
 def run_estimate(
     session: Session,
     *,
-    method: str = "pfa",
-    codewords: int = 256,
+    method: str = "hybrid",
+    codewords: int | None = None,
     dim: int = 1,
     lam: float | None = None,
     mu: float = 1e-3,
@@ -642,8 +604,8 @@ def run_estimate(
     Parameters
     ----------
     method : {"fair", "fq", "pfa", "hybrid"}
-    codewords : int
-        FQ codebook size; hybrid: number of subspaces.
+    codewords : int or None
+        FQ codebook size; hybrid: number of subspaces. None: ``DEFAULT_CODEWORDS``.
     dim : int
         PFA / hybrid subspace dimension q.
     lam : float or None
@@ -693,6 +655,8 @@ def run_estimate(
         raise EstimateError(
             f"--geometry: expected 'reconstruct' or 'ground-truth', found {geometry!r}"
         )
+    if codewords is None:
+        codewords = DEFAULT_CODEWORDS.get(method, 256)
     for name, value, low in (("--codewords", codewords, 1), ("--dim", dim, 1)):
         if int(value) < low:
             raise EstimateError(f"{name}: expected an integer >= {low}, found {value}")
@@ -758,7 +722,7 @@ def run_estimate(
                 "simulated session)"
             )
             raise EstimateError(f"{session.path(rel)}: not found {hint}")
-    cameras, images, shot_indices, _ = _cameras(session, cameras_rel)
+    cameras, images, shot_indices, _ = read_cameras(session, cameras_rel)
     inputs += sorted(set(images))
     name = run_name(method, settings)
     out_dir = f"estimate/{name}"
@@ -790,8 +754,7 @@ def run_estimate(
                     _gather_cache.discard(tmp, session.path("estimate"))
 
     def estimate_body(executor_for: Callable[[int], ChunkExecutor], pending: list) -> StageOutput:
-        from reconstruct import read_subdivision_npz
-        from reconstruct._mesh import build_base_mesh
+        from reconstruct import build_base_mesh, read_subdivision_npz
 
         started = time.perf_counter()
         timings: dict[str, float] = {}
@@ -978,7 +941,7 @@ def run_estimate(
             view = renderer.render(field, basis, intrinsics, world_from_cam)
             photo8 = to_srgb8(load_photo(session.path(images[k]), intrinsics))
             rendered8 = to_srgb8(view.linear)
-            mask = _interior(view.object_mask)
+            mask = interior_mask(view.object_mask)
             psnr, rms8 = psnr_db(rendered8, photo8, mask)
             entry = {
                 "shot": shot_indices[k],
@@ -1241,7 +1204,7 @@ class _OutlineScore:
         if reference is None:
             return {}
         drawn = view.object_mask
-        union = _interior(drawn | reference)
+        union = interior_mask(drawn | reference)
         covered, total = int(np.sum(drawn & reference)), int(reference.sum())
         d = rendered8[union].astype(np.float64) - photo8[union].astype(np.float64)
         sq, n = float(np.sum(d**2)) / 3.0, int(union.sum())
@@ -1265,7 +1228,7 @@ class _OutlineScore:
         return out
 
 
-def _interior(mask: np.ndarray) -> np.ndarray:
+def interior_mask(mask: np.ndarray) -> np.ndarray:
     """Object pixels whose 8 neighbours are object pixels too: silhouette pixels of a
     photo mix object and background, a pixel-centre render cannot match them."""
     return ndimage.binary_erosion(mask, structure=np.ones((3, 3), bool), border_value=1)

@@ -15,8 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from rigs import CameraIntrinsics
-from rigs._color import linear_to_srgb
+from rigs import CameraIntrinsics, linear_to_srgb
 
 from ._field import SurfaceLightField
 from ._grid import GridPoints, grid_weights

@@ -1,8 +1,15 @@
 """Geometry: range-scan registration, volumetric merge, base mesh, photo-to-mesh poses."""
 
+from ._camera_file import CameraSet, read_cameras
 from ._errors import ReconstructError
 from ._merge import MergeResult, merge_scans, range_surface
-from ._mesh import SubdivisionMesh, build_base_mesh, clean_mesh, read_subdivision_npz
+from ._mesh import (
+    SubdivisionMesh,
+    build_base_mesh,
+    clean_mesh,
+    read_subdivision_npz,
+    vertex_normals,
+)
 from ._register import PreparedScan, RegistrationOptions, ScanPose, prepare_scan, register_scans
 from ._scans import (
     DEFAULT_SMOOTH_CELLS,
@@ -16,6 +23,9 @@ from ._scans import (
 from ._stages import BASE, MERGED, REGISTRATION, SUBDIV, run_basemesh, run_merge, run_register
 
 __all__ = [
+    "CameraSet",
+    "read_cameras",
+    "vertex_normals",
     "BASE",
     "SUBDIV",
     "SubdivisionMesh",

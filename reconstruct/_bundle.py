@@ -407,7 +407,7 @@ def bundle_adjust(
     priors : (n, 4, 4)
         Prior ``world_from_cam`` of each photo.
     """
-    from ._cameras import _inv, triangulate
+    from ._tracks import _inv, triangulate
 
     n = len(world_from_cams0)
     R = np.array(world_from_cams0[:, :3, :3], float)

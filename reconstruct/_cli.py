@@ -10,21 +10,26 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from capture import CaptureError, Session
-from capture._progress import ProgressPrinter
-from rigs import RigError
+from capture import ProgressPrinter, Session, command
+from capture.layout import SCANS, SHOTS
 
-from ._errors import ReconstructError
 from ._scans import DEFAULT_SMOOTH_CELLS
 from ._stages import run_basemesh, run_cameras, run_merge, run_register
 
 __all__ = ["main"]
 
+PROG = "slf-reconstruct"
+
 STAGES = ("register", "merge", "basemesh", "cameras")
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="slf-reconstruct", description=__doc__.splitlines()[0])
+    p = command.make_parser(
+        PROG,
+        "The geometry stages: register the range scans, merge them, build the base mesh, "
+        "place the photos on it. With no stage every stage whose inputs the session has "
+        "runs in order; a stage whose inputs and settings did not change is skipped.",
+    )
     p.add_argument("session", help="session folder")
     p.add_argument("stage", nargs="?", choices=STAGES, help="one stage (default: all, in order)")
     p.add_argument("--anchor", help="register: the scan that keeps its prior pose (file name)")
@@ -84,87 +89,74 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code (0 ok, 1 error, 2 usage)."""
-    args = _parser().parse_args(argv)
+    """Entry point; returns the exit code (``capture.command``: 0 ok, 1 error, 2 usage)."""
+    args = command.parse(_parser(), argv)
     if args.voxel_mm is not None and args.voxel_mm <= 0:
-        print(f"slf-reconstruct: --voxel-mm: expected > 0, found {args.voxel_mm}", file=sys.stderr)
-        return 2
+        return command.usage(PROG, f"--voxel-mm: expected > 0, found {args.voxel_mm}")
     if args.smooth_cells < 0:
-        print(
-            f"slf-reconstruct: --smooth-cells: expected >= 0, found {args.smooth_cells}",
-            file=sys.stderr,
-        )
-        return 2
+        return command.usage(PROG, f"--smooth-cells: expected >= 0, found {args.smooth_cells}")
     if args.base_faces < 4:
-        print(
-            f"slf-reconstruct: --base-faces: expected >= 4, found {args.base_faces}",
-            file=sys.stderr,
-        )
-        return 2
+        return command.usage(PROG, f"--base-faces: expected >= 4, found {args.base_faces}")
     if not 0 <= args.levels <= 8:
-        print(f"slf-reconstruct: --levels: expected 0 to 8, found {args.levels}", file=sys.stderr)
-        return 2
-    try:
-        session = Session.open(args.session)
-        if args.stage:
-            stages = [args.stage]
-        else:  # every stage whose inputs the session has
-            stages = []
-            if session.path("capture/scans.jsonl").exists():
-                stages += ["register", "merge", "basemesh"]
-            if session.path("capture/shots.jsonl").exists():
-                stages += ["cameras"]
-            if not stages:
-                print(f"slf-reconstruct: {session.root}: no scans or photos", file=sys.stderr)
-                return 1
-        for stage in stages:
-            progress = ProgressPrinter(stage)
-            if stage == "register":
-                result = run_register(
-                    session, anchor=args.anchor, force=args.force, progress=progress
-                )
-            elif stage == "merge":
-                voxel = None if args.voxel_mm is None else args.voxel_mm / 1000
-                result = run_merge(
-                    session,
-                    voxel_m=voxel,
-                    smooth_cells=args.smooth_cells,
-                    fill_holes=not args.no_fill_holes,
-                    force=args.force,
-                    progress=progress,
-                )
-            elif stage == "cameras":
-                result = run_cameras(
-                    session,
-                    mode=args.mode,
-                    mesh=args.mesh,
-                    no_mesh=args.no_mesh,
-                    max_features=args.features,
-                    remeasure=not args.no_remeasure,
-                    contours={"auto": None, "on": True, "off": False}[args.contours],
-                    background_level=args.background_level,
-                    correspondences=args.correspondences,
-                    force=args.force,
-                    progress=progress,
-                )
-            else:
-                result = run_basemesh(
-                    session,
-                    base_faces=args.base_faces,
-                    levels=args.levels,
-                    force=args.force,
-                    progress=progress,
-                )
-            if result.status == "skipped":
-                print(f"{stage}: skipped, {result.reason}")
-            else:
-                shown = {k: v for k, v in result.summary.items() if not isinstance(v, dict)}
-                print(f"{stage}: " + ", ".join(f"{k} {v}" for k, v in shown.items()))
-    except (ReconstructError, CaptureError, RigError) as exc:
-        print(f"slf-reconstruct: error: {exc}", file=sys.stderr)
-        return 1
+        return command.usage(PROG, f"--levels: expected 0 to 8, found {args.levels}")
+    command.limit_blas_threads()
+    return command.run(PROG, lambda: _reconstruct(args))
+
+
+def _reconstruct(args: argparse.Namespace) -> int:
+    session = Session.open(args.session)
+    if args.stage:
+        stages = [args.stage]
+    else:  # every stage whose inputs the session has
+        stages = []
+        if session.path(SCANS).exists():
+            stages += ["register", "merge", "basemesh"]
+        if session.path(SHOTS).exists():
+            stages += ["cameras"]
+        if not stages:
+            print(f"{PROG}: {session.root}: no scans or photos", file=sys.stderr)
+            return command.EXIT_ERROR
+    for stage in stages:
+        result = _run_stage(session, stage, args, ProgressPrinter(stage))
+        if result.status == "skipped":
+            print(f"{stage}: skipped, {result.reason}")
+        else:
+            shown = {k: v for k, v in result.summary.items() if not isinstance(v, dict)}
+            print(f"{stage}: " + ", ".join(f"{k} {v}" for k, v in shown.items()))
     return 0
 
 
+def _run_stage(session: Session, stage: str, args: argparse.Namespace, progress):
+    if stage == "register":
+        return run_register(session, anchor=args.anchor, force=args.force, progress=progress)
+    if stage == "merge":
+        return run_merge(
+            session,
+            voxel_m=None if args.voxel_mm is None else args.voxel_mm / 1000,
+            smooth_cells=args.smooth_cells,
+            fill_holes=not args.no_fill_holes,
+            force=args.force,
+            progress=progress,
+        )
+    if stage == "cameras":
+        return run_cameras(
+            session,
+            mode=args.mode,
+            mesh=args.mesh,
+            no_mesh=args.no_mesh,
+            max_features=args.features,
+            remeasure=not args.no_remeasure,
+            contours={"auto": None, "on": True, "off": False}[args.contours],
+            background_level=args.background_level,
+            correspondences=args.correspondences,
+            force=args.force,
+            progress=progress,
+        )
+    return run_basemesh(
+        session, base_faces=args.base_faces, levels=args.levels, force=args.force,
+        progress=progress,
+    )  # fmt: skip
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

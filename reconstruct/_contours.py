@@ -6,7 +6,7 @@ object is seen against a dark background, its outline is a second kind of observ
 the mesh's contour generator (the surface points whose normal is perpendicular to the
 view ray) must project onto the photo's foreground boundary. This module holds the two
 pure pieces: the photos' signed distances to that boundary, and each photo's contour
-points for the current poses. :func:`reconstruct._cameras.refine_poses` adds their
+points for the current poses. :func:`reconstruct._refine.refine_poses` adds their
 residuals to the rig-mode refinement.
 
 Frames: ``world`` is the mesh's frame; pixels have their centres at integers.
@@ -18,8 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rigs import CameraIntrinsics
-from rigs._arrays import unique_edges
+from rigs import CameraIntrinsics, unique_edges
 
 from ._mesh import vertex_normals
 
@@ -162,7 +161,7 @@ def smoothed_normals(normals: np.ndarray, edges: np.ndarray, iterations: int) ->
 
 def _sample(field: np.ndarray, index: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``field[index]`` at ``uv`` (k, 2); +inf outside the photo."""
-    from ._cameras import _bilinear_with_gradient
+    from ._remeasure import _bilinear_with_gradient
 
     _, h, w = field.shape
     u, v = uv[:, 0], uv[:, 1]

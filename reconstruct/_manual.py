@@ -137,7 +137,7 @@ def solve_manual_rig(
     Parameters
     ----------
     picks : list of (k_i, 5) arrays, per photo (k_i may be 0)
-    model : reconstruct._cameras.PoseModel in rig mode
+    model : reconstruct._poses.PoseModel in rig mode
     rig_from_cam_priors : (n, 4, 4)
 
     Returns

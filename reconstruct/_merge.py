@@ -426,7 +426,7 @@ def _smooth_unseen(
     """The ``free`` vertices moved towards their neighbours' mean (a membrane, the seen
     vertices fixed): the fill's zero set carries ripples of half a millimetre from its
     coarse solve, and the base mesh folds over a ripple narrower than its faces."""
-    from rigs._arrays import unique_edges
+    from rigs import unique_edges
 
     edges, _ = unique_edges(faces)
     count = np.bincount(edges.ravel(), minlength=len(vertices)).astype(np.float64)

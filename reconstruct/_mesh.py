@@ -18,7 +18,7 @@ import open3d as o3d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from rigs._arrays import unique_edges
+from rigs import unique_edges
 
 from ._errors import ReconstructError
 from ._unfold import facing, polish, unfold

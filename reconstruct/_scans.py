@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 
 from capture import Session, read_jsonl, sha256_file
-from rigs._ply import read_ply
+from rigs import read_ply
 
 from ._errors import ReconstructError
 

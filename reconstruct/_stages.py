@@ -19,7 +19,8 @@ from capture import (
     run_stage,
 )
 from capture import code_version as _code_version
-from rigs._ply import encode_ply
+from capture.layout import BASE, CAMERAS, INTRINSICS, MERGED, REGISTRATION, SCANS, SHOTS, SUBDIV
+from rigs import encode_ply
 
 from ._errors import ReconstructError
 from ._merge import merge_scans
@@ -29,11 +30,6 @@ from ._scans import DEFAULT_SMOOTH_CELLS, load_scans, smooth_ranges
 
 __all__ = ["BASE", "MERGED", "REGISTRATION", "SUBDIV", "run_basemesh", "run_merge", "run_register"]
 
-REGISTRATION = "reconstruct/registration.json"
-MERGED = "reconstruct/merged.ply"
-BASE = "reconstruct/base.ply"
-SUBDIV = "reconstruct/subdiv.npz"
-SCANS = "capture/scans.jsonl"
 
 Progress = Callable[[int, int, str], None]
 
@@ -260,7 +256,7 @@ def run_basemesh(
     levels : int
         r, levels of 4-to-1 subdivision snapped onto the merged surface.
     """
-    from rigs._ply import PlyError, read_mesh
+    from rigs import PlyError, read_mesh
 
     if not session.path(MERGED).exists():
         raise ReconstructError(
@@ -313,11 +309,6 @@ def run_basemesh(
     return run_stage(session, "basemesh", config, [MERGED], body, force=force, code_version=_code())
 
 
-CAMERAS = "reconstruct/cameras.json"
-SHOTS = "capture/shots.jsonl"
-INTRINSICS = "capture/calib/intrinsics.json"
-
-
 def _photo_inputs(session: Session) -> tuple[list[dict], list[str]]:
     if not session.path(SHOTS).exists():
         raise ReconstructError(
@@ -345,12 +336,11 @@ def _run_manual(session, records, inputs, intrinsics, correspondences, mode, for
     free mode solves each photo by PnP alone."""
     from pathlib import Path
 
-    from rigs import load_rig
-    from rigs._kinematics import RigKinematics
+    from rigs import RigKinematics, load_rig
 
-    from ._cameras import PoseModel
-    from ._cameras import _transform as _transform_rv
     from ._manual import ManualPose, read_correspondences, solve_manual, solve_manual_rig
+    from ._poses import PoseModel
+    from ._tracks import _transform as _transform_rv
 
     def _transform_of(params):
         return _transform_rv(params[0:3], params[3:6])  # world_from_rig of rig-mode params
@@ -546,24 +536,14 @@ def run_cameras(
     """
     import cv2
 
-    from rigs import CameraIntrinsics, load_rig
-    from rigs._kinematics import RigKinematics
-    from rigs._ply import PlyError, read_mesh
+    from rigs import CameraIntrinsics, PlyError, RigKinematics, load_rig, read_mesh
 
-    from ._cameras import (
-        MeshSurface,
-        OutlineCheck,
-        PoseModel,
-        _inv,
-        coarse_placement,
-        neighbour_pairs,
-        platform_tracks,
-        refine_poses,
-        remeasure_on_mesh,
-        triangulate,
-    )
     from ._contours import ContourOptions, Contours, background_fraction
     from ._features import build_tracks, extract_features, match_photos
+    from ._poses import OutlineCheck, PoseModel, coarse_placement
+    from ._refine import refine_poses
+    from ._remeasure import platform_tracks, remeasure_on_mesh
+    from ._tracks import MeshSurface, _inv, neighbour_pairs, triangulate
 
     records, inputs = _photo_inputs(session)
     if not session.path(INTRINSICS).exists():

@@ -252,7 +252,7 @@ def polish(
     first_movable : int
     scene : open3d.t.geometry.RaycastingScene
     """
-    from rigs._arrays import unique_edges
+    from rigs import unique_edges
 
     # Screen by the centroid's closest point (one query a face), judge by the samples.
     centroids = vertices[faces].mean(axis=1)

@@ -3,23 +3,17 @@
 
 from __future__ import annotations
 
-import os
+import argparse
+import sys
+from collections.abc import Sequence
 
-# Before numpy loads: one BLAS thread (see estimate/_cli.py).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+from capture import ProgressPrinter, Session, command
 
-import argparse  # noqa: E402
-import sys  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
-
-from capture import CaptureError, Session  # noqa: E402
-from capture._progress import ProgressPrinter  # noqa: E402
-from estimate import EstimateError  # noqa: E402
-from rigs import RigError  # noqa: E402
-
-from ._views import ViewSpec, render_session  # noqa: E402
+from ._views import ViewSpec, render_session
 
 __all__ = ["main"]
+
+PROG = "slf-render"
 
 
 def _numbers(text: str, count: tuple[int, ...], what: str) -> tuple[float, ...]:
@@ -48,7 +42,13 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="slf-render", description=__doc__.splitlines()[0])
+    p = command.make_parser(
+        PROG,
+        "Images, orbits and videos of an estimated surface light field (Wood et al. 2000, "
+        "Sec. 5), and photo | render | difference sheets at photo poses.",
+        epilog="slf-render SESSION edit [flags]: edit a light field into a new run instead "
+        "(slf-render SESSION edit --help lists its flags).",
+    )
     p.add_argument("session", help="session folder")
     p.add_argument("--slf", metavar="RUN", help="estimate/RUN/slf.npz (default: the newest)")
     p.add_argument(
@@ -75,10 +75,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _edit_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="slf-render SESSION edit",
-        description="Edit a light field into a new run (the original is never changed).",
-    )
+    p = command.make_parser(
+        f"{PROG} SESSION edit", "Edit a light field into a new run (the original is never "
+        "changed).",
+    )  # fmt: skip
     p.add_argument("session", help="session folder")
     p.add_argument("--slf", metavar="RUN", help="estimate/RUN/slf.npz (default: the newest)")
     p.add_argument("--bias", type=float, metavar="B", help="Perlin bias, 0 < B < 1 (0.5: none)")
@@ -109,39 +109,39 @@ def _edit_parser() -> argparse.ArgumentParser:
 
 
 def _edit(argv: list[str]) -> int:
+    args = command.parse(_edit_parser(), argv)
+    return command.run(PROG, lambda: _edit_run(args))
+
+
+def _edit_run(args: argparse.Namespace) -> int:
     from ._edit import edit_session
 
-    args = _edit_parser().parse_args(argv)
-    try:
-        session = Session.open(args.session)
-        new = edit_session(
-            session,
-            run=args.slf,
-            bias_b=args.bias,
-            rotate_deg=args.rotate_environment,
-            relight_median=not args.keep_median,
-            match_normals=args.match_normals,
-            deform=args.deform,
-        )
-    except (EstimateError, CaptureError, RigError) as exc:
-        print(f"slf-render: error: {exc}", file=sys.stderr)
-        return 1
+    session = Session.open(args.session)
+    new = edit_session(
+        session,
+        run=args.slf,
+        bias_b=args.bias,
+        rotate_deg=args.rotate_environment,
+        relight_median=not args.keep_median,
+        match_normals=args.match_normals,
+        deform=args.deform,
+    )
     print(f"edit: wrote {session.path('estimate/' + new + '/slf.npz')}; render it with "
           f"slf-render {args.session} --slf {new}")  # fmt: skip
     return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code (0 ok, 1 error, 2 usage).
+    """Entry point; returns the exit code (``capture.command``: 0 ok, 1 error, 2 usage).
 
     ``slf-render SESSION edit ...`` edits instead of rendering."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    command.limit_blas_threads()
     if len(argv) >= 2 and argv[1] == "edit":
         return _edit([argv[0], *argv[2:]])
-    args = _parser().parse_args(argv)
+    args = command.parse(_parser(), argv)
     if args.orbit < 0:
-        print(f"slf-render: --orbit: expected N >= 0, found {args.orbit}", file=sys.stderr)
-        return 2
+        return command.usage(PROG, f"--orbit: expected N >= 0, found {args.orbit}")
     spec = ViewSpec(
         cameras=tuple(args.camera),
         heldout=args.heldout or not (args.camera or args.view or args.orbit),
@@ -154,12 +154,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         lod=args.lod,
         lod_tolerance_px=args.lod_tolerance,
     )
-    try:
-        session = Session.open(args.session)
-        summary = render_session(session, spec, run=args.slf, progress=ProgressPrinter("render"))
-    except (EstimateError, CaptureError, RigError) as exc:
-        print(f"slf-render: error: {exc}", file=sys.stderr)
-        return 1
+    return command.run(PROG, lambda: _render(args, spec))
+
+
+def _render(args: argparse.Namespace, spec: ViewSpec) -> int:
+    session = Session.open(args.session)
+    summary = render_session(session, spec, run=args.slf, progress=ProgressPrinter("render"))
     frames = summary["images"]
     p1 = sorted(e["pass1_ms"] for e in frames)[len(frames) // 2]
     p2 = sorted(e["pass2_ms"] for e in frames)[len(frames) // 2]
@@ -184,4 +184,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -26,11 +26,9 @@ import json
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from capture import Session
-from capture._atomic import atomic_write_bytes, atomic_write_json
-from estimate import SurfaceLightField, read_slf_npz
-from estimate._field import _PER_POINT, _encode_unit
-from rigs._color import linear_to_srgb, srgb_to_linear
+from capture import Session, atomic_write_bytes, atomic_write_json
+from estimate import PER_POINT_ARRAYS, SurfaceLightField, encode_unit, read_slf_npz
+from rigs import linear_to_srgb, srgb_to_linear
 
 from ._scene import RenderError
 from ._views import find_slf
@@ -185,7 +183,7 @@ def relit_medians(field: SurfaceLightField, rotation: np.ndarray) -> tuple[Surfa
     floor = _IRRADIANCE_FLOOR * np.maximum(np.percentile(before, 99, axis=0), 1e-12)
     relit = medians * np.maximum(after, floor) / np.maximum(before, floor)
     out = copy.copy(field)
-    out.medians_srgb = _encode_unit(linear_to_srgb(np.clip(relit, 0.0, 1.0)))  # as stored
+    out.medians_srgb = encode_unit(linear_to_srgb(np.clip(relit, 0.0, 1.0)))  # as stored
     rms = float(np.sqrt(np.mean((medians - before) ** 2)))
     summary = {"fit_rms_rel": round(rms / max(float(np.mean(medians)), 1e-12), 4),
                "points": int(len(medians))}  # fmt: skip
@@ -219,7 +217,7 @@ def normal_matched(
     rows = field._row[source[~diffuse]]  # the source rows of the new active points
     out = SurfaceLightField(
         field.method, field.subdivision, field.normals, field.medians_srgb, diffuse,
-        {k: (v[rows] if k in _PER_POINT else v) for k, v in field.arrays.items()},
+        {k: (v[rows] if k in PER_POINT_ARRAYS else v) for k, v in field.arrays.items()},
         dict(field.settings),
     )  # fmt: skip
     summary = {"median_deg": round(float(np.median(angle_deg)), 3),
@@ -287,14 +285,14 @@ def _deformed_normals(points, normals, kind, degrees, box, step_m=1e-5) -> np.nd
 
 def grid_positions(geometry: dict, faces: list) -> np.ndarray:
     """(n, 3) world positions of the field's grid points, from the geometry arrays."""
-    from estimate._grid import _lattice, locate_finest
+    from estimate import face_lattice, locate_finest
 
     from ._scene import _Levels
 
     vertices = _all_vertices(geometry)
     resolution = np.asarray(geometry["face_resolution"], np.int64)
     base = np.concatenate([np.full((n + 1) * (n + 2) // 2, f) for f, n in enumerate(resolution)])
-    bary = np.concatenate([_lattice(int(n)) for n in resolution])
+    bary = np.concatenate([face_lattice(int(n)) for n in resolution])
     face, local = locate_finest(_Levels(faces), base, bary)
     return np.einsum("kt,ktc->kc", local, vertices[faces[-1][face]])
 

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from estimate._grid import child_corner_bary
+from estimate import child_corner_bary
 from rigs import CameraIntrinsics
 
 __all__ = ["LodHierarchy", "LodMesh", "LodOptions", "LodState"]

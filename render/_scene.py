@@ -19,11 +19,15 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from estimate import EstimateError, LumisphereBasis, SurfaceLightField, grid_weights, read_slf_npz
-from estimate._grid import finest_face_parameters
-from estimate._views import blend_grid_points
-from rigs import CameraIntrinsics
-from rigs._arrays import unique_edges
+from estimate import (
+    LumisphereBasis,
+    SurfaceLightField,
+    blend_grid_points,
+    finest_face_parameters,
+    grid_weights,
+    read_slf_npz,
+)
+from rigs import CameraIntrinsics, SlfError, unique_edges
 
 from ._lod import LodHierarchy, LodMesh, LodOptions, LodState
 from ._raster import Fragments, camera_rays, rasterize
@@ -32,7 +36,7 @@ from ._shade import Mixture, shade
 __all__ = ["Frame", "RenderError", "SlfScene", "subdivision_faces"]
 
 
-class RenderError(EstimateError):
+class RenderError(SlfError, ValueError):
     """Bad input to the renderer (a file, a field, an argument); the message names it."""
 
 
@@ -205,7 +209,7 @@ class SlfScene:
     def load(cls, path: str | Path, occluders=()) -> SlfScene:
         """From ``slf.npz`` or a ``photograph.slf`` container (by its suffix)."""
         if str(path).endswith(".slf"):
-            from estimate._photograph import read_photograph
+            from estimate import read_photograph
 
             field, geometry = read_photograph(path)
             return cls(field, geometry, occluders, path)

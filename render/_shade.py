@@ -19,7 +19,7 @@ import numba
 import numpy as np
 
 from estimate import LumisphereBasis, SurfaceLightField
-from rigs._color import srgb_to_linear
+from rigs import srgb_to_linear
 
 __all__ = ["Mixture", "shade", "srgb8_lut", "encode_srgb8"]
 
@@ -270,7 +270,7 @@ def srgb8_lut(size: int = 65536) -> np.ndarray:
     """(size,) uint8: 8-bit sRGB of linear values i / (size - 1), rounded. At 65536
     entries a step is at most 0.05 of an 8-bit level (near black, where sRGB is
     steepest), so it rounds as the exact encoding but at level boundaries."""
-    from rigs._color import linear_to_srgb
+    from rigs import linear_to_srgb
 
     return np.round(linear_to_srgb(np.linspace(0.0, 1.0, size)) * 255.0).astype(np.uint8)
 

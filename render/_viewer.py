@@ -37,11 +37,11 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from capture import CaptureError, Session
-from estimate import EstimateError
-from estimate._stages import CAMERAS, GT_CAMERAS, _cameras, scene_occluders
-from rigs import CameraIntrinsics, RigError
-from rigs._color import srgb_to_linear
+from capture import Session, command
+from capture.layout import CAMERAS, GT_CAMERAS
+from estimate import scene_occluders
+from reconstruct import read_cameras
+from rigs import CameraIntrinsics, SlfError, srgb_to_linear
 
 from ._scene import RenderError, SlfScene
 from ._views import _report_of, find_slf
@@ -317,7 +317,7 @@ def _scene_and_orbit(session: Session, slf_path: Path, path: Path) -> tuple[SlfS
     scene = SlfScene.load(path)
     scene.occluders = scene_occluders(session, geometry, scene.vertices)
     cameras_rel = GT_CAMERAS if geometry == "ground-truth" else CAMERAS
-    cameras, _images, _shots, world_from_rig = _cameras(session, cameras_rel)
+    cameras, _images, _shots, world_from_rig = read_cameras(session, cameras_rel)
     intrinsics = pinhole(cameras[0][0])
     centre, radius = scene.centre_and_radius()
     up = world_from_rig[:3, 2] if world_from_rig is not None else np.array([0.0, 0.0, 1.0])
@@ -352,7 +352,7 @@ def view_settings(session: Session, run: str | None = None) -> tuple[dict, Path,
     path : Path of the run's ``photograph.slf``
     scene : SlfScene, read from that file (with its occluders), for a reference render
     """
-    from estimate._photograph import PHOTOGRAPH
+    from estimate import PHOTOGRAPH
 
     name, slf_path = find_slf(session, run)
     path = slf_path.with_name(PHOTOGRAPH)
@@ -544,10 +544,9 @@ def _yes_no(text: str) -> bool:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="slf-view",
-        description="Serve the browser viewer (WebGL2) of an estimated surface light field "
-        "on 127.0.0.1.",
+    p = command.make_parser(
+        "slf-view",
+        "Serve the browser viewer (WebGL2) of an estimated surface light field on 127.0.0.1.",
     )
     p.add_argument("session", help="session folder")
     p.add_argument("--slf", metavar="RUN", help="estimate/RUN/slf.npz (default: the newest)")
@@ -566,10 +565,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (0 stopped by Ctrl-C or SIGTERM, 1 error, 2 usage)."""
-    args = _parser().parse_args(argv)
+    args = command.parse(_parser(), argv)
     if not 0 <= args.port <= 65535:
-        print(f"slf-view: --port: expected 0..65535, found {args.port}", file=sys.stderr)
-        return 2
+        return command.usage("slf-view", f"--port: expected 0..65535, found {args.port}")
 
     def on_log(level, message):
         print(f"slf-view: page {level}: {message}", file=sys.stderr, flush=True)
@@ -597,7 +595,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             header = {"run": settings["run"], "method": _scene.field.method,
                       "faces": len(_scene.faces[-1])}  # fmt: skip
             what = f"{path.name}, {len(data)} bytes, decoded in the browser"
-    except (EstimateError, CaptureError, RigError, OSError) as exc:
+    except (SlfError, OSError) as exc:
         print(f"slf-view: error: {exc}", file=sys.stderr)
         return 1
     print(
@@ -620,4 +618,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

@@ -16,11 +16,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from capture import Session
-from capture._atomic import atomic_write_bytes, atomic_write_json
-from estimate import load_photo, psnr_db
-from estimate._stages import CAMERAS, GT_CAMERAS, _cameras, _interior, scene_occluders
-from estimate._views import to_srgb8
+from capture import Session, atomic_write_bytes, atomic_write_json
+from capture.layout import CAMERAS, GT_CAMERAS
+from estimate import interior_mask, load_photo, psnr_db, scene_occluders, to_srgb8
+from reconstruct import read_cameras
 from rigs import CameraIntrinsics
 
 from ._lod import LodOptions
@@ -168,7 +167,7 @@ def render_session(
     scene = SlfScene.load(slf_path)
     scene.occluders = scene_occluders(session, geometry, scene.vertices)
     cameras_rel = GT_CAMERAS if geometry == "ground-truth" else CAMERAS
-    cameras, images, shots, world_from_rig = _cameras(session, cameras_rel)
+    cameras, images, shots, world_from_rig = read_cameras(session, cameras_rel)
     out = f"render/{name}"
     centre, radius = scene.centre_and_radius()
     up = world_from_rig[:3, 2] if world_from_rig is not None else np.array([0.0, 0.0, 1.0])
@@ -258,7 +257,7 @@ def render_session(
             image = render8
             if photo_k is not None:
                 photo8 = to_srgb8(load_photo(session.path(images[photo_k]), cam))
-                mask = _interior(frame.object_mask)
+                mask = interior_mask(frame.object_mask)
                 psnr, rms = psnr_db(render8, photo8, mask)
                 entry.update(
                     shot=shots[photo_k],

@@ -84,7 +84,7 @@ def fit_mesh_frame(
     """
     from scipy.spatial.transform import Rotation
 
-    from reconstruct._cameras import MeshSurface
+    from reconstruct._tracks import MeshSurface
 
     surface = MeshSurface(target_m, target_faces)
     transform = np.array(start, dtype=float)

@@ -135,8 +135,9 @@ def _perfect_field(world, turned, intrinsics, pose, mask, gain, turn):
 def run(out: Path) -> dict:
     from capture import Session
     from estimate import read_slf_npz
-    from estimate._stages import GT_CAMERAS, _cameras, _interior, scene_occluders
+    from estimate._stages import GT_CAMERAS, interior_mask, scene_occluders
     from estimate._views import to_srgb8
+    from reconstruct import read_cameras
     from render import SlfScene
     from render._edit import environment_rotation, normal_matched, relit_medians, rotated
     from rigs import load_rig
@@ -159,7 +160,7 @@ def run(out: Path) -> dict:
             int(s["index"]): np.asarray(s["world_from_cam"], np.float64)
             for s in json.loads(session.path(GT_CAMERAS).read_text())["shots"]
         }
-        cameras, _, shots, _ = _cameras(session, GT_CAMERAS)
+        cameras, _, shots, _ = read_cameras(session, GT_CAMERAS)
         if not session.path(f"estimate/{name}/slf.npz").is_file():
             _estimate(session_path, args)
         field, geometry = read_slf_npz(session.path(f"estimate/{name}/slf.npz"))
@@ -191,7 +192,7 @@ def run(out: Path) -> dict:
             a, b = edited.render(intrinsics, pose), plain.render(intrinsics, pose)
             c = paper_edit.render(intrinsics, pose)
             m = matched.render(intrinsics, pose)
-            mask = _interior(b.object_mask) & m1 & m2
+            mask = interior_mask(b.object_mask) & m1 & m2
             bounds = _perfect_field(world, turned, intrinsics, truth_poses[view["shot"]],
                                     mask, exposure, turn)  # fmt: skip
             for key, values, target in (

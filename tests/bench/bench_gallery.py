@@ -154,8 +154,9 @@ def _render_errors(session, run: str, picture: Path | None) -> dict:
     from scipy import ndimage
 
     from estimate import load_photo
-    from estimate._stages import CAMERAS, _cameras, _truth_camera, scene_occluders
+    from estimate._stages import CAMERAS, _truth_camera, scene_occluders
     from estimate._views import to_srgb8
+    from reconstruct import read_cameras
     from render._scene import SlfScene
     from render._views import _report_of, find_slf
 
@@ -163,7 +164,7 @@ def _render_errors(session, run: str, picture: Path | None) -> dict:
     report = _report_of(session, slf)
     scene = SlfScene.load(slf)
     scene.occluders = scene_occluders(session, "reconstruct", scene.vertices)
-    cameras, images, shots, _ = _cameras(session, CAMERAS)
+    cameras, images, shots, _ = read_cameras(session, CAMERAS)
     truth = _truth_camera(session)
     covered = truth_px = union_px = 0
     sq = 0.0

@@ -32,7 +32,7 @@ def _published_turns(views) -> dict[str, int]:
     calibration (``detect_image_turns``: epipolar residuals of matched features)."""
     import cv2
 
-    from capture._import import detect_image_turns
+    from capture._import_middlebury import detect_image_turns
 
     images = [cv2.imread(str(TEMPLE / v.name), cv2.IMREAD_GRAYSCALE) for v in views]
     found = detect_image_turns(views, images)
@@ -43,8 +43,13 @@ def run(out: Path) -> dict:
     if not (TEMPLE / "templeR_par.txt").is_file():
         print(f"\nbench_photos_only: skipped, {TEMPLE} not present")
         return {"benchmark": "photos_only", "skipped": f"{TEMPLE} not present"}
-    from capture import Session, parse_middlebury_par, perturb_poses
-    from capture._import import import_photos_middlebury, write_middlebury_par
+    from capture import (
+        Session,
+        import_photos_middlebury,
+        parse_middlebury_par,
+        perturb_poses,
+        write_middlebury_par,
+    )
     from reconstruct._stages import run_cameras
     from rigs import rotation_angle_deg
 

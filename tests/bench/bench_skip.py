@@ -165,11 +165,12 @@ def _culled_cameras(gantry: Path) -> tuple[dict, dict]:
         load_photo,
     )
     from estimate._grid import grid_points
-    from estimate._stages import GT_CAMERAS, GT_MESH, _cameras, _read_mesh, scene_occluders
+    from estimate._stages import GT_CAMERAS, GT_MESH, _read_mesh, scene_occluders
+    from reconstruct import read_cameras
     from reconstruct._mesh import build_base_mesh
 
     session = Session.open(gantry)
-    cameras, images, _, _ = _cameras(session, GT_CAMERAS)
+    cameras, images, _, _ = read_cameras(session, GT_CAMERAS)
     report = json.loads(next((gantry / "estimate").glob("pfa-q2-*-gt/report.json")).read_text())
     held = {v["shot"] for v in report["views"]}
     keep = [k for k in range(len(cameras)) if k not in held][: report["num_photos_used"]]
@@ -259,7 +260,8 @@ def _diffuse(out: Path) -> list[dict]:
 
 def _lod_small(session_path: Path, out: Path) -> list[dict]:
     from capture import Session
-    from estimate._stages import GT_CAMERAS, _cameras, scene_occluders
+    from estimate._stages import GT_CAMERAS, scene_occluders
+    from reconstruct import read_cameras
     from render import SlfScene
     from render._lod import LodOptions
     from render._views import orbit_poses, resized
@@ -267,7 +269,7 @@ def _lod_small(session_path: Path, out: Path) -> list[dict]:
     from tests.bench.bench_slf_render import _psnr
 
     session = Session.open(session_path)
-    cameras, _, _, world_from_rig = _cameras(session, GT_CAMERAS)
+    cameras, _, _, world_from_rig = read_cameras(session, GT_CAMERAS)
     intrinsics = resized(cameras[0][0], 640, 480)
     up = world_from_rig[:3, 2]
     rows = []

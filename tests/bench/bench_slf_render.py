@@ -76,7 +76,8 @@ def _write_csv(path: Path, rows: list) -> None:
 
 def run(out: Path) -> dict:
     from capture import Session
-    from estimate._stages import GT_CAMERAS, _cameras, scene_occluders
+    from estimate._stages import GT_CAMERAS, scene_occluders
+    from reconstruct import read_cameras
     from render import SlfScene
     from render._lod import LodOptions
     from render._views import orbit_poses, resized, view_pose
@@ -84,7 +85,7 @@ def run(out: Path) -> dict:
 
     session_path = _capture(out / "work" / "gantry")
     session = Session.open(session_path)
-    cameras, _, _, world_from_rig = _cameras(session, GT_CAMERAS)
+    cameras, _, _, world_from_rig = read_cameras(session, GT_CAMERAS)
     intrinsics = cameras[0][0]
     up = world_from_rig[:3, 2]
     lod_options = LodOptions(0.5, 0.2, 4)

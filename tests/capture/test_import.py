@@ -1,4 +1,4 @@
-"""Importing Stanford range scans and Middlebury photos into a session (capture/_import.py).
+"""Importing Stanford range scans and Middlebury photos into a session (capture/_import_*.py).
 
 The real data is read in place from ``../shared/data`` (read-only); perturbed copies of the
 calibration files are written to ``tmp_path`` and point back at the original scans and
@@ -17,20 +17,26 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from capture import CaptureError, Session, StageOutput, _import, read_jsonl, run_stage
-from capture._import import (
-    IMPORT_PHOTOS,
-    IMPORT_SCANS,
+from capture import (
+    CaptureError,
     MiddleburyView,
+    Session,
+    StageOutput,
+    _import_common,
+    _import_middlebury,
+    append_jsonl,
     import_photos_middlebury,
     import_scans_stanford,
     parse_middlebury_par,
     parse_stanford_conf,
     perturb_poses,
-    turn_back,
+    read_jsonl,
+    run_stage,
     write_middlebury_par,
     write_stanford_conf,
 )
+from capture._import_common import IMPORT_PHOTOS, IMPORT_SCANS
+from capture._import_middlebury import turn_back
 from rigs._ply import encode_ply, read_ply
 from rigs._transforms import invert_transform, rotation_angle_deg, transform_points
 
@@ -404,7 +410,7 @@ def test_import_scans_refuses_captured_scans(tmp_path):
 
     def fake_capture() -> StageOutput:
         path = session.path("capture/scans.jsonl")
-        _import.append_jsonl(path, {"index": 0, "file": "capture/scans/000.ply", "sha256": "x"})
+        append_jsonl(path, {"index": 0, "file": "capture/scans/000.ply", "sha256": "x"})
         return StageOutput(outputs=["capture/scans.jsonl"])
 
     run_stage(session, "capture", {}, [], fake_capture)
@@ -436,7 +442,7 @@ def test_import_scans_force_supersedes_an_earlier_import(tmp_path):
 def test_import_scans_resumes_after_an_interruption(tmp_path, monkeypatch):
     conf = _synthetic_scans(tmp_path / "data")
     root = tmp_path / "session"
-    real_append = _import.append_jsonl
+    real_append = _import_common.append_jsonl
     calls = []
 
     def crash_on_second(path, obj):
@@ -445,10 +451,10 @@ def test_import_scans_resumes_after_an_interruption(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         real_append(path, obj)
 
-    monkeypatch.setattr(_import, "append_jsonl", crash_on_second)
+    monkeypatch.setattr(_import_common, "append_jsonl", crash_on_second)
     with pytest.raises(KeyboardInterrupt):
         import_scans_stanford(root, conf)
-    monkeypatch.setattr(_import, "append_jsonl", real_append)
+    monkeypatch.setattr(_import_common, "append_jsonl", real_append)
     assert Session.open(root).stage_record("import-scans")["status"] == "interrupted"
     assert (root / "capture" / "scans" / "001.ply").is_file()  # unrecorded debris
     # An unfinished import of other data is not mixed with this one.
@@ -521,7 +527,7 @@ def test_turn_helpers_agree_pixel_for_pixel():
         h, w = stored.shape
         ys, xs = np.mgrid[0:h, 0:w]
         pixels = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
-        uv = _import._calibrated_pixels(pixels, turns, w, h).astype(int)
+        uv = _import_middlebury._calibrated_pixels(pixels, turns, w, h).astype(int)
         np.testing.assert_array_equal(calibrated[uv[:, 1], uv[:, 0]], stored.ravel())
 
 
@@ -672,7 +678,7 @@ def test_import_photos_refuses_captured_photos(tmp_path):
     root = tmp_path / "session"
     session = Session.open(root, create=True)
     record = {"index": 0, "image": "capture/images/0000.png", "sha256": "x", "axes_deg": {}}
-    _import.append_jsonl(session.path("capture/shots.jsonl"), record)
+    append_jsonl(session.path("capture/shots.jsonl"), record)
     for force in (False, True):
         with pytest.raises(CaptureError, match="holds captured photos") as info:
             import_photos_middlebury(root, _need(DINO_PAR), force=force)

@@ -12,7 +12,7 @@ from itertools import permutations
 import numpy as np
 import pytest
 
-from estimate._fit import (
+from estimate import (
     Codebook,
     DataLumispheres,
     dist_energy,
@@ -29,9 +29,9 @@ from estimate._fit import (
     project_hybrid,
     project_prototypes,
     quantize,
-    select_lambda,
     thin_energy,
 )
+from estimate._lambda import select_lambda
 from estimate._lumisphere import EstimateError, LumisphereBasis
 
 NOISE = 0.01  # colour noise, linear RGB units
@@ -426,8 +426,8 @@ def test_projection_onto_the_hull_is_the_exact_minimum(basis):
 
 @pytest.mark.parametrize("q", [2, 3, 5, 7, 9])
 def test_the_active_set_simplex_qp_finds_the_enumerated_minimum(q):
-    from estimate._fit import ENUMERATE_MAX_Q, _simplex_qp, _simplex_qp_active_set
-    from estimate._fit import _simplex_qp_enumerated as enumerated
+    from estimate._simplex import ENUMERATE_MAX_Q, _simplex_qp, _simplex_qp_active_set
+    from estimate._simplex import _simplex_qp_enumerated as enumerated
 
     rng = np.random.default_rng(q)
     n = 400

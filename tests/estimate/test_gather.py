@@ -20,10 +20,9 @@ from estimate._gather import (
     depth_images,
     gather,
     load_photo,
-    read_cameras,
 )
 from estimate._grid import grid_points
-from reconstruct import build_base_mesh
+from reconstruct import ReconstructError, build_base_mesh, read_cameras
 from rigs._color import linear_to_srgb
 from rigs._ply import read_ply
 from rigs.sim import build_world
@@ -40,7 +39,7 @@ def scene(tmp_path_factory):
     session = folder / "session"
     run_capture(session, rig, CaptureOptions(scans=False))
     world, _ = build_world(rig)
-    cameras, images = read_cameras(session / "ground_truth/cameras.json")
+    cameras, images, _, _ = read_cameras(session, "ground_truth/cameras.json")
     obj = read_ply(session / "ground_truth/mesh.ply")
     platform = read_ply(session / "ground_truth/platform.ply")
     mesh = build_base_mesh(obj.vertices, obj.faces, base_faces=1000, levels=2)
@@ -344,7 +343,9 @@ def test_missing_or_wrong_sized_photo_is_a_clear_error(scene, tmp_path):
 
 
 def test_read_cameras_rejects_a_bad_file(tmp_path):
-    path = tmp_path / "cameras.json"
-    path.write_text('{"schema": 2}')
-    with pytest.raises(ValueError, match="cameras.json: schema: expected 1, found 2"):
-        read_cameras(path)
+    (tmp_path / "cameras.json").write_text('{"schema": 2}')
+    with pytest.raises(ReconstructError, match="cameras.json: schema: expected 1, found 2"):
+        read_cameras(tmp_path, "cameras.json")
+    (tmp_path / "cameras.json").write_text("{not json")
+    with pytest.raises(ReconstructError, match="cameras.json: cannot read"):
+        read_cameras(tmp_path, "cameras.json")

@@ -109,9 +109,9 @@ def test_a_damaged_entry_is_gathered_again(session, caplog):
 
 
 def test_the_key_follows_photos_poses_and_settings(session, tmp_path):
-    from estimate._stages import _cameras
+    from reconstruct import read_cameras
 
-    cameras, images, _, _ = _cameras(session, "ground_truth/cameras.json")
+    cameras, images, _, _ = read_cameras(session, "ground_truth/cameras.json")
     photos = [session.path(p) for p in images[:3]]
     mesh = type("Mesh", (), {"vertices": [np.eye(3)], "faces": [np.array([[0, 1, 2]])]})()
     base = dict(code="c1", mesh=mesh, occluders=[], cameras=cameras[:3], photo_paths=photos,

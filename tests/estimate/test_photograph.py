@@ -150,15 +150,15 @@ def test_the_held_out_views_from_the_file_score_within_a_tenth_of_a_db(stored):
     """The file's round trip against the unquantised field, as the report scores it: the
     held-out photos against the render, over the rendered object."""
     from capture import Session
-    from estimate import load_photo
-    from estimate._stages import CAMERAS, GT_CAMERAS, _cameras, _interior, scene_occluders
-    from estimate._views import to_srgb8
+    from capture.layout import CAMERAS, GT_CAMERAS
+    from estimate import interior_mask, load_photo, scene_occluders, to_srgb8
+    from reconstruct import read_cameras
     from render._scene import SlfScene
 
     folder, _, _, report = stored
     session = Session.open(folder.parents[1])
     geometry = report["settings"].get("geometry", "reconstruct")
-    cameras, images, shots, _ = _cameras(
+    cameras, images, shots, _ = read_cameras(
         session, GT_CAMERAS if geometry == "ground-truth" else CAMERAS
     )
     psnr = {}
@@ -171,7 +171,7 @@ def test_the_held_out_views_from_the_file_score_within_a_tenth_of_a_db(stored):
             intrinsics, pose = cameras[k]
             frame = scene.render(intrinsics, pose, None)
             photo = to_srgb8(load_photo(session.path(images[k]), intrinsics))
-            mask = _interior(frame.object_mask)
+            mask = interior_mask(frame.object_mask)
             d = to_srgb8(frame.linear)[mask].astype(float) - photo[mask]
             sq, count = sq + float(np.sum(d**2)) / 3, count + int(mask.sum())
         psnr[name] = 10 * np.log10(255.0**2 / (sq / count))

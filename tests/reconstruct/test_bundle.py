@@ -11,8 +11,8 @@ import pytest
 
 from capture import perturb_poses
 from reconstruct._bundle import BundleOptions, bundle_adjust
-from reconstruct._cameras import _inv
 from reconstruct._features import Tracks
+from reconstruct._tracks import _inv
 from rigs import CameraIntrinsics, rotation_angle_deg
 
 NOISE_PX = 0.3
@@ -147,8 +147,13 @@ def test_cameras_no_mesh_on_part_of_the_real_templering(tmp_path, shared_data):
 
     import cv2
 
-    from capture import Session, parse_middlebury_par
-    from capture._import import detect_image_turns, import_photos_middlebury, write_middlebury_par
+    from capture import (
+        Session,
+        import_photos_middlebury,
+        parse_middlebury_par,
+        write_middlebury_par,
+    )
+    from capture._import_middlebury import detect_image_turns
     from reconstruct._stages import run_cameras
 
     temple = shared_data / "middlebury-templeRing"

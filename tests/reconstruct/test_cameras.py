@@ -14,19 +14,11 @@ import numpy as np
 import pytest
 
 from capture._plan import fibonacci_zone
-from reconstruct._cameras import (
-    MeshSurface,
-    OutlineCheck,
-    PoseModel,
-    RefineOptions,
-    _inv,
-    _transform,
-    coarse_placement,
-    refine_poses,
-    triangulate,
-)
 from reconstruct._features import SIFT_OFFSET_PX, Tracks, extract_features
+from reconstruct._poses import OutlineCheck, PoseModel, coarse_placement
+from reconstruct._refine import RefineOptions, refine_poses
 from reconstruct._stages import WEAK_TURN_DEG, _weak_turns
+from reconstruct._tracks import MeshSurface, _inv, _transform, triangulate
 from rigs import CameraIntrinsics, load_rig, rotation_angle_deg
 from rigs._kinematics import RigKinematics
 from rigs._ply import encode_ply
@@ -378,7 +370,7 @@ def _remeasured_view1(two_views, offset, **options):
     """Re-measure view 1's observations started ``offset`` off their truth: view 1's
     re-measured pixels (k, 2) where view 0 kept its pixel (it was the reference), NaN
     elsewhere; and the stats."""
-    from reconstruct._cameras import remeasure_on_mesh
+    from reconstruct._remeasure import remeasure_on_mesh
 
     intrinsics, surface, poses, grey, pixels0, points, truth1 = two_views
     k = len(points)
@@ -457,7 +449,7 @@ def test_the_darkest_view_of_a_track_is_its_reference(two_views):
     pixels and view 0's are re-measured onto the true projections. With the most
     frontal view as the reference the brightening changes nothing: some tracks keep
     view 0."""
-    from reconstruct._cameras import remeasure_on_mesh
+    from reconstruct._remeasure import remeasure_on_mesh
 
     intrinsics, surface, poses, photos, pixels0, points, truth1 = two_views
     highlit = photos.copy()
@@ -489,7 +481,7 @@ def test_the_darkest_view_of_a_track_is_its_reference(two_views):
 def test_platform_tracks_finds_the_platform_plane():
     """Free points on the platform (rig z = 0, 0.3 mm of noise, 0.5 mm below nominal),
     above it (the object) and none: the plane, its tracks, and None when too few."""
-    from reconstruct._cameras import platform_tracks
+    from reconstruct._remeasure import platform_tracks
 
     rng = np.random.default_rng(0)
     world_from_rig = _transform(np.array([0.01, -0.02, 2.0]), np.array([0.02, -0.01, 0.003]))

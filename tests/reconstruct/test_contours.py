@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reconstruct._cameras import MeshSurface, PoseModel, RefineOptions, _inv, refine_poses
 from reconstruct._contours import (
     ContourOptions,
     Contours,
@@ -18,7 +17,10 @@ from reconstruct._contours import (
     outline_distances,
 )
 from reconstruct._mesh import vertex_normals
+from reconstruct._poses import PoseModel
+from reconstruct._refine import RefineOptions, refine_poses
 from reconstruct._stages import WEAK_TURN_DEG
+from reconstruct._tracks import MeshSurface, _inv
 from rigs import CameraIntrinsics
 from rigs._arrays import unique_edges
 from rigs.sim._shapes import make_shape

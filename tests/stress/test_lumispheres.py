@@ -21,8 +21,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from estimate._field import SurfaceLightField
-from estimate._fit import (
+from estimate import (
     DataLumispheres,
     energy,
     evaluate_faired,
@@ -35,6 +34,7 @@ from estimate._fit import (
     project_prototypes,
     quantize,
 )
+from estimate._field import SurfaceLightField
 from estimate._lumisphere import EstimateError, LumisphereBasis
 
 BASIS = LumisphereBasis.build(2)

@@ -1,0 +1,113 @@
+"""One command family: how every ``slf-*`` command builds its parser, shows its
+defaults and version, limits BLAS threads, and turns errors into exit codes.
+
+Each package's ``_cli`` module keeps its own flags (they are the stage's settings) but
+goes through these helpers, so that every command behaves the same way:
+
+- ``--help`` shows every flag's default (``HelpFormatter``) and ``--version`` the
+  installed version;
+- flags may come before or after a stage name (:func:`parse`, argparse's intermixed
+  parsing);
+- a bad flag value prints ``PROG: --flag: expected ..., found ...`` and exits 2
+  (:func:`usage`), as argparse's own usage errors do;
+- an error the pipeline raises on purpose (``rigs.SlfError``) prints its message and
+  exits 1; Ctrl-C prints one line and exits 130 (:func:`run`); anything else is a bug
+  and keeps its traceback.
+
+Exit codes: 0 done (or skipped, up to date), 1 error, 2 usage, 3 paused (a capture
+stopped by a device fault, resumable), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Callable, Sequence
+
+__all__ = [
+    "EXIT_ERROR", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_PAUSED", "EXIT_USAGE",
+    "HelpFormatter", "limit_blas_threads", "make_parser", "parse", "run", "usage", "version",
+]  # fmt: skip
+
+EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_PAUSED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's help with each flag's default appended, unless the help text already
+    states it (or there is none to state: a switch, an unset option)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (
+            "default" in text
+            or not action.option_strings
+            or default in (None, False, argparse.SUPPRESS)
+            or isinstance(action, argparse._VersionAction | argparse._HelpAction)
+        ):
+            return text
+        return f"{text} (default: %(default)s)" if text else "default: %(default)s"
+
+
+def version() -> str:
+    """The installed version of the ``slf`` distribution."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as installed
+
+    try:
+        return installed("slf")
+    except PackageNotFoundError:  # run from a source tree that was not installed
+        return "unknown (not installed)"
+
+
+def make_parser(prog: str, description: str, **kw) -> argparse.ArgumentParser:
+    """An ``ArgumentParser`` with the family's formatter and ``--version``."""
+    p = argparse.ArgumentParser(
+        prog=prog, description=description, formatter_class=HelpFormatter, **kw
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {version()}")
+    return p
+
+
+def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """Parse ``argv`` with flags allowed before and after positionals (``SESSION --force
+    cameras`` as well as ``SESSION cameras --force``)."""
+    return parser.parse_intermixed_args(argv)
+
+
+def usage(prog: str, message: str) -> int:
+    """Report a bad flag value (``message`` names the flag, what was expected and what
+    was found); returns the usage exit code."""
+    print(f"{prog}: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def limit_blas_threads() -> None:
+    """One BLAS thread, unless ``OPENBLAS_NUM_THREADS`` (or ``OMP_NUM_THREADS``) says
+    otherwise. The estimate's fits are many small dense solves: with OpenBLAS's own
+    threads they ran 10 to 30 times slower whenever another process shared a 2-core
+    machine (FQ training 88 s against 11 s). numpy is loaded by the time a command
+    runs, so an environment variable set here would be too late; threadpoolctl sets
+    the loaded library's limit instead."""
+    if "OPENBLAS_NUM_THREADS" in os.environ or "OMP_NUM_THREADS" in os.environ:
+        return
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
+
+
+def run(prog: str, body: Callable[[], int | None]) -> int:
+    """Call ``body`` and map its outcome to an exit code: its own return value (None
+    counts as 0), 1 with the message for an ``SlfError``, 130 on Ctrl-C."""
+    from rigs import SlfError
+
+    try:
+        code = body()
+    except SlfError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_OK if code is None else int(code)
