@@ -246,10 +246,23 @@ def _regular_simplex(q: int) -> np.ndarray:
     return vertices / np.linalg.norm(vertices, axis=1, keepdims=True)
 
 
-def _pca_simplex(samples: _Samples, basis: LumisphereBasis, q: int, lam: float) -> np.ndarray:
+def _pca_simplex(
+    samples: _Samples,
+    basis: LumisphereBasis,
+    q: int,
+    lam: float,
+    *,
+    max_points: int | None = None,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
     """Initial PFA prototypes (q+1, V, 3): a regular simplex in the q leading principal
     directions of the faired training lumispheres, centred at their mean and just large
     enough to contain all their principal coordinates.
+
+    ``max_points``: from at most this many training points, drawn by ``rng`` (the
+    fairing of all 10,000 at s = 4 took 7 of the hybrid's 21 s of training; the start
+    only needs the mean and leading directions, which the Lloyd iterations then refine
+    on every point).
 
     Notes
     -----
@@ -257,6 +270,9 @@ def _pca_simplex(samples: _Samples, basis: LumisphereBasis, q: int, lam: float) 
     tried too: on the simulated session of tests/system it converged to a worse optimum
     (training J 8.63e-4 against 8.52e-4, held-out PSNR 23.7 against 24.2 dB).
     """
+    if max_points is not None and samples.num_points > max_points:
+        rng = rng if rng is not None else np.random.default_rng(0)
+        samples = samples.take(np.sort(rng.choice(samples.num_points, max_points, replace=False)))
     faired = _fair_samples(samples, basis, lam).reshape(samples.num_points, -1)
     mean = faired.mean(axis=0)
     if q == 0:
@@ -356,7 +372,7 @@ class _Engine:
             out[s] = f[None] + (source - source.mean(axis=0, keepdims=True))
         return out
 
-    def lloyd(self, prototypes, history: list[float] | None):
+    def lloyd(self, prototypes, history: list[float] | None, tolerance: float | None = None):
         """Alternate projection and optimisation until J decreases by less than the
         relative tolerance; returns the final prototypes and their projection."""
         proj = self.project(prototypes)
@@ -374,7 +390,8 @@ class _Engine:
                 history.append(new.objective)
             decrease = proj.objective - new.objective
             prototypes, proj = updated, new
-            if decrease <= self.tolerance * max(abs(proj.objective), 1e-300):
+            tol = self.tolerance if tolerance is None else tolerance
+            if decrease <= tol * max(abs(proj.objective), 1e-300):
                 break
         return prototypes, proj
 
@@ -441,15 +458,22 @@ class _Engine:
             out = self.update(out, labels, proj.beta, which=np.asarray(refit))
         return out
 
-    def fit(self, initial, num_subspaces: int, max_relocations: int):
-        prototypes, proj = self.lloyd(initial, self.history)
+    def fit(self, initial, num_subspaces: int, max_relocations: int, coarse: float | None = None):
+        """Lloyd from ``initial``, splits up to ``num_subspaces``, then relocations.
+        ``coarse``: the relative tolerance of the Lloyd runs before the last split (their
+        optimum is split and moved again at once); None: the engine's tolerance."""
+
+        def tolerance(k):
+            return coarse if k < num_subspaces else None
+
+        prototypes, proj = self.lloyd(initial, self.history, tolerance(len(initial)))
         while len(prototypes) < num_subspaces:
             k = len(prototypes)
             num_split = min(k, num_subspaces - k)
             distortion = np.bincount(proj.labels, weights=proj.cost, minlength=k)
             sources = np.argsort(-distortion, kind="stable")[:num_split]
             prototypes = self.split(prototypes, proj, sources, np.arange(k, k + num_split))
-            prototypes, proj = self.lloyd(prototypes, self.history)
+            prototypes, proj = self.lloyd(prototypes, self.history, tolerance(len(prototypes)))
         for _ in range(max_relocations if len(prototypes) > 1 else 0):
             k = len(prototypes)
             utility = np.bincount(proj.labels, weights=proj.second - proj.cost, minlength=k)

@@ -401,6 +401,8 @@ def hybrid(
     perturbation: float = 0.01,
     max_relocations: int = 3,
     chunk_samples: int | None = None,
+    start_points: int | None = 2500,
+    coarse_tolerance: float | None = 1e-2,
 ) -> SubspaceCodebook:
     """k-subspaces: a codebook of K PFA subspaces of dimension q (Wood et al. Sec. 7).
 
@@ -409,6 +411,11 @@ def hybrid(
     num_subspaces : int >= 1, K
     dim : int >= 0, q (q = 0 is FQ, K = 1 is PFA)
     lam, mu : as in :func:`principal_functions`
+    start_points : int or None
+        Training points the PCA start is faired from (None: all of them); PFA's own
+        start uses all.
+    coarse_tolerance : float or None
+        Relative tolerance of the Lloyd runs before the last split (None: ``tolerance``).
     other parameters : as in :func:`quantize`
 
     Returns
@@ -439,9 +446,14 @@ def hybrid(
         rng=rng,
         chunk_samples=chunk_samples,
     )
-    initial = _pca_simplex(samples, basis, q, lam)[None]
+    initial = _pca_simplex(
+        samples, basis, q, lam, max_points=start_points, rng=np.random.default_rng(seed + 1)
+    )[None]
     prototypes, _ = engine.fit(
-        initial, num_subspaces, _check_count(max_relocations, "max_relocations", 0)
+        initial,
+        num_subspaces,
+        _check_count(max_relocations, "max_relocations", 0),
+        coarse=coarse_tolerance,
     )
     return SubspaceCodebook(
         prototypes=prototypes.astype(np.float32),
