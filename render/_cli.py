@@ -4,12 +4,13 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 
 from capture import ProgressPrinter, Session, command
 
-from ._views import ViewSpec, render_session
+from ._views import ViewSpec, run_render
 
 __all__ = ["main"]
 
@@ -71,6 +72,7 @@ def _parser() -> argparse.ArgumentParser:
         "--lod-tolerance", type=float, default=0.5, metavar="PX",
         help="LOD screen-space error tolerance, pixels (0.4 of it at the silhouette)",
     )  # fmt: skip
+    p.add_argument("--force", action="store_true", help="render again even if up to date")
     return p
 
 
@@ -159,7 +161,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _render(args: argparse.Namespace, spec: ViewSpec) -> int:
     session = Session.open(args.session)
-    summary = render_session(session, spec, run=args.slf, progress=ProgressPrinter("render"))
+    result = run_render(
+        session, spec, run=args.slf, force=args.force, progress=ProgressPrinter("render")
+    )
+    if result.status == "skipped":
+        print(f"render: skipped, {result.reason}; --force renders again")
+        return 0
+    summary = json.loads(session.path(f"render/{result.summary['run']}/render.json").read_text())
     frames = summary["images"]
     p1 = sorted(e["pass1_ms"] for e in frames)[len(frames) // 2]
     p2 = sorted(e["pass2_ms"] for e in frames)[len(frames) // 2]

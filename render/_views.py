@@ -10,13 +10,21 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from capture import Session, atomic_write_bytes, atomic_write_json
+from capture import (
+    Session,
+    StageOutput,
+    StageResult,
+    atomic_write_bytes,
+    atomic_write_json,
+    code_version,
+    run_stage,
+)
 from capture.layout import CAMERAS, GT_CAMERAS
 from estimate import interior_mask, load_photo, psnr_db, scene_occluders, to_srgb8
 from reconstruct import read_cameras
@@ -25,7 +33,9 @@ from rigs import CameraIntrinsics
 from ._lod import LodOptions
 from ._scene import RenderError, SlfScene
 
-__all__ = ["ViewSpec", "look_at", "orbit_poses", "render_session", "resized", "sheet"]
+__all__ = [
+    "ViewSpec", "look_at", "orbit_poses", "render_session", "resized", "run_render", "sheet",
+]  # fmt: skip
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -142,6 +152,42 @@ def _report_of(session: Session, slf_path: Path) -> dict:
         if source and path.is_file():
             return json.loads(path.read_text())
     return {}
+
+
+def run_render(
+    session: Session,
+    spec: ViewSpec,
+    *,
+    run: str | None = None,
+    force: bool = False,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> StageResult:
+    """The render stage: :func:`render_session` through the session's manifest, as
+    ``render:<run>``. Skipped when the light field, its report, the cameras, the view
+    spec and the code are those of the last run and its images are still there;
+    ``force`` renders again. A video outside the session folder is written but not
+    recorded as an output (a deleted one is not noticed)."""
+    name, slf_path = find_slf(session, run)
+    folder = slf_path.parent
+    report = _report_of(session, slf_path)
+    geometry = report.get("settings", {}).get("geometry", "reconstruct")
+    inputs = [slf_path, GT_CAMERAS if geometry == "ground-truth" else CAMERAS]
+    inputs += [folder / f for f in ("report.json", "edit.json") if (folder / f).is_file()]
+    config = {"run": name, **asdict(spec)}
+
+    def body() -> StageOutput:
+        summary = render_session(session, spec, run=name, progress=progress)
+        files = [e[key] for e in summary["images"] for key in ("file", "sheet") if key in e]
+        files.append(f"render/{name}/render.json")
+        if spec.video and Path(spec.video).resolve().is_relative_to(session.root.resolve()):
+            files.append(Path(spec.video).resolve())
+        psnr = {str(e["shot"]): e["psnr_db"] for e in summary["images"] if "psnr_db" in e}
+        return StageOutput(files, {"run": name, "images": len(summary["images"]),
+                                   "psnr_db": psnr, "video": spec.video})  # fmt: skip
+
+    code = code_version("rigs", "capture", "reconstruct", "estimate", "render")
+    return run_stage(session, f"render:{name}", config, inputs, body, force=force,
+                     code_version=code)  # fmt: skip
 
 
 def render_session(

@@ -200,3 +200,24 @@ def test_lod_orbit_records_its_settings_and_faces(estimated):
     photos = [e for e in rendered["images"] if "psnr_db" in e]
     assert photos and all(e["faces_shown"] == rendered["faces"] for e in photos)
     assert render_main([*argv, "--lod-tolerance", "0"]) == 1
+
+
+def test_render_goes_through_the_manifest_and_skips_when_unchanged(estimated, capsys):
+    # A render is a stage: recorded as render:<run>, skipped when the field, its report,
+    # the cameras and the view spec are unchanged and its images are there, rerun with
+    # --force or when an image it wrote is gone.
+    session, run = estimated
+    argv = [str(session.root), "--slf", run, "--view", "30,20", "--size", "64x48"]
+    assert render_main(argv) == 0
+    assert "render: 1 images" in capsys.readouterr().out
+    record = session.stage_record(f"render:{run}")
+    assert record["status"] == "ok" and record["config"]["views"] == [[30.0, 20.0]]
+    assert render_main(argv) == 0
+    assert "render: skipped" in capsys.readouterr().out
+    assert render_main([*argv, "--force"]) == 0
+    assert "render: 1 images" in capsys.readouterr().out
+    written = sorted(session.path(f"render/{run}").glob("view-az30-el20-*.png"))
+    assert len(written) == 1
+    written[0].unlink()
+    assert render_main(argv) == 0
+    assert "render: 1 images" in capsys.readouterr().out and written[0].is_file()
