@@ -83,6 +83,10 @@ _FORMATS = {
 }
 _BUFFER_TYPES = {"f32": "<f4", "i32": "<i4"}
 _MAX_POST_BYTES = 64 << 20
+# The page's frames kept for a caller (the tests read the latest); older ones are dropped.
+_KEEP_FRAMES = 4
+# A report from the page is printed at most this long, control characters shown as "?".
+_MAX_LOG_CHARS = 2000
 
 
 class _Packer:
@@ -443,7 +447,8 @@ class ViewerServer(ThreadingHTTPServer):
         self.blob = blob
         self.files = dict(files or {})  # path -> bytes served as they are (photograph.slf)
         self.logs: list[tuple[str, str]] = []
-        self.frames: list[PageFrame] = []
+        self.frames: list[PageFrame] = []  # the latest _KEEP_FRAMES
+        self.frames_received = 0
         self.frame_event = threading.Event()
         self.on_log = on_log
         try:
@@ -482,7 +487,19 @@ class _Handler(BaseHTTPRequestHandler):
         self.end_headers()
         self.wfile.write(body)
 
+    def _host_ok(self) -> bool:
+        """Only requests addressed to this server by its loopback name: a page on another
+        site that points its own host name at 127.0.0.1 (DNS rebinding) is refused."""
+        host = (self.headers.get("Host") or "").strip().lower()
+        name, _, port = host.rpartition(":") if host.count(":") == 1 else (host, "", "")
+        if name in ("127.0.0.1", "localhost") and port in ("", str(self.server.server_address[1])):
+            return True
+        self._send(HTTPStatus.FORBIDDEN, b"expected Host 127.0.0.1:PORT\n", "text/plain")
+        return False
+
     def do_GET(self):  # noqa: N802 - http.server's name
+        if not self._host_ok():
+            return
         path = urlsplit(self.path).path
         if path in _STATIC_FILES:
             name, content_type = _STATIC_FILES[path]
@@ -499,8 +516,16 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(HTTPStatus.NOT_FOUND, f"{path}: not found\n".encode(), "text/plain")
 
     def do_POST(self):  # noqa: N802
+        if not self._host_ok():
+            return
         parts = urlsplit(self.path)
-        length = int(self.headers.get("Content-Length") or 0)
+        try:
+            length = int(self.headers.get("Content-Length") or 0)
+        except ValueError:
+            self.close_connection = True  # the body's end is unknown
+            self._send(HTTPStatus.BAD_REQUEST, b"Content-Length: expected a byte count\n",
+                       "text/plain")  # fmt: skip
+            return
         if not 0 <= length <= _MAX_POST_BYTES:
             self._send(HTTPStatus.REQUEST_ENTITY_TOO_LARGE, b"too large\n", "text/plain")
             return
@@ -512,6 +537,7 @@ class _Handler(BaseHTTPRequestHandler):
                 level, message = str(entry["level"]), str(entry["message"])
             except (ValueError, KeyError, TypeError):
                 level, message = "error", f"/log: unreadable report {body[:200]!r}"
+            level, message = _printable(level)[:20], _printable(message)[:_MAX_LOG_CHARS]
             self.server.logs.append((level, message))
             if self.server.on_log is not None:
                 self.server.on_log(level, message)
@@ -525,11 +551,18 @@ class _Handler(BaseHTTPRequestHandler):
                 return
             # gl.readPixels returns the bottom row first.
             self.server.frames.append(PageFrame(np.ascontiguousarray(rgba[::-1]), query))
+            del self.server.frames[:-_KEEP_FRAMES]
+            self.server.frames_received += 1
             self.server.frame_event.set()
         else:
             self._send(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain")
             return
         self._send(HTTPStatus.NO_CONTENT, b"", "text/plain")
+
+
+def _printable(text: str) -> str:
+    """``text`` with control characters (terminal escape codes among them) as "?"."""
+    return "".join("?" if ord(c) < 32 or 127 <= ord(c) < 160 else c for c in text)
 
 
 # -- the command ----------------------------------------------------------------------

@@ -18,8 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimate import psnr_db
-from estimate._views import to_srgb8
+from estimate import psnr_db, to_srgb8
 from render._viewer import _Handler, export_viewer, pack_scene, pinhole, unpack, view_settings
 from render._views import view_pose
 from tests.render.test_viewer import _camera, browser_frame
@@ -96,10 +95,11 @@ class _StaticServer(ThreadingHTTPServer):
 
     def __init__(self, folder: Path):
         handler = type("Handler", (SimpleHTTPRequestHandler,), {
-            "do_POST": _Handler.do_POST, "_send": _Handler._send,
+            "do_POST": _Handler.do_POST, "_send": _Handler._send, "_host_ok": _Handler._host_ok,
             "log_message": lambda *a: None})  # fmt: skip
         super().__init__(("127.0.0.1", 0), functools.partial(handler, directory=str(folder)))
         self.logs, self.frames, self.frame_event, self.on_log = [], [], threading.Event(), None
+        self.frames_received = 0
 
     @property
     def url(self) -> str:

@@ -20,8 +20,7 @@ import numpy as np
 import pytest
 
 from capture import Session
-from estimate import SurfaceLightField, psnr_db, read_slf_npz
-from estimate._views import to_srgb8
+from estimate import SurfaceLightField, psnr_db, read_slf_npz, to_srgb8
 from render import SlfScene, camera_rays
 from render._viewer import ViewerServer, main, pack_scene, pinhole, session_payload, unpack
 from render._views import resized, view_pose
@@ -256,7 +255,7 @@ def browser_frame(server: ViewerServer, query: str, profile: Path, timeout_s: fl
         "--v=0",
     ]
     server.frame_event.clear()
-    count = len(server.frames)
+    count = server.frames_received
     process = subprocess.Popen(
         [_chromium(), *flags, server.url + "?" + query],
         stdout=subprocess.DEVNULL,
@@ -265,7 +264,7 @@ def browser_frame(server: ViewerServer, query: str, profile: Path, timeout_s: fl
     )
     try:
         deadline = time.monotonic() + timeout_s
-        while len(server.frames) == count and time.monotonic() < deadline:
+        while server.frames_received == count and time.monotonic() < deadline:
             if process.poll() is not None:
                 break
             server.frame_event.wait(0.2)
@@ -287,7 +286,7 @@ def browser_frame(server: ViewerServer, query: str, profile: Path, timeout_s: fl
         for line in lines
         if ":CONSOLE" in line and "GL Driver Message (OpenGL, Performance" not in line
     ]
-    if len(server.frames) == count:
+    if server.frames_received == count:
         tail = "\n".join(lines[-15:])
         pytest.fail(f"no frame from the page; page reports {server.logs}; chromium:\n{tail}")
     return server.frames[-1], console
@@ -425,9 +424,28 @@ def test_the_command_serves_the_page_until_stopped(small_pfa_estimate):
         )
         with urllib.request.urlopen(request, timeout=10) as response:
             assert response.status == 204
+        # A report's control characters (terminal escape codes) are not printed as such.
+        request = urllib.request.Request(
+            url + "log", data=b'{"level": "error", "message": "\\u001b[2Jwiped"}', method="POST"
+        )
+        with urllib.request.urlopen(request, timeout=10) as response:
+            assert response.status == 204
+        # Another host name pointed at 127.0.0.1 (DNS rebinding) is refused.
+        request = urllib.request.Request(url + "slf.json", headers={"Host": "evil.example:80"})
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            urllib.request.urlopen(request, timeout=10)
+        assert refused.value.code == 403
+        # A Content-Length that is not a number: a 400, not a server traceback.
+        host, port = url.split("//")[1].rstrip("/").split(":")
+        with socket.create_connection((host, int(port)), timeout=10) as raw:
+            raw.sendall(f"POST /log HTTP/1.1\r\nHost: {host}:{port}\r\n"
+                        "Content-Length: abc\r\n\r\n".encode())  # fmt: skip
+            assert raw.recv(100).startswith(b"HTTP/1.1 400")
     finally:
         process.send_signal(signal.SIGTERM)  # as Ctrl-C; SIGINT may be ignored in CI
         out, err = process.communicate(timeout=20)
     assert process.returncode == 0, err
     assert "slf-view: stopped" in out
     assert "slf-view: page error: from the test" in err
+    assert "slf-view: page error: ?[2Jwiped" in err and "\x1b" not in err
+    assert "Traceback" not in err
