@@ -94,11 +94,39 @@ def resized(intrinsics: CameraIntrinsics, width: int, height: int) -> CameraIntr
     )
 
 
-def sheet(photo8: np.ndarray, render8: np.ndarray, mask: np.ndarray, gain: float = 4.0):
-    """photo | render | difference (``gain`` times |render - photo| over ``mask``), 8-bit."""
+def sheet(
+    photo8: np.ndarray,
+    render8: np.ndarray,
+    mask: np.ndarray,
+    gain: float = 4.0,
+    labels: tuple[str, str, str] | None = None,
+):
+    """photo | render | difference (``gain`` times |render - photo| over ``mask``), 8-bit.
+
+    ``labels``: a caption over each panel, and under the difference a scale bar from 0
+    to 255 / ``gain`` levels of |render - photo|, so that the sheet reads on its own.
+    """
     diff = np.abs(render8.astype(np.int16) - photo8.astype(np.int16)) * gain
     diff = np.where(mask[..., None], np.clip(diff, 0, 255), 0).astype(np.uint8)
-    return np.concatenate([photo8, render8, diff], axis=1)
+    panels = [photo8, render8, diff]
+    if labels is None:
+        return np.concatenate(panels, axis=1)
+    h, w = photo8.shape[:2]
+    band = 22
+    out = []
+    for k, (panel, text) in enumerate(zip(panels, labels, strict=True)):
+        top = np.full((band, w, 3), 32, np.uint8)
+        cv2.putText(top, text, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (235, 235, 235), 1,
+                    cv2.LINE_AA)  # fmt: skip
+        bottom = np.full((band, w, 3), 32, np.uint8)
+        if k == 2:  # the difference's scale: grey levels 0 .. 255/gain
+            ramp = np.linspace(0, 255, w // 2).astype(np.uint8)
+            bottom[6:16, 4 : 4 + len(ramp)] = ramp[None, :, None]
+            scale = f"0 .. {255 / gain:.0f} levels"
+            cv2.putText(bottom, scale, (w // 2 + 10, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.42,
+                        (235, 235, 235), 1, cv2.LINE_AA)  # fmt: skip
+        out.append(np.concatenate([top, panel, bottom], axis=0))
+    return np.concatenate(out, axis=1)
 
 
 def _png(rgb8: np.ndarray) -> bytes:
@@ -313,7 +341,13 @@ def render_session(
                     pixels=int(mask.sum()),
                     sheet=f"{out}/{stem}-sheet.png",
                 )
-                atomic_write_bytes(session.path(entry["sheet"]), _png(sheet(photo8, render8, mask)))
+                labels = (
+                    f"photo, shot {shots[photo_k]}",
+                    f"render, {name}",
+                    f"|render - photo| x4: {psnr:.2f} dB over {int(mask.sum())} px",
+                )
+                image_sheet = sheet(photo8, render8, mask, labels=labels)
+                atomic_write_bytes(session.path(entry["sheet"]), _png(image_sheet))
             atomic_write_bytes(session.path(entry["file"]), _png(image))
             if writer is not None and stem.startswith("orbit-"):
                 writer.write(cv2.cvtColor(render8, cv2.COLOR_RGB2BGR))
