@@ -31,7 +31,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--codewords",
         type=int,
-        help="FQ codebook size (default 256); hybrid: number of subspaces (default 3)",
+        help="FQ codebook size (default 256); hybrid: number of subspaces (default 4)",
     )
     p.add_argument(
         "--dim", type=int, default=1,

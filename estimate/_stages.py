@@ -76,13 +76,13 @@ DEFAULT_DIFFUSE_RMS = 0.004
 # 0.051); codebooks chosen per point overfit at small lambda too (FQ 256: 0.065 at 1e-3,
 # 0.038 at 1); PFA's three prototypes are fitted to all points and need less (0.034 at
 # 0.3, 0.036 at 1e-3). ``--lambda auto`` measures it per session instead.
-# The hybrid at s = 4 takes PFA's: on the default gantry's own geometry its held-out
-# PSNR over the union was 33.74 dB at 0.3 and 33.51 at 1 (K = 3 and 4, q = 1).
+# The hybrid at s = 4 takes PFA's: on the default gantry's own geometry, four subspaces
+# of q = 1 gave 33.69 dB over the union held out at 0.3 and 33.51 at 1.
 DEFAULT_LAMBDA = {"fair": 3.0, "fq": 1.0, "pfa": 0.3, "hybrid": 0.3}
-# Codebook size: FQ codewords; hybrid subspaces (3 of q = 1: on the front of all three of
-# bench_front's worlds, where 2 gained nothing on the gantry and 4 lost 0.3 dB on the
-# glossy world). Recorded, unused, for the other methods.
-DEFAULT_CODEWORDS = {"fq": 256, "hybrid": 3}
+# Codebook size: FQ codewords; hybrid subspaces (4 of q = 1: on the front of all three of
+# bench_front's worlds and above PFA q = 1 in each; 3 fell below it on the glossy world,
+# 8 at lambda 1 too). Recorded, unused, for the other methods.
+DEFAULT_CODEWORDS = {"fq": 256, "hybrid": 4}
 
 # The default executor (no --workers): a process pool with one worker per core from this
 # many grid points, in-process below. Spawning the workers costs 1-4 s (imports, on a

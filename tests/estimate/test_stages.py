@@ -53,3 +53,25 @@ def test_run_names_differ_whenever_the_true_base_mesh_does():
     assert run_name("pfa", {**base, "base_faces": 1000, "levels": 4}) == run_name("pfa", base)
     assert run_name("pfa", base).endswith("-gt")
     assert run_name("pfa", {**base, "base_faces": 200, "levels": 3}).endswith("-b200-r3-gt")
+
+
+def test_the_cli_and_the_stage_share_one_default_estimate():
+    # The default measured on the front (bench_front, bench_demo): four PFA subspaces of
+    # q = 1 at s = 4, lambda 0.3; the CLI's flags leave the method's own defaults to the
+    # stage, so both name the same run.
+    import inspect
+
+    from estimate._cli import _parser
+    from estimate._stages import DEFAULT_CODEWORDS, run_estimate
+
+    parsed = _parser().parse_args(["session"])
+    stage = inspect.signature(run_estimate).parameters
+    assert parsed.method == stage["method"].default == "hybrid"
+    assert parsed.codewords is None and stage["codewords"].default is None
+    assert parsed.lam is None and stage["lam"].default is None
+    assert parsed.dim == stage["dim"].default == 1
+    assert parsed.subdivision == stage["subdivision"].default == 4
+    settings = {"codewords": DEFAULT_CODEWORDS["hybrid"], "dim": 1, "subdivision": 4,
+                "lambda": DEFAULT_LAMBDA["hybrid"], "spacing_px": 1.0, "training_size": 10000,
+                "diffuse_rms": DEFAULT_DIFFUSE_RMS, "geometry": "reconstruct"}  # fmt: skip
+    assert run_name("hybrid", settings) == "hybrid-k4-q1-l0.3-s4"
