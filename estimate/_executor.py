@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import signal
 import threading
 import time
 import uuid
@@ -234,7 +235,11 @@ class _Dask(ChunkExecutor):
 
 def _exit_with_parent(parent: int) -> None:
     """Pool worker initializer: end this worker when the estimate's process is gone (a
-    killed parent never closes the task queue, whose both ends the worker holds)."""
+    killed parent never closes the task queue, whose both ends the worker holds), and
+    leave Ctrl-C to the parent. A terminal sends SIGINT to its whole process group, and
+    each worker printed its own KeyboardInterrupt traceback (76 lines for one Ctrl-C
+    with two workers); the parent stops the pool and says so once."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def watch() -> None:
         while os.getppid() == parent:

@@ -91,7 +91,7 @@ def test_the_stored_field_renders_the_reported_psnr(session, pfa):
     values = field.evaluate(basis, idx, dirs)
     assert values.shape == (1000, 3) and np.all(np.isfinite(values)) and np.all(values >= 0)
     medians_only = field.diffuse[idx]
-    from rigs._color import srgb_to_linear
+    from rigs import srgb_to_linear
 
     np.testing.assert_allclose(
         values[medians_only],
@@ -174,3 +174,40 @@ def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path):
         run_estimate(
             session, method="pfa", geometry="ground-truth", holdout=0, exclude_within_deg=10.0
         )
+
+
+def test_ctrl_c_stops_the_estimate_with_one_line(session):
+    # A terminal's Ctrl-C reaches the whole process group: the pool's workers ignore it
+    # (each printed a KeyboardInterrupt traceback), the command says "interrupted" once
+    # and exits 130.
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    argv = [sys.executable, "-m", "estimate._cli", str(session.root), "--geometry",
+            "ground-truth", "--base-faces", "200", "--levels", "3", "--workers", "2",
+            "--no-gather-cache", "--force", "--method", "fq", "--codewords", "1024"]  # fmt: skip
+    env = dict(os.environ, PYTHONPATH=str(root))
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               env=env, cwd=root, start_new_session=True)  # fmt: skip
+    try:
+        # Once the data lumispheres are gathered the pool's workers are up and the fit
+        # (FQ 1024: several seconds) runs.
+        deadline = time.monotonic() + 120
+        line = ""
+        while "data lumispheres" not in line and time.monotonic() < deadline:
+            line = process.stderr.readline()
+            assert line or process.poll() is None, process.stdout.read()
+        time.sleep(0.5)
+        os.killpg(process.pid, signal.SIGINT)
+        out, err = process.communicate(timeout=120)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+    assert process.returncode == 130, err
+    assert "slf-estimate: interrupted" in err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
