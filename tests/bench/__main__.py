@@ -37,6 +37,7 @@ BENCHMARKS = [
     "tests.bench.bench_register",
     "tests.bench.bench_estimate",
     "tests.bench.bench_front",
+    "tests.bench.bench_demo",
     "tests.bench.bench_slf_render",
     "tests.bench.bench_edit",
     "tests.bench.bench_skip",

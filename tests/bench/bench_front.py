@@ -57,6 +57,51 @@ RUNS = [
         "hybrid 8 x q1 s4",
         ["--method", "hybrid", "--codewords", "8", "--dim", "1", "--subdivision", "4"],
     ),  # fmt: skip
+    (
+        "hybrid 4 x q1 s4 l0.3",
+        [
+            "--method",
+            "hybrid",
+            "--codewords",
+            "4",
+            "--dim",
+            "1",
+            "--subdivision",
+            "4",
+            "--lambda",
+            "0.3",
+        ],
+    ),  # fmt: skip
+    (
+        "hybrid 3 x q1 s4 l0.3",
+        [
+            "--method",
+            "hybrid",
+            "--codewords",
+            "3",
+            "--dim",
+            "1",
+            "--subdivision",
+            "4",
+            "--lambda",
+            "0.3",
+        ],
+    ),  # fmt: skip
+    (
+        "hybrid 2 x q1 s4 l0.3",
+        [
+            "--method",
+            "hybrid",
+            "--codewords",
+            "2",
+            "--dim",
+            "1",
+            "--subdivision",
+            "4",
+            "--lambda",
+            "0.3",
+        ],
+    ),  # fmt: skip
 ]
 KEYS = ["world", "label", "default", "front", "mb_file", "mb_geometry", "mb_color",
         "ratio_to_photos", "psnr_union_db", "coverage_pct", "psnr_heldout_db",
@@ -64,22 +109,35 @@ KEYS = ["world", "label", "default", "front", "mb_file", "mb_geometry", "mb_colo
 
 
 def _defaults() -> dict:
-    """``slf-estimate``'s defaults of the flags the runs vary."""
+    """``slf-estimate``'s defaults of the flags the runs vary, as their text."""
     from estimate._cli import _parser
 
     parsed = _parser().parse_args(["session"])
     return {"--method": parsed.method, "--dim": str(parsed.dim),
-            "--subdivision": str(parsed.subdivision), "--codewords": None,
-            "--lambda": None, "--diffuse-rms": None}  # fmt: skip
+            "--subdivision": str(parsed.subdivision)}  # fmt: skip
+
+
+def _effective(args: list[str], defaults: dict) -> tuple:
+    """The settings the flags ``args`` amount to: each method's own default codebook
+    size and lambda filled in, the codebook size only for the methods that have one."""
+    from estimate._stages import DEFAULT_CODEWORDS, DEFAULT_DIFFUSE_RMS, DEFAULT_LAMBDA
+
+    given = {**defaults, **dict(zip(args[::2], args[1::2], strict=True))}
+    method = given["--method"]
+    codewords = given.get("--codewords", DEFAULT_CODEWORDS.get(method))
+    return (
+        method,
+        int(codewords) if method in ("fq", "hybrid") else None,
+        int(given["--dim"]) if method in ("pfa", "hybrid") else None,
+        int(given["--subdivision"]),
+        float(given.get("--lambda", DEFAULT_LAMBDA[method])),
+        float(given.get("--diffuse-rms", DEFAULT_DIFFUSE_RMS)),
+    )
 
 
 def _is_default(args: list[str], defaults: dict) -> bool:
-    """Whether the flags ``args`` amount to ``slf-estimate``'s defaults (the codebook
-    size counts only for the methods that have one)."""
-    given = {**defaults, **dict(zip(args[::2], args[1::2], strict=True))}
-    if given["--method"] not in ("fq", "hybrid"):
-        given["--codewords"] = None
-    return given == defaults
+    """Whether the flags ``args`` amount to ``slf-estimate``'s defaults."""
+    return _effective(args, defaults) == _effective([], defaults)
 
 
 def _mark_front(rows: list[dict]) -> None:
