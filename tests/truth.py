@@ -30,7 +30,7 @@ def distance_to_truth(session, vertices: np.ndarray, true_from_registered: np.nd
     true mesh, mapped through ``true_from_registered`` (4, 4), (n,) float64."""
     import open3d as o3d
 
-    from rigs._ply import read_mesh
+    from rigs import read_mesh
 
     true_v, true_f = read_mesh(session.path("ground_truth/mesh.ply"))
     scene = o3d.t.geometry.RaycastingScene()

@@ -38,7 +38,7 @@ def _session(folder: Path, rig: Path | None = None) -> Path:
     """The session of ``rig`` (default: the shipped gantry) in ``folder``, with scans,
     captured once, registered and merged."""
     from capture import CaptureOptions, Session, run_capture
-    from reconstruct._stages import run_merge, run_register
+    from reconstruct import run_merge, run_register
     from rigs import load_rig
 
     session = folder / "session"
@@ -122,9 +122,8 @@ def _mesh_fit_correction(session, correction: np.ndarray) -> tuple[np.ndarray, f
     which is what the lumispheres see. Returns the correction and the angle (degrees)
     between the two frames.
     """
-    from reconstruct._stages import MERGED
-    from rigs import rotation_angle_deg
-    from rigs._ply import read_mesh
+    from reconstruct import MERGED
+    from rigs import read_mesh, rotation_angle_deg
 
     true_v, true_f = read_mesh(session.path("ground_truth/mesh.ply"))
     merged_v, _ = read_mesh(session.path(MERGED))

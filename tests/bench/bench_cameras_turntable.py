@@ -79,7 +79,7 @@ def _errors(solved: dict, truth: dict, correction: np.ndarray, centre: np.ndarra
 def run(out: Path) -> dict:
     from capture import Session
     from reconstruct._stages import run_cameras
-    from rigs._ply import read_mesh
+    from rigs import read_mesh
     from tests.bench.bench_cameras import _anchor_correction, _session
     from tests.bench.bench_estimate import _csv
     from tests.conftest import RIGS

@@ -108,7 +108,7 @@ def _perfect_field(world, turned, intrinsics, pose, mask, gain, turn):
     """sRGB (k, 3) at the ``mask`` pixels of a perfect field under the edit: the paper's
     (the original world's radiance towards v', the view whose reflection is R^T w~) and
     with the diffuse part exactly relit (``turned`` is the world with rotated lights)."""
-    from estimate._views import to_srgb8
+    from estimate import to_srgb8
     from rigs.sim._camera import _cached_rays
 
     rays = _cached_rays(intrinsics, 1, None).reshape(-1, 3) @ pose[:3, :3].T
@@ -134,9 +134,8 @@ def _perfect_field(world, turned, intrinsics, pose, mask, gain, turn):
 
 def run(out: Path) -> dict:
     from capture import Session
-    from estimate import read_slf_npz
+    from estimate import read_slf_npz, to_srgb8
     from estimate._stages import GT_CAMERAS, interior_mask, scene_occluders
-    from estimate._views import to_srgb8
     from reconstruct import read_cameras
     from render import SlfScene
     from render._edit import environment_rotation, normal_matched, relit_medians, rotated

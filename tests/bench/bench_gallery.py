@@ -66,7 +66,7 @@ SYMMETRIC = {"torus"}
 
 def _true_axis(session) -> np.ndarray:
     """The true mesh's bounding-box centre (3,): its axis of symmetry runs along z."""
-    from rigs._ply import read_mesh
+    from rigs import read_mesh
 
     vertices, _ = read_mesh(session.path("ground_truth/mesh.ply"))
     return (vertices.min(axis=0) + vertices.max(axis=0)) / 2
@@ -80,8 +80,7 @@ def _about_axis(estimate: np.ndarray, truth: np.ndarray, centre) -> np.ndarray:
 
 
 def _register_errors(session, symmetric: bool = False) -> dict:
-    from rigs import rotation_angle_deg
-    from rigs._ply import read_ply
+    from rigs import read_ply, rotation_angle_deg
 
     registration, truth, correction = _truth_of(session)
     centre = _true_axis(session) if symmetric else None
@@ -108,7 +107,7 @@ def _register_errors(session, symmetric: bool = False) -> dict:
 
 def _merge_errors(session, summary: dict) -> dict:
     from reconstruct import MERGED
-    from rigs._ply import read_mesh
+    from rigs import read_mesh
     from tests.truth import distance_to_truth, seen_by_scans
 
     _, _, correction = _truth_of(session)
@@ -153,11 +152,10 @@ def _render_errors(session, run: str, picture: Path | None) -> dict:
     photo | render | difference into ``picture``."""
     from scipy import ndimage
 
-    from estimate import load_photo
+    from estimate import load_photo, to_srgb8
     from estimate._stages import CAMERAS, _truth_camera, scene_occluders
-    from estimate._views import to_srgb8
     from reconstruct import read_cameras
-    from render._scene import SlfScene
+    from render import SlfScene
     from render._views import _report_of, find_slf
 
     name, slf = find_slf(session, run)
@@ -265,8 +263,7 @@ def _chain(folder: Path, name: str, size: str, out: Path) -> list[dict]:
 
 
 def _register(c: dict) -> dict:
-    from reconstruct import load_scans
-    from reconstruct._stages import run_register
+    from reconstruct import load_scans, run_register
 
     run_register(c["session"], force=True)
     c["samples"] = sum(len(s.points_scan) for s in load_scans(c["session"]))
@@ -274,14 +271,14 @@ def _register(c: dict) -> dict:
 
 
 def _merge(c: dict) -> dict:
-    from reconstruct._stages import run_merge
+    from reconstruct import run_merge
 
     c["merge"] = run_merge(c["session"], force=True).summary
     return {"n": c["samples"], **_merge_errors(c["session"], c["merge"])}
 
 
 def _basemesh(c: dict) -> dict:
-    from reconstruct._stages import run_basemesh
+    from reconstruct import run_basemesh
 
     basemesh = run_basemesh(c["session"], base_faces=c["base_faces"], force=True).summary
     return {"n": c["merge"]["faces"], "finest_faces": basemesh["finest_faces"],

@@ -68,10 +68,8 @@ def _merge_sim_rows(folder: Path) -> list[dict]:
     import open3d as o3d
 
     from capture import Session
-    from reconstruct._merge import merge_scans
-    from reconstruct._mesh import clean_mesh
-    from reconstruct._scans import DEFAULT_SMOOTH_CELLS, load_scans, smooth_ranges
-    from rigs._ply import read_ply
+    from reconstruct import DEFAULT_SMOOTH_CELLS, clean_mesh, load_scans, merge_scans, smooth_ranges
+    from rigs import read_ply
 
     opened = Session.open(folder / "session")
     scans = load_scans(opened)
@@ -151,7 +149,7 @@ def _session(tmp: Path):
 
 
 def _register_row(scans, published, label, method, schedule, extra) -> dict:
-    from reconstruct._register import RegistrationOptions, register_scans
+    from reconstruct import RegistrationOptions, register_scans
     from rigs import rotation_angle_deg
 
     options = RegistrationOptions(fine_method=method, fine_schedule=schedule, **extra)
@@ -210,8 +208,7 @@ def _sim_rows(folder: Path) -> list[dict]:
     the anchor against the truth's, the shift at its samples' centroid (as in
     ``tests/system/test_sim_reconstruct.py``)."""
     from capture import CaptureOptions, Session, run_capture
-    from reconstruct._register import RegistrationOptions, register_scans
-    from reconstruct._scans import load_scans
+    from reconstruct import RegistrationOptions, load_scans, register_scans
     from rigs import load_rig
     from tests.conftest import SMALL, write_rig
 
@@ -258,8 +255,7 @@ def _seed_rows(folder: Path) -> list[dict]:
     (``RegistrationOptions.recheck_through``); errors against the truth relative to
     the anchor. Seed 13 is the case the re-check is for."""
     from capture import CaptureOptions, Session, run_capture
-    from reconstruct._register import RegistrationOptions, register_scans
-    from reconstruct._scans import load_scans
+    from reconstruct import RegistrationOptions, load_scans, register_scans
     from rigs import load_rig
     from tests.conftest import SMALL, write_rig
 
@@ -296,9 +292,7 @@ def _seed_rows(folder: Path) -> list[dict]:
 def _merge_row(scans, published, zipper_vertices, voxel_mm, smooth_cells) -> dict:
     import open3d as o3d
 
-    from reconstruct._merge import merge_scans
-    from reconstruct._mesh import clean_mesh
-    from reconstruct._scans import DEFAULT_SMOOTH_CELLS, smooth_ranges
+    from reconstruct import DEFAULT_SMOOTH_CELLS, clean_mesh, merge_scans, smooth_ranges
 
     start = time.perf_counter()
     scans = [smooth_ranges(scan, smooth_cells)[0] for scan in scans]
@@ -419,8 +413,8 @@ def run(out: Path) -> dict:
     if not (BUNNY / "data/bun.conf").is_file():
         print(f"\nbench_register: skipped, {BUNNY} not present")
         return {"benchmark": "register", "skipped": f"{BUNNY} not present"}
-    from reconstruct._scans import load_scans
-    from rigs._ply import read_ply
+    from reconstruct import load_scans
+    from rigs import read_ply
 
     code = _code_version()
     with tempfile.TemporaryDirectory(prefix="bench-register-") as tmp:
@@ -455,7 +449,7 @@ def run(out: Path) -> dict:
 
     print("\nbunny merge at the published alignment, bun_zipper vertices to merged surface")
     print(f"{'voxel mm':>9} {'s':>6} {'faces':>8} {'median mm':>10} {'p90 mm':>7}")
-    from reconstruct._scans import DEFAULT_SMOOTH_CELLS
+    from reconstruct import DEFAULT_SMOOTH_CELLS
 
     merge = []
     cases = [(v, DEFAULT_SMOOTH_CELLS) for v in VOXELS_MM] + [(None, 0)]

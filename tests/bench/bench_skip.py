@@ -87,8 +87,8 @@ def _small_session(folder: Path) -> Path:
 
 def _unchanged_stages(session_path: Path) -> list[dict]:
     from capture import Session
-    from estimate._stages import run_estimate
-    from reconstruct._stages import run_basemesh, run_merge, run_register
+    from estimate import run_estimate
+    from reconstruct import run_basemesh, run_merge, run_register
 
     session = Session.open(session_path)
     stages = [
@@ -126,7 +126,7 @@ def _unchanged_stages(session_path: Path) -> list[dict]:
 def _reused_gather(session_path: Path) -> dict:
     """PFA q2 gathering afresh, storing its gather, and reusing it: seconds and sha256."""
     from capture import Session
-    from estimate._stages import run_estimate
+    from estimate import run_estimate
 
     session = Session.open(session_path)
     runs = {}
@@ -157,6 +157,7 @@ def _reused_gather(session_path: Path) -> dict:
 def _culled_cameras(gantry: Path) -> tuple[dict, dict]:
     """The gather with and without the back-facing camera cull; the depth images' time."""
     from capture import Session
+    from estimate import grid_points
     from estimate._gather import (
         backfacing_cameras,
         default_depth_tolerance,
@@ -164,10 +165,8 @@ def _culled_cameras(gantry: Path) -> tuple[dict, dict]:
         gather,
         load_photo,
     )
-    from estimate._grid import grid_points
     from estimate._stages import GT_CAMERAS, GT_MESH, _read_mesh, scene_occluders
-    from reconstruct import read_cameras
-    from reconstruct._mesh import build_base_mesh
+    from reconstruct import build_base_mesh, read_cameras
 
     session = Session.open(gantry)
     cameras, images, _, _ = read_cameras(session, GT_CAMERAS)

@@ -58,7 +58,7 @@ def _run_name(args: list[str]) -> str:
 
 
 def _psnr(a, b) -> float:
-    from estimate._views import psnr_db, to_srgb8
+    from estimate import psnr_db, to_srgb8
 
     return psnr_db(to_srgb8(a.linear), to_srgb8(b.linear), np.ones(a.object_mask.shape, bool))[0]
 

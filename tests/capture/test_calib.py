@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 import pytest
 
-from capture import CaptureError
-from capture._calib import (
+from capture import (
+    CaptureError,
     board_pose,
     calibrate_hand_eye,
     calibrate_intrinsics,
@@ -27,15 +27,16 @@ from capture._calib import (
 )
 from rigs import (
     KinematicsConfig,
+    RigKinematics,
     invert_transform,
+    linear_to_srgb,
     load_rig,
     make_transform,
     rot_x,
     rot_z,
     rotation_angle_deg,
+    srgb_to_linear,
 )
-from rigs._color import linear_to_srgb, srgb_to_linear
-from rigs._kinematics import RigKinematics
 from rigs.sim import sample_truth
 from rigs.sim._board import render_board_photo
 

@@ -37,8 +37,7 @@ from capture import (
 )
 from capture._import_common import IMPORT_PHOTOS, IMPORT_SCANS
 from capture._import_middlebury import turn_back
-from rigs._ply import encode_ply, read_ply
-from rigs._transforms import invert_transform, rotation_angle_deg, transform_points
+from rigs import encode_ply, invert_transform, read_ply, rotation_angle_deg, transform_points
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 BUNNY = DATA / "stanford-bunny-scans" / "data"

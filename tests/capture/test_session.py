@@ -10,26 +10,25 @@ from pathlib import Path
 
 import pytest
 
-from capture import _atomic, _session
-from capture._atomic import (
-    append_jsonl,
-    atomic_write_bytes,
-    atomic_write_json,
-    atomic_write_text,
-    read_jsonl,
-    sha256_bytes,
-    sha256_file,
-    sha256_json,
-    write_new_bytes,
-)
-from capture._session import (
+from capture import (
     SESSION_SCHEMA,
     Session,
     SessionError,
     StageOutput,
+    _atomic,
+    _session,
+    append_jsonl,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
     code_version,
+    read_jsonl,
     run_stage,
+    sha256_bytes,
+    sha256_file,
+    sha256_json,
     stage_status,
+    write_new_bytes,
 )
 
 

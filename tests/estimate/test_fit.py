@@ -15,6 +15,8 @@ import pytest
 from estimate import (
     Codebook,
     DataLumispheres,
+    EstimateError,
+    LumisphereBasis,
     dist_energy,
     energy,
     evaluate_faired,
@@ -32,7 +34,6 @@ from estimate import (
     thin_energy,
 )
 from estimate._lambda import select_lambda
-from estimate._lumisphere import EstimateError, LumisphereBasis
 
 NOISE = 0.01  # colour noise, linear RGB units
 LAM = 1e-3
@@ -228,7 +229,7 @@ def test_fairing_methods_agree_and_are_optimal(basis):
 
 
 def test_reflection_is_an_involution():
-    from estimate._field import reflect
+    from estimate import reflect
 
     rng = np.random.default_rng(11)
     w = random_directions(rng, 1000)

@@ -11,6 +11,7 @@ import pytest
 
 import rigs
 from capture import CaptureOptions, run_capture
+from estimate import grid_points
 from estimate._gather import (
     PhotoError,
     backfacing_cameras,
@@ -21,10 +22,8 @@ from estimate._gather import (
     gather,
     load_photo,
 )
-from estimate._grid import grid_points
 from reconstruct import ReconstructError, build_base_mesh, read_cameras
-from rigs._color import linear_to_srgb
-from rigs._ply import read_ply
+from rigs import linear_to_srgb, read_ply
 from rigs.sim import build_world
 from tests.conftest import SMALL, write_rig
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimate._lumisphere import (
+from estimate import (
     EstimateError,
     LumisphereBasis,
     direction_from_octahedron,

@@ -9,8 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from estimate._field import SurfaceLightField, read_slf_npz
-from estimate._lumisphere import EstimateError, LumisphereBasis
+from estimate import EstimateError, LumisphereBasis, SurfaceLightField, read_slf_npz
 from estimate._photograph import (
     DEFAULT_STEP_M,
     PHOTOGRAPH,
@@ -18,7 +17,7 @@ from estimate._photograph import (
     photograph_section_bytes,
     read_photograph,
 )
-from rigs._color import linear_to_srgb
+from rigs import linear_to_srgb
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +135,7 @@ def test_a_damaged_file_is_named_with_what_is_wrong(stored, tmp_path):
 
 
 def test_the_renderer_reads_the_file(stored):
-    from render._scene import SlfScene
+    from render import SlfScene
 
     folder, (npz_field, _), _, _ = stored
     scene = SlfScene.load(folder / PHOTOGRAPH)
@@ -153,7 +152,7 @@ def test_the_held_out_views_from_the_file_score_within_a_tenth_of_a_db(stored):
     from capture.layout import CAMERAS, GT_CAMERAS
     from estimate import interior_mask, load_photo, scene_occluders, to_srgb8
     from reconstruct import read_cameras
-    from render._scene import SlfScene
+    from render import SlfScene
 
     folder, _, _, report = stored
     session = Session.open(folder.parents[1])

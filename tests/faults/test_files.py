@@ -88,7 +88,7 @@ def test_a_damaged_photo_stops_the_estimate_before_any_work(
 
 def test_an_undecodable_photo_is_named_when_it_is_read(tmp_path):
     """load_photo itself (the report, the renderer): cv2 returns None, not an image."""
-    from estimate._gather import PhotoError, load_photo
+    from estimate import PhotoError, load_photo
 
     path = tmp_path / "photo.png"
     path.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(100))

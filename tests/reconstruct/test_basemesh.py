@@ -131,7 +131,7 @@ def test_the_fold_repair_looks_only_around_what_it_moved_and_ends_unfolded():
     its faces fold): the local repair leaves no fold and gives the same positions as
     sweeping the whole level every pass, each vertex moved at most twice."""
     from reconstruct._mesh import _face_normals, _unflip
-    from rigs._arrays import unique_edges
+    from rigs import unique_edges
 
     v0, f0 = _grid(12)
     edges, inverse = unique_edges(f0)

@@ -26,8 +26,7 @@ from reconstruct import (
     run_merge,
     run_register,
 )
-from rigs import rotation_angle_deg
-from rigs._ply import read_ply
+from rigs import read_ply, rotation_angle_deg
 
 # The issue asks for 0.2 degrees; this bound is 0.3 (issue 4 note). The final fit is
 # point-to-plane, which on the simulator's truth is the accurate one (the bunny mesh

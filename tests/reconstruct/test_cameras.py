@@ -13,15 +13,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capture._plan import fibonacci_zone
+from capture import fibonacci_zone
 from reconstruct._features import SIFT_OFFSET_PX, Tracks, extract_features
 from reconstruct._poses import OutlineCheck, PoseModel, coarse_placement
 from reconstruct._refine import RefineOptions, refine_poses
 from reconstruct._stages import WEAK_TURN_DEG, _weak_turns
 from reconstruct._tracks import MeshSurface, _inv, _transform, triangulate
-from rigs import CameraIntrinsics, load_rig, rotation_angle_deg
-from rigs._kinematics import RigKinematics
-from rigs._ply import encode_ply
+from rigs import CameraIntrinsics, RigKinematics, encode_ply, load_rig, rotation_angle_deg
 from rigs.sim._shapes import make_shape
 from tests.conftest import RIGS
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from reconstruct import vertex_normals
 from reconstruct._contours import (
     ContourOptions,
     Contours,
@@ -16,13 +17,11 @@ from reconstruct._contours import (
     half_coverage_mask,
     outline_distances,
 )
-from reconstruct._mesh import vertex_normals
 from reconstruct._poses import PoseModel
 from reconstruct._refine import RefineOptions, refine_poses
 from reconstruct._stages import WEAK_TURN_DEG
 from reconstruct._tracks import MeshSurface, _inv
-from rigs import CameraIntrinsics
-from rigs._arrays import unique_edges
+from rigs import CameraIntrinsics, unique_edges
 from rigs.sim._shapes import make_shape
 from tests.bench.bench_cameras_turntable import turn_about_axis
 from tests.reconstruct.test_cameras import TRUE_PLACEMENT, _errors, _look_at, _transform, _world
@@ -195,8 +194,7 @@ def test_cameras_stage_fits_the_outlines_where_features_leave_a_turn_loose(tmp_p
 
     from capture import CaptureOptions, Session, run_capture
     from reconstruct._cli import main as reconstruct_main
-    from rigs import load_rig, rotation_angle_deg
-    from rigs._ply import read_mesh
+    from rigs import load_rig, read_mesh, rotation_angle_deg
     from tests.conftest import write_rig
 
     # Full size: at 320 x 240 the marble leaves too few features to place the torus.

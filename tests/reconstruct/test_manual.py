@@ -13,8 +13,7 @@ from reconstruct import ReconstructError
 from reconstruct._cli import main as reconstruct_main
 from reconstruct._manual import read_correspondences, solve_manual
 from render._views import look_at
-from rigs import CameraIntrinsics, load_rig, rotation_angle_deg
-from rigs._ply import read_ply
+from rigs import CameraIntrinsics, load_rig, read_ply, rotation_angle_deg
 from tests.conftest import write_rig
 
 CAMERA = CameraIntrinsics(640, 480, 1400.0, 1400.0, 319.5, 239.5, (-0.06, 0.04, 0.0004, -0.0003, 0))

@@ -60,7 +60,7 @@ def _sphere_grid(noise_m: float, seed: int = 0, *, step_m: float = 0.0):
     noise along the lines of sight; with ``step_m``, the left half of the image sees a
     plane that far behind the sphere's centre instead (a depth step at the middle
     column)."""
-    from reconstruct._scans import RangeGrid
+    from reconstruct import RangeGrid
 
     rows, cols, f = 120, 160, 600.0
     v, u = np.mgrid[0:rows, 0:cols]
@@ -82,7 +82,7 @@ def _sphere_grid(noise_m: float, seed: int = 0, *, step_m: float = 0.0):
 
 
 def test_smoothing_the_ranges_averages_noise_without_shrinking_the_surface():
-    from reconstruct._scans import smooth_ranges
+    from reconstruct import smooth_ranges
 
     noisy, centre, radius = _sphere_grid(0.0002)
     clean, _, _ = _sphere_grid(0.0)
@@ -107,7 +107,7 @@ def test_smoothing_the_ranges_averages_noise_without_shrinking_the_surface():
 
 
 def test_smoothing_the_ranges_keeps_a_depth_step():
-    from reconstruct._scans import smooth_ranges
+    from reconstruct import smooth_ranges
 
     grid, centre, radius = _sphere_grid(0.0, step_m=0.03)
     smoothed, _ = smooth_ranges(grid, 3)
@@ -146,9 +146,7 @@ def test_band_voxels_are_the_samples_and_their_face_neighbours_once_in_order():
 def test_a_scan_placed_far_off_is_named_instead_of_filling_the_memory():
     """Three scans of a plane, one of them 17 m away (a registration gone wrong): the grid
     would take a trillion voxels; the error names the far scan."""
-    from reconstruct import ReconstructError
-    from reconstruct._merge import merge_scans
-    from reconstruct._scans import RangeGrid
+    from reconstruct import RangeGrid, ReconstructError, merge_scans
 
     ij = np.stack(np.meshgrid(np.arange(40), np.arange(30), indexing="ij"), -1).reshape(-1, 2)
     points = np.concatenate([ij * 0.001, np.full((len(ij), 1), 0.4)], 1)

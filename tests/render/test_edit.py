@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from render import RenderError
 from render._edit import bias, biased, environment_rotation, rotated
-from render._scene import RenderError
 from render._shade import Mixture, shade
 from tests.render.test_shade import _case
 
@@ -36,8 +36,7 @@ def test_rotating_the_environment_turns_the_lookup_and_the_inverse_undoes_it(met
     after = shade(Mixture(edited, basis), *args)
     assert np.abs(after - before).max() > 1e-3  # the highlights moved
     # numba and numpy agree on the rotated field too.
-    from estimate import grid_weights
-    from estimate._views import blend_grid_points
+    from estimate import blend_grid_points, grid_weights
     from render._scene import _GridLayout
 
     bary = np.einsum("kc,kcj->kj", local.astype(np.float64), corner[face])
@@ -104,7 +103,7 @@ def _lit_medians(normals, albedo, light_dirs, ambient=0.02):
 def test_relit_medians_follow_the_rotated_lights_and_keep_the_texture():
     from estimate import SurfaceLightField
     from render._edit import relit_medians
-    from rigs._color import linear_to_srgb, srgb_to_linear
+    from rigs import linear_to_srgb, srgb_to_linear
 
     rng = np.random.default_rng(11)
     n = 20000
@@ -170,7 +169,7 @@ def test_normal_matching_takes_the_rotated_normals_data_and_renders_it_exactly()
     # Radiance minus the median: the view-dependent part, the source point's.
     view = rng.normal(size=(n, 3))
     view = view / np.linalg.norm(view, axis=1, keepdims=True)
-    from rigs._color import srgb_to_linear
+    from rigs import srgb_to_linear
 
     own = srgb_to_linear(field.medians_srgb / 255.0)
     got = edited.evaluate(basis, np.arange(n), view) - own

@@ -6,8 +6,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from render import BACKGROUND, OCCLUDER, rasterize, subdivision_faces
-from render._scene import RenderError
+from render import BACKGROUND, OCCLUDER, RenderError, rasterize, subdivision_faces
 from render._views import look_at
 from rigs import CameraIntrinsics
 

@@ -5,9 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimate import LumisphereBasis, SurfaceLightField, grid_weights
-from estimate._grid import finest_face_parameters
-from estimate._views import blend_grid_points
+from estimate import (
+    LumisphereBasis,
+    SurfaceLightField,
+    blend_grid_points,
+    finest_face_parameters,
+    grid_weights,
+)
 from render import subdivision_faces
 from render._scene import _GridLayout, _Levels
 from render._shade import Mixture, encode_srgb8, shade, srgb8_lut
@@ -66,7 +70,7 @@ def test_numba_pass2_matches_the_reports_numpy_arithmetic(method):
 
 
 def test_srgb_lut_rounds_as_the_exact_encoding():
-    from estimate._views import to_srgb8
+    from estimate import to_srgb8
 
     linear = np.random.default_rng(2).random((20000, 3)).astype(np.float32) ** 3
     ours = encode_srgb8(linear, srgb8_lut())

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rigs._arrays import unique_edges, unique_pairs
+from rigs import unique_edges, unique_pairs
 
 
 def test_unique_pairs_is_numpys_unique_rows_with_the_inverse():

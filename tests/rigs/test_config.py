@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 
 import rigs
-from rigs import _config
-from rigs._ply import encode_ply, read_ply
+from rigs import _config, encode_ply, read_ply
 
 ROOT = Path(__file__).resolve().parents[2]
 SIM = ROOT / "rigs" / "sim.toml"

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rigs import KinematicsConfig, invert_transform, rotation_angle_deg
-from rigs._kinematics import RigKinematics
+from rigs import KinematicsConfig, RigKinematics, invert_transform, rotation_angle_deg
 
 NOMINAL = KinematicsConfig(arm_length_m=0.55, center_height_m=0.05)
 

@@ -7,8 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rigs import RigError
-from rigs._ply import PlyError, encode_ply, read_mesh, read_ply
+from rigs import PlyError, RigError, encode_ply, read_mesh, read_ply
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 BUNNY = DATA / "stanford-bunny-scans"

@@ -9,8 +9,7 @@ import open3d as o3d
 import pytest
 
 import rigs
-from rigs import rotation_angle_deg, transform_points
-from rigs._ply import encode_ply, read_ply
+from rigs import encode_ply, read_ply, rotation_angle_deg, transform_points
 from rigs.sim import SimRangeScanner, build_world
 from tests.conftest import SMALL, rig_text
 

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 import rigs
-from rigs import transform_points
-from rigs._color import linear_to_srgb, srgb_to_linear
+from rigs import linear_to_srgb, srgb_to_linear, transform_points
 from rigs.sim import (
     Light,
     SimCamera,

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from reconstruct._scans import RangeGrid
+from reconstruct import RangeGrid
 
 SPHERE_R = 0.08
 CYLINDER_R = 0.05

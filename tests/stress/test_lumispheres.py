@@ -23,6 +23,9 @@ from hypothesis import strategies as st
 
 from estimate import (
     DataLumispheres,
+    EstimateError,
+    LumisphereBasis,
+    SurfaceLightField,
     energy,
     evaluate_faired,
     fair,
@@ -34,8 +37,6 @@ from estimate import (
     project_prototypes,
     quantize,
 )
-from estimate._field import SurfaceLightField
-from estimate._lumisphere import EstimateError, LumisphereBasis
 
 BASIS = LumisphereBasis.build(2)
 SETTINGS = settings(
@@ -201,7 +202,7 @@ def test_a_fit_float16_cannot_hold_is_refused_with_a_hint():
 @pytest.mark.parametrize("value", [0.0, 1.0])
 def test_black_and_saturated_fields_store_and_render_exactly(value):
     """Medians at 0 and 1 are stored as 0 and 255; a zero residual adds nothing."""
-    from estimate._views import to_srgb8
+    from estimate import to_srgb8
 
     n = 4
     field = SurfaceLightField.from_fit(

@@ -15,9 +15,8 @@ import numpy as np
 import pytest
 
 from capture import Session, append_jsonl, atomic_write_bytes, sha256_bytes
-from reconstruct import REGISTRATION, run_merge, run_register
-from reconstruct._register import register_scans
-from rigs._ply import encode_ply
+from reconstruct import REGISTRATION, register_scans, run_merge, run_register
+from rigs import encode_ply
 from tests.stress._synthetic import CYLINDER_R, SPHERE_R, pose_error, scans
 
 # How far the priors are off the truth (1 degree, about 1.7 mm): an ill-posed scan must
@@ -120,8 +119,7 @@ def test_confidence_weights_discount_biased_grazing_samples_and_keep_a_clean_fit
     (The rotations here are at their noise, 0.1-0.15 degrees either way.)"""
     import dataclasses
 
-    from reconstruct._register import RegistrationOptions
-    from reconstruct._scans import grid_normals, sample_weights
+    from reconstruct import RegistrationOptions, grid_normals, sample_weights
 
     plain, truth, grids = registered["bumps"]
     weighted = register_scans(grids, options=RegistrationOptions(fine_weight_power=2.0))

@@ -7,8 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reconstruct._merge import merge_scans
-from reconstruct._mesh import build_base_mesh
+from reconstruct import build_base_mesh, merge_scans
 from tests.stress._synthetic import scans
 
 

@@ -16,9 +16,8 @@ import json
 import numpy as np
 import pytest
 
+from estimate import grid_points, psnr_db, to_srgb8
 from estimate._gather import default_depth_tolerance, depth_images, gather
-from estimate._grid import grid_points
-from estimate._views import psnr_db, to_srgb8
 from reconstruct._mesh import subdivide_snapped
 from rigs import CameraIntrinsics
 

@@ -13,7 +13,7 @@ import pytest
 import rigs
 from capture import CaptureOptions, CapturePaused, read_jsonl, run_capture, sha256_file
 from capture._cli import main
-from rigs._devices import open_rig
+from rigs import open_rig
 from rigs.dynamixel import EmulatorFaults
 from rigs.dynamixel import control_table as ct
 from rigs.grbl import GrblFaults

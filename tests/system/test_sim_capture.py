@@ -12,8 +12,7 @@ import pytest
 import rigs
 from capture import CaptureError, CaptureOptions, read_jsonl, run_capture, sha256_file
 from capture._cli import main
-from rigs import invert_transform, rotation_angle_deg, transform_points
-from rigs._ply import read_ply
+from rigs import invert_transform, read_ply, rotation_angle_deg, transform_points
 from rigs.sim import build_world
 from tests.conftest import SMALL, write_rig
 

@@ -17,8 +17,7 @@ import pytest
 from capture import Session
 from capture._cli import main
 from reconstruct import MERGED, REGISTRATION, run_merge, run_register
-from rigs import rotation_angle_deg
-from rigs._ply import read_ply
+from rigs import read_ply, rotation_angle_deg
 from tests.conftest import SMALL, write_rig
 
 MAX_ROTATION_DEG = 0.1
@@ -83,8 +82,7 @@ def test_registration_gives_the_same_poses_to_the_bit_when_run_again(registered)
     """open3d sums over threads in whatever order they finish; on several threads the
     poses differed in their 12th to 15th digit from run to run, which the cameras stage
     turned into 0.02 degrees (reconstruct._register._one_open3d_thread)."""
-    from reconstruct import load_scans
-    from reconstruct._register import register_scans
+    from reconstruct import load_scans, register_scans
 
     session, registration, _, _ = registered
     again = register_scans(load_scans(session), anchor=0)
@@ -116,7 +114,7 @@ def test_merged_mesh_lies_within_half_a_voxel_of_the_true_surface(registered):
     # the area, closed (no boundary edge) and within the grid's margin of the truth.
     assert 5 < merge["filled_area_pct"] < 35, merge
     assert 0.6 < np.mean(seen) < 0.95
-    from rigs._arrays import unique_edges
+    from rigs import unique_edges
 
     edges, inverse = unique_edges(merged.faces)
     assert np.all(np.bincount(inverse, minlength=len(edges)) == 2)
@@ -134,7 +132,7 @@ def test_merged_mesh_lies_within_half_a_voxel_of_the_true_surface(registered):
 def seed13_scans(tmp_path_factory):
     """The shipped gantry with seed 13 (other prior errors, placement and noise): its scans
     and their true poses in the anchor's prior frame (the frame registration works in)."""
-    from reconstruct._scans import load_scans
+    from reconstruct import load_scans
 
     folder = tmp_path_factory.mktemp("sim-seed13")
     rig = write_rig(folder / "rigs", "sim.toml", **PHOTOS, num_shots="4", seed="13")
@@ -154,7 +152,7 @@ def test_a_scan_slid_or_turned_on_a_round_blob_is_re_placed(seed13_scans):
     179.5 degrees (RANSAC's answer after an earlier scan, since pulled back by the joint
     fit, had slid 33 degrees along the surface; 83 % fitness, 6 % seen through) and
     bent the other eight 0.17-0.52 degrees off. With it: at most 0.12 degrees."""
-    from reconstruct._register import register_scans
+    from reconstruct import register_scans
 
     scans, truth = seed13_scans
     results = register_scans(scans, anchor=0)

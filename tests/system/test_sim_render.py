@@ -86,7 +86,7 @@ def test_hole_filling_leaves_no_black_object_pixels(estimated):
     ).summary["run"]  # fmt: skip
     report = json.loads(session.path(f"estimate/{run}/report.json").read_text())
     assert report["points"]["filled"] == report["points"]["unseen"] > 0
-    from estimate._stages import scene_occluders
+    from estimate import scene_occluders
     from render import SlfScene
     from render._views import orbit_poses
 
@@ -165,8 +165,7 @@ def test_level_of_detail_matches_the_uniform_mesh_without_cracks(estimated):
     """LOD renders (0.5 px tolerance) against the uniform finest mesh at the same views:
     at least 40 dB, fewer faces, and no background pixel inside the silhouette."""
     session, run = estimated
-    from estimate._stages import scene_occluders
-    from estimate._views import psnr_db, to_srgb8
+    from estimate import psnr_db, scene_occluders, to_srgb8
     from render import SlfScene
     from render._lod import LodOptions
     from render._views import view_pose
