@@ -1,6 +1,6 @@
 """A paper-scale simulated session (issue 8): about 600 photos at 640 x 480 of a mesh of
-about 130,000 triangles, estimated with the default PFA on this machine; peak memory and the
-time of every phase.
+about 130,000 triangles, estimated with slf-estimate's defaults on this machine; peak memory
+and the time of every phase.
 
 The paper's fish: 165 photos (Sec. 4.7); its elephant 258; both meshes of roughly
 100,000 faces at r = 4. Here: ``rigs/sim.toml`` with 600 shots and a 130,000-triangle
@@ -17,8 +17,7 @@ from pathlib import Path
 
 SHOTS = 600
 TRIANGLES = 130_000
-ARGS = ["--method", "pfa", "--base-faces", "500", "--levels", "4",
-        "--workers", "1"]  # fmt: skip
+ARGS = ["--base-faces", "500", "--levels", "4", "--workers", "1"]
 
 
 def run(out: Path) -> dict:
