@@ -51,7 +51,10 @@ def _parser() -> argparse.ArgumentParser:
         help="lumisphere subdivision s (default 4: 1026 vertices; 3: 258, a faster fit and "
         "about 3.5 dB lower on the simulated worlds, bench_front)",
     )  # fmt: skip
-    p.add_argument("--holdout", type=int, default=8, help="every K-th photo kept out (0: none)")
+    p.add_argument(
+        "--heldout-every", "--holdout", dest="holdout", type=int, default=8, metavar="K",
+        help="every K-th photo held out of the fit for the report (0: none)",
+    )  # fmt: skip
     p.add_argument(
         "--geometry",
         choices=("reconstruct", "ground-truth"),
@@ -83,7 +86,9 @@ def _parser() -> argparse.ArgumentParser:
         help="hold out these shots instead of every K-th photo",
     )
     p.add_argument(
+        "--exclude-within-deg",
         "--exclude-within",
+        dest="exclude_within",
         type=float,
         default=0.0,
         metavar="DEG",

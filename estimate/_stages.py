@@ -666,12 +666,13 @@ def run_estimate(
     if lam != "auto" and not (isinstance(lam, (int, float)) and lam > 0):
         raise EstimateError(f"--lambda: expected a number > 0 or 'auto', found {lam!r}")
     if holdout < 0 or holdout == 1:
-        raise EstimateError(f"--holdout: expected 0 or >= 2, found {holdout}")
+        raise EstimateError(f"--heldout-every: expected 0 or >= 2, found {holdout}")
     if not diffuse_rms >= 0:
         raise EstimateError(f"--diffuse-rms: expected >= 0 (linear RGB), found {diffuse_rms}")
     if not 0 <= exclude_within_deg < 180:
         raise EstimateError(
-            f"--exclude-within: expected an angle in [0, 180) degrees, found {exclude_within_deg}"
+            "--exclude-within-deg: expected an angle in [0, 180) degrees, found "
+            f"{exclude_within_deg}"
         )
     if scheduler is not None and workers is not None:
         raise EstimateError(
@@ -682,7 +683,7 @@ def run_estimate(
     heldout_shots = sorted({int(k) for k in heldout_shots}) if heldout_shots else None
     if exclude_within_deg and holdout == 0 and not heldout_shots:
         raise EstimateError(
-            "--exclude-within: needs held-out photos (--holdout or --heldout-shots)"
+            "--exclude-within-deg: needs held-out photos (--heldout-every or --heldout-shots)"
         )
     settings = {
         "method": method,

@@ -59,7 +59,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--heldout", action="store_true", help="every held-out view of the report")
     p.add_argument("--view", type=_view, action="append", default=[], metavar="AZ,EL[,DIST]")
     p.add_argument("--orbit", type=int, default=0, metavar="N", help="N frames around the object")
-    p.add_argument("--elevation", type=float, default=20.0, help="orbit elevation (degrees)")
+    p.add_argument(
+        "--elevation-deg", "--elevation", dest="elevation", type=float, default=20.0,
+        help="orbit elevation (degrees)",
+    )  # fmt: skip
     p.add_argument("--size", type=_size, default=None, metavar="WxH", help="image size")
     p.add_argument("--video", metavar="FILE.mp4", help="the orbit as a video (OpenCV, mp4v)")
     p.add_argument("--fps", type=float, default=30.0, help="video frame rate")
@@ -69,7 +72,8 @@ def _parser() -> argparse.ArgumentParser:
         "stay on the uniform finest mesh, so their PSNR is the report's)",
     )  # fmt: skip
     p.add_argument(
-        "--lod-tolerance", type=float, default=0.5, metavar="PX",
+        "--lod-tolerance-px", "--lod-tolerance", dest="lod_tolerance", type=float,
+        default=0.5, metavar="PX",
         help="LOD screen-space error tolerance, pixels (0.4 of it at the silhouette)",
     )  # fmt: skip
     p.add_argument("--force", action="store_true", help="render again even if up to date")

@@ -295,7 +295,7 @@ def render_session(
     if spec.lod:
         if not spec.lod_tolerance_px > 0:
             raise RenderError(
-                f"--lod-tolerance: expected > 0 pixels, found {spec.lod_tolerance_px}"
+                f"--lod-tolerance-px: expected > 0 pixels, found {spec.lod_tolerance_px}"
             )
         # The silhouette's tolerance is 0.4 of the interior's (measured: LOD against
         # uniform at 0.5 px stays above 47 dB on the default object).

@@ -170,7 +170,7 @@ def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path):
         run_estimate(session, method="pfa", geometry="ground-truth", lam=0.0)
     with pytest.raises(EstimateError, match="--diffuse-rms: expected >= 0"):
         run_estimate(session, method="pfa", geometry="ground-truth", diffuse_rms=-1.0)
-    with pytest.raises(EstimateError, match="--exclude-within: needs held-out photos"):
+    with pytest.raises(EstimateError, match="--exclude-within-deg: needs held-out photos"):
         run_estimate(
             session, method="pfa", geometry="ground-truth", holdout=0, exclude_within_deg=10.0
         )
