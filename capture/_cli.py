@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import signal
 import sys
@@ -44,13 +45,11 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="simulated rigs: move on the wall clock instead of a virtual one",
     )
-    sub = p.add_subparsers(dest="action", metavar="ACTION", help="instead of a capture run:")
-    sub_parser = sub.add_parser
-
-    def add_parser(name, **kw):  # every subcommand with the family's help formatter
-        return sub_parser(name, formatter_class=command.HelpFormatter, **kw)
-
-    sub.add_parser = add_parser
+    sub = p.add_subparsers(
+        dest="action", metavar="ACTION", help="instead of a capture run:",
+        parser_class=functools.partial(argparse.ArgumentParser,
+                                       formatter_class=command.HelpFormatter),
+    )  # fmt: skip
     scans = sub.add_parser(
         "import-scans", help="import range scans (Stanford layout) into the session"
     )

@@ -57,50 +57,23 @@ RUNS = [
         "hybrid 8 x q1 s4",
         ["--method", "hybrid", "--codewords", "8", "--dim", "1", "--subdivision", "4"],
     ),  # fmt: skip
-    (
-        "hybrid 4 x q1 s4 l0.3",
-        [
-            "--method",
-            "hybrid",
-            "--codewords",
-            "4",
-            "--dim",
-            "1",
-            "--subdivision",
-            "4",
-            "--lambda",
-            "0.3",
-        ],
-    ),  # fmt: skip
-    (
-        "hybrid 3 x q1 s4 l0.3",
-        [
-            "--method",
-            "hybrid",
-            "--codewords",
-            "3",
-            "--dim",
-            "1",
-            "--subdivision",
-            "4",
-            "--lambda",
-            "0.3",
-        ],
-    ),  # fmt: skip
-    (
-        "hybrid 2 x q1 s4 l0.3",
-        [
-            "--method",
-            "hybrid",
-            "--codewords",
-            "2",
-            "--dim",
-            "1",
-            "--subdivision",
-            "4",
-            "--lambda",
-            "0.3",
-        ],
+    *(
+        (
+            f"hybrid {k} x q1 s4 l0.3",
+            [
+                "--method",
+                "hybrid",
+                "--codewords",
+                str(k),
+                "--dim",
+                "1",
+                "--subdivision",
+                "4",
+                "--lambda",
+                "0.3",
+            ],
+        )
+        for k in (4, 3, 2)
     ),  # fmt: skip
 ]
 KEYS = ["world", "label", "default", "front", "mb_file", "mb_geometry", "mb_color",

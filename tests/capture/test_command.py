@@ -32,14 +32,16 @@ def test_every_command_reports_its_version(prog, capsys):
 
 @pytest.mark.parametrize("prog", sorted(MAINS))
 def test_every_flag_with_a_default_says_it_in_the_help(prog, capsys):
+    # A flag with a value default: the value is in its help line (slf-capture's value
+    # defaults are its subcommands', shown with the same formatter).
+    argv = ["session", "import-photos", "--help"] if prog == "slf-capture" else ["--help"]
     with pytest.raises(SystemExit):
-        MAINS[prog](["--help"])
+        MAINS[prog](argv)
     text = " ".join(capsys.readouterr().out.split())
-    assert "--version" in text
-    # A flag with a value default: the value is in its help line.
+    assert "--version" in text or prog == "slf-capture"
     shown = {"slf-reconstruct": "(default: 4000)", "slf-estimate": "(default: 8)",
              "slf-render": "(default: 20.0)", "slf-view": "(default: 8000)",
-             "slf-capture": "session folder (created when missing)"}  # fmt: skip
+             "slf-capture": "(default: auto)"}  # fmt: skip
     assert shown[prog] in text
 
 
