@@ -10,6 +10,8 @@ goes through these helpers, so that every command behaves the same way:
   parsing);
 - a bad flag value prints ``PROG: --flag: expected ..., found ...`` and exits 2
   (:func:`usage`), as argparse's own usage errors do;
+- a config that refuses a value (``rigs.config.check``) exits 2 the same way, its
+  message naming the flag instead of the field;
 - an error the pipeline raises on purpose (``rigs.SlfError``) prints its message and
   exits 1; Ctrl-C prints one line and exits 130 (:func:`run`); anything else is a bug
   and keeps its traceback.
@@ -27,7 +29,8 @@ from collections.abc import Callable, Sequence
 
 __all__ = [
     "EXIT_ERROR", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_PAUSED", "EXIT_USAGE",
-    "HelpFormatter", "limit_blas_threads", "make_parser", "parse", "run", "usage", "version",
+    "HelpFormatter", "add_preset_flag", "limit_blas_threads", "make_parser", "parse", "run",
+    "usage", "version",
 ]  # fmt: skip
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_PAUSED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -43,7 +46,9 @@ class HelpFormatter(argparse.HelpFormatter):
         if (
             "default" in text
             or not action.option_strings
-            or default in (None, False, argparse.SUPPRESS)
+            or default is None
+            or default is False
+            or default is argparse.SUPPRESS
             or isinstance(action, argparse._VersionAction | argparse._HelpAction)
         ):
             return text
@@ -70,9 +75,35 @@ def make_parser(prog: str, description: str, **kw) -> argparse.ArgumentParser:
     return p
 
 
-def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+def add_preset_flag(parser: argparse.ArgumentParser, presets: dict) -> None:
+    """``--preset NAME``: start from a named config; flags given beside it override it."""
+    parser.add_argument(
+        "--preset", choices=sorted(presets), default=None,
+        help="start from these named settings; other flags override them",
+    )  # fmt: skip
+
+
+def parse(
+    parser: argparse.ArgumentParser,
+    argv: Sequence[str] | None,
+    *,
+    presets: dict | None = None,
+) -> argparse.Namespace:
     """Parse ``argv`` with flags allowed before and after positionals (``SESSION --force
-    cameras`` as well as ``SESSION cameras --force``)."""
+    cameras`` as well as ``SESSION cameras --force``).
+
+    With ``presets`` (name -> config) a ``--preset NAME`` given in ``argv`` makes that
+    config's fields the defaults of their flags before the real parse.
+    """
+    if presets:
+        chosen, _ = parser.parse_known_args(argv)
+        if getattr(chosen, "preset", None):
+            import dataclasses
+
+            preset = presets[chosen.preset]
+            parser.set_defaults(
+                **{f.name: getattr(preset, f.name) for f in dataclasses.fields(preset)}
+            )
     return parser.parse_intermixed_args(argv)
 
 
@@ -105,6 +136,11 @@ def run(prog: str, body: Callable[[], int | None]) -> int:
     try:
         code = body()
     except SlfError as exc:
+        flag = getattr(exc, "flag", None)
+        if flag:  # a config's check (``rigs.config.check``): a bad flag value
+            field = getattr(exc, "field", "")
+            text = str(exc)
+            return usage(prog, flag + text[len(field) :] if text.startswith(field) else text)
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:

@@ -12,6 +12,7 @@ from ._compress import (
     project_prototypes,
     quantize,
 )
+from ._config import DEFAULT_CODEWORDS, DEFAULT_DIFFUSE_RMS, DEFAULT_LAMBDA, PRESETS, EstimateConfig
 from ._data import DataLumispheres, median_and_reflect
 from ._evaluate import evaluate_faired, evaluate_fq, evaluate_hybrid, evaluate_pfa
 from ._fairing import dist_energy, energy, fair, thin_energy
@@ -38,6 +39,11 @@ from ._stages import interior_mask, run_estimate, scene_occluders
 from ._views import ViewRenderer, blend_grid_points, psnr_db, to_srgb8
 
 __all__ = [
+    "DEFAULT_CODEWORDS",
+    "DEFAULT_DIFFUSE_RMS",
+    "DEFAULT_LAMBDA",
+    "PRESETS",
+    "EstimateConfig",
     "PER_POINT_ARRAYS",
     "PHOTOGRAPH",
     "blend_grid_points",

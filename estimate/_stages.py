@@ -48,11 +48,12 @@ from ._compress import (
     project_prototypes,
     quantize,
 )
+from ._config import DEFAULT_DIFFUSE_RMS, DEFAULT_LAMBDA, EstimateConfig
 from ._data import DataLumispheres, _segment_sum, median_and_reflect
 from ._evaluate import evaluate_faired, evaluate_fq, evaluate_hybrid, evaluate_pfa
 from ._executor import ChunkExecutor, open_executor
 from ._fairing import fair
-from ._field import METHODS, SurfaceLightField
+from ._field import SurfaceLightField
 from ._fill import fill_unseen
 from ._gather import check_photos, default_depth_tolerance, depth_images, gather, load_photo
 from ._grid import finest_face_parameters, grid_points
@@ -64,25 +65,6 @@ from ._views import ViewRenderer, psnr_db, to_srgb8
 __all__ = ["run_estimate", "run_name"]
 
 Progress = Callable[[int, int, str], None]
-
-# Linear RGB: about 1.2 times the simulated camera's noise (1 level in 8-bit sRGB is
-# 0.0033 linear at mid grey).
-DEFAULT_DIFFUSE_RMS = 0.004
-
-# Default thin-plate weight per method, measured (tests/bench/bench_estimate.py and the
-# README): on the simulated gantry, the held-out samples' error against lambda. Pointwise
-# fairing needs a strong prior (each point has some 36 samples, the nearest 6-10 degrees
-# from a held-out direction: at 1e-3 it overshoots, 0.34 RMS linear against the median's
-# 0.051); codebooks chosen per point overfit at small lambda too (FQ 256: 0.065 at 1e-3,
-# 0.038 at 1); PFA's three prototypes are fitted to all points and need less (0.034 at
-# 0.3, 0.036 at 1e-3). ``--lambda auto`` measures it per session instead.
-# The hybrid at s = 4 takes PFA's: on the default gantry's own geometry, four subspaces
-# of q = 1 gave 33.69 dB over the union held out at 0.3 and 33.51 at 1.
-DEFAULT_LAMBDA = {"fair": 3.0, "fq": 1.0, "pfa": 0.3, "hybrid": 0.3}
-# Codebook size: FQ codewords; hybrid subspaces (4 of q = 1: on the front of all three of
-# bench_front's worlds and above PFA q = 1 in each; 3 fell below it on the glossy world,
-# 8 at lambda 1 too). Recorded, unused, for the other methods.
-DEFAULT_CODEWORDS = {"fq": 256, "hybrid": 4}
 
 # The default executor (no --workers): a process pool with one worker per core from this
 # many grid points, in-process below. Spawning the workers costs 1-4 s (imports, on a
@@ -575,116 +557,37 @@ def _residual_rms(lumis: DataLumispheres) -> np.ndarray:
 
 def run_estimate(
     session: Session,
+    config: EstimateConfig | None = None,
     *,
-    method: str = "hybrid",
-    codewords: int | None = None,
-    dim: int = 1,
-    lam: float | None = None,
-    mu: float = 1e-3,
-    subdivision: int = 4,
-    holdout: int = 8,
-    geometry: str = "reconstruct",
-    spacing_px: float = 1.0,
-    base_faces: int = 1000,
-    levels: int = 4,
-    diffuse_rms: float = DEFAULT_DIFFUSE_RMS,
-    training_size: int = 10000,
-    max_heldout_views: int = 8,
-    heldout_shots: list[int] | None = None,
-    exclude_within_deg: float = 0.0,
-    fill_holes: bool = True,
-    gather_cache: bool = True,
     force: bool = False,
     progress: Progress | None = None,
-    workers: int | None = None,
-    scheduler: str | None = None,
 ) -> StageResult:
     """Estimate and compress the surface light field; write ``estimate/<run>/``.
 
     Parameters
     ----------
-    method : {"fair", "fq", "pfa", "hybrid"}
-    codewords : int or None
-        FQ codebook size; hybrid: number of subspaces. None: ``DEFAULT_CODEWORDS``.
-    dim : int
-        PFA / hybrid subspace dimension q.
-    lam : float or None
-        Weight of the thin-plate term (Wood et al. 2000, Sec. 4.2, lambda); None: the
-        method's measured default, ``DEFAULT_LAMBDA``.
-    mu : float
-        PFA spring weight (Sec. 4.6).
-    subdivision : int
-        s, lumisphere subdivision (3: 258 vertices).
-    holdout : int
-        Every ``holdout``-th photo (positions 0, K, 2K, ...) is kept out of the estimate
-        and used only for the report; 0 keeps none out.
-    geometry : {"reconstruct", "ground-truth"}
-        ``ground-truth`` (simulated sessions): the true mesh (decimated and subdivided
-        here with ``base_faces`` and ``levels``) and the true cameras.
-    spacing_px : float
-        Largest spacing of neighbouring grid points projected into any photo.
-    diffuse_rms : float
-        Linear RGB: a point whose median-removed samples have an RMS below this stores
-        its median only.
-    max_heldout_views : int
-        The report renders at most this many held-out photos (evenly chosen).
-    heldout_shots : list of int or None
-        Shot indices to hold out instead of every ``holdout``-th photo.
-    exclude_within_deg : float
-        Photos whose direction from the object's centre is within this angle of a
-        held-out photo's are left out of the estimate too (the paper's Fig. 4 test of
-        missing data); 0 leaves none out.
-    fill_holes : bool
-        Unseen grid points get a median diffused over the surface and the view-dependent
-        part of their nearest seen point (``estimate._fill``); False leaves them black.
-    gather_cache : bool
-        Keep the grid points and data lumispheres in ``estimate/.gather/`` and start from
-        them when another run has the same geometry, photos, cameras, spacing and
-        diffuse threshold (``estimate._gather_cache``); the field is the same to the bit
-        either way. False gathers afresh and keeps nothing (for timing the gather).
-    workers : int or None
-        Local worker processes for the per-chunk tasks (data lumispheres, projection);
-        None: ``os.cpu_count()``; 1: in-process. The result does not depend on it.
-    scheduler : str or None
-        A Dask scheduler's address: the tasks run on its workers instead (they must see
-        the session folder at the same path). Not with ``workers``.
+    session : Session
+    config : EstimateConfig, optional
+        The settings (default ``EstimateConfig()``; ``estimate.PRESETS`` names others).
+    force : bool
+        Rerun even if the manifest says the run is up to date.
+    progress : callable(done, total, message), optional
+
+    Returns
+    -------
+    StageResult
+        ``skipped`` when up to date; else the summary of ``estimate/<run>/report.json``.
     """
-    if method not in METHODS:
-        raise EstimateError(f"--method: expected one of {METHODS}, found {method!r}")
-    if geometry not in ("reconstruct", "ground-truth"):
-        raise EstimateError(
-            f"--geometry: expected 'reconstruct' or 'ground-truth', found {geometry!r}"
-        )
-    if codewords is None:
-        codewords = DEFAULT_CODEWORDS.get(method, 256)
-    for name, value, low in (("--codewords", codewords, 1), ("--dim", dim, 1)):
-        if int(value) < low:
-            raise EstimateError(f"{name}: expected an integer >= {low}, found {value}")
-    if not 0 <= subdivision <= 5:
-        raise EstimateError(f"--subdivision: expected 0 to 5, found {subdivision}")
-    lam = DEFAULT_LAMBDA[method] if lam is None else lam
-    if lam != "auto" and not (isinstance(lam, (int, float)) and lam > 0):
-        raise EstimateError(f"--lambda: expected a number > 0 or 'auto', found {lam!r}")
-    if holdout < 0 or holdout == 1:
-        raise EstimateError(f"--heldout-every: expected 0 or >= 2, found {holdout}")
-    if not diffuse_rms >= 0:
-        raise EstimateError(f"--diffuse-rms: expected >= 0 (linear RGB), found {diffuse_rms}")
-    if not 0 <= exclude_within_deg < 180:
-        raise EstimateError(
-            "--exclude-within-deg: expected an angle in [0, 180) degrees, found "
-            f"{exclude_within_deg}"
-        )
-    if scheduler is not None and workers is not None:
-        raise EstimateError(
-            "--workers: not with --scheduler (the cluster's workers run the chunks)"
-        )
-    if workers is not None and not (isinstance(workers, (int, np.integer)) and workers >= 1):
-        raise EstimateError(f"--workers: expected an integer >= 1, found {workers!r}")
-    heldout_shots = sorted({int(k) for k in heldout_shots}) if heldout_shots else None
-    if exclude_within_deg and holdout == 0 and not heldout_shots:
-        raise EstimateError(
-            "--exclude-within-deg: needs held-out photos (--heldout-every or --heldout-shots)"
-        )
+    config = EstimateConfig() if config is None else config
+    method, dim, mu, subdivision = config.method, config.dim, config.mu, config.subdivision
+    codewords, lam = config.codebook_size, config.thin_plate_weight
+    holdout, geometry, spacing_px = config.heldout_every, config.geometry, config.spacing_px
+    base_faces, levels, diffuse_rms = config.base_faces, config.levels, config.diffuse_rms
+    training_size, max_heldout_views = config.training_size, config.max_heldout_views
+    heldout_shots, exclude_within_deg = config.heldout_shots, config.exclude_within_deg
+    fill_holes, gather_cache = config.fill_holes, config.gather_cache
+    workers, scheduler = config.workers, config.scheduler
+    heldout_shots = list(heldout_shots) if heldout_shots else None
     settings = {
         "method": method,
         "codewords": int(codewords),

@@ -1,6 +1,7 @@
 """Geometry: range-scan registration, volumetric merge, base mesh, photo-to-mesh poses."""
 
 from ._camera_file import CameraSet, read_cameras
+from ._config import BasemeshConfig, CamerasConfig, MergeConfig, RegisterConfig
 from ._errors import ReconstructError
 from ._merge import MergeResult, merge_scans, range_surface
 from ._mesh import (
@@ -20,9 +21,22 @@ from ._scans import (
     sight_directions,
     smooth_ranges,
 )
-from ._stages import BASE, MERGED, REGISTRATION, SUBDIV, run_basemesh, run_merge, run_register
+from ._stages import (
+    BASE,
+    MERGED,
+    REGISTRATION,
+    SUBDIV,
+    run_basemesh,
+    run_cameras,
+    run_merge,
+    run_register,
+)
 
 __all__ = [
+    "BasemeshConfig",
+    "CamerasConfig",
+    "MergeConfig",
+    "RegisterConfig",
     "CameraSet",
     "read_cameras",
     "vertex_normals",
@@ -32,6 +46,7 @@ __all__ = [
     "build_base_mesh",
     "read_subdivision_npz",
     "run_basemesh",
+    "run_cameras",
     "MERGED",
     "REGISTRATION",
     "MergeResult",

@@ -1,5 +1,5 @@
 """Photos-only bundle adjustment: every pose and every track point at once, against
-the photos' pose priors (``cameras --no-mesh``).
+the photos' pose priors (``cameras --photos-only``).
 
 The unknowns are each photo's ``world_from_cam`` (its rotation, updated on the right, in
 the camera's frame, and its centre) and each track's 3D point. The cost is the

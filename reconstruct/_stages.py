@@ -22,11 +22,12 @@ from capture import code_version as _code_version
 from capture.layout import BASE, CAMERAS, INTRINSICS, MERGED, REGISTRATION, SCANS, SHOTS, SUBDIV
 from rigs import encode_ply
 
+from ._config import BasemeshConfig, CamerasConfig, MergeConfig, RegisterConfig
 from ._errors import ReconstructError
 from ._merge import merge_scans
 from ._mesh import base_mesh_quality, build_base_mesh, clean_mesh, encode_subdivision_npz
 from ._register import RegistrationOptions, register_scans
-from ._scans import DEFAULT_SMOOTH_CELLS, load_scans, smooth_ranges
+from ._scans import load_scans, smooth_ranges
 
 __all__ = ["BASE", "MERGED", "REGISTRATION", "SUBDIV", "run_basemesh", "run_merge", "run_register"]
 
@@ -53,19 +54,17 @@ def _scan_inputs(session: Session) -> list[str]:
 
 def run_register(
     session: Session,
+    config: RegisterConfig | None = None,
     *,
-    anchor: str | None = None,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
     """Register the session's range scans; writes ``reconstruct/registration.json``.
 
-    Parameters
-    ----------
-    anchor : str, optional
-        File (or its name, ``000.ply``) of the scan that keeps its prior pose; default
-        the first scan.
+    ``config.anchor``: the file (or its name, ``000.ply``) of the scan that keeps its
+    prior pose; default the first scan.
     """
+    anchor = (RegisterConfig() if config is None else config).anchor
     inputs = _scan_inputs(session)
     options = RegistrationOptions()
     config = {"anchor": anchor, "options": options.__dict__}
@@ -79,9 +78,11 @@ def run_register(
         else:
             matches = [i for i, n in enumerate(names) if n == anchor or n.endswith("/" + anchor)]
             if not matches:
-                raise ReconstructError(
-                    f"--anchor: expected one of {', '.join(names)}, found {anchor!r}"
+                exc = ReconstructError(
+                    f"anchor: expected one of {', '.join(names)}, found {anchor!r}"
                 )
+                exc.field, exc.flag = "anchor", "--anchor"
+                raise exc
             index = matches[0]
         results = register_scans(scans, anchor=index, options=options, progress=progress)
         document = {
@@ -122,10 +123,8 @@ def run_register(
 
 def run_merge(
     session: Session,
+    config: MergeConfig | None = None,
     *,
-    voxel_m: float | None = None,
-    smooth_cells: int = DEFAULT_SMOOTH_CELLS,
-    fill_holes: bool = True,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
@@ -135,6 +134,8 @@ def run_merge(
     (2 smooth_cells + 1)^2 grid cells (``smooth_ranges``), 0 for the raw ranges.
     ``fill_holes``: what no scan saw is filled by volumetric diffusion (a closed
     surface; ``filled_area_pct`` in the summary says how much)."""
+    config = MergeConfig() if config is None else config
+    voxel_m, smooth_cells, fill_holes = config.voxel_m, config.smooth_cells, config.fill_holes
     if not session.path(REGISTRATION).exists():
         raise ReconstructError(
             f"{session.path(REGISTRATION)}: not registered yet (run slf-reconstruct SESSION "
@@ -240,22 +241,20 @@ def _read_registration(path) -> dict[str, tuple[np.ndarray | None, str]]:
 
 def run_basemesh(
     session: Session,
+    config: BasemeshConfig | None = None,
     *,
-    base_faces: int = 1000,
-    levels: int = 4,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
     """Base mesh K0 and its snapped subdivision levels; writes ``reconstruct/base.ply``
     and ``reconstruct/subdiv.npz``.
 
-    Parameters
-    ----------
-    base_faces : int
-        Target face count of K0 (quadric decimation, topology preserved).
-    levels : int
-        r, levels of 4-to-1 subdivision snapped onto the merged surface.
+    ``config.base_faces``: the target face count of K0 (quadric decimation, topology
+    preserved); ``config.levels``: r, levels of 4-to-1 subdivision snapped onto the
+    merged surface.
     """
+    config = BasemeshConfig() if config is None else config
+    base_faces, levels = config.base_faces, config.levels
     from rigs import PlyError, read_mesh
 
     if not session.path(MERGED).exists():
@@ -494,46 +493,31 @@ def _weak_turns(u) -> list[str]:
 
 def run_cameras(
     session: Session,
+    config: CamerasConfig | None = None,
     *,
-    mode: str | None = None,
-    mesh: str | None = None,
-    no_mesh: bool = False,
-    max_features: int = 4000,
-    neighbours: int = 8,
-    remeasure: bool = True,
-    correspondences: str | None = None,
-    contours: bool | None = None,
-    background_level: int = 0,
     force: bool = False,
     progress: Progress | None = None,
 ) -> StageResult:
     """Refine the photos' poses against the mesh; writes ``reconstruct/cameras.json``.
 
-    Parameters
-    ----------
-    mode : {"rig", "free"}, optional
-        Default ``rig`` when every photo has axis readings and the session has a rig file
-        with kinematics, else ``free``.
-    mesh : str, optional
-        Mesh file (session-relative or absolute); default ``reconstruct/merged.ply``.
-    no_mesh : bool
-        Photos-only mode: bundle adjustment against the pose priors, no mesh.
-    remeasure : bool
-        With a mesh: after a first refinement, re-measure the object's observations by
-        aligning mesh-warped patches (:func:`remeasure_on_mesh`), in rig mode the
-        platform's too through its plane (:func:`platform_tracks`), and refine again.
-    correspondences : str, optional
-        Manual mode (the paper's): a JSON file of hand-picked 2D-3D pairs per photo
-        (``reconstruct._manual``), each photo solved by PnP; no features, no mesh.
-    contours : bool, optional
-        Rig mode with a mesh: add the mesh's occluding contours against the photos'
-        dark background to the final refinement (``reconstruct._contours``). Default:
-        on when the first, features-only refinement leaves a turn of the camera set
-        weakly pinned and at least 5 % of the pixels are background.
-    background_level : int
-        Grey level (0-254) at or below which a pixel is background (the simulated rigs'
-        is exactly 0; a real black backdrop needs a few levels).
+    The settings (:class:`CamerasConfig`): the pose model (``mode``: default ``rig``
+    when every photo has axis readings and the session has a rig file with kinematics,
+    else ``free``); the mesh (default ``reconstruct/merged.ply``), or ``photos_only``
+    bundle adjustment against the pose priors; ``remeasure``: after a first
+    refinement, re-measure the object's observations by aligning mesh-warped patches
+    (:func:`remeasure_on_mesh`), in rig mode the platform's too through its plane
+    (:func:`platform_tracks`), and refine again; ``contours``: in rig mode with a mesh,
+    add the mesh's occluding contours against the photos' dark background to the final
+    refinement (``reconstruct._contours``; auto: when the features-only refinement
+    leaves a turn of the camera set weakly pinned and at least 5 % of the pixels are
+    background); ``correspondences``: the paper's manual mode, hand-picked 2D-3D pairs
+    per photo (``reconstruct._manual``) solved by PnP.
     """
+    config = CamerasConfig() if config is None else config
+    mode, mesh, no_mesh = config.mode, config.mesh, config.photos_only
+    max_features, neighbours, remeasure = config.max_features, config.neighbours, config.remeasure
+    correspondences, contours = config.correspondences, config.contours_choice
+    background_level = config.background_level
     import cv2
 
     from rigs import CameraIntrinsics, PlyError, RigKinematics, load_rig, read_mesh
@@ -566,26 +550,17 @@ def run_cameras(
         )
     except ValueError as exc:
         raise ReconstructError(str(exc)) from None
-    if not isinstance(background_level, int) or not 0 <= background_level <= 254:
-        raise ReconstructError(
-            f"cameras: background level: expected a grey level from 0 to 254, found "
-            f"{background_level!r}"
-        )
     if correspondences is not None:
         return _run_manual(session, records, inputs, intrinsics, correspondences, mode, force)
     has_axes = all(r.get("axes_deg") for r in records)
     rig = load_rig(session.path("rig.toml")) if session.path("rig.toml").exists() else None
     if mode is None:
         mode = "rig" if has_axes and rig is not None and not no_mesh else "free"
-    if mode not in ("rig", "free"):
-        raise ReconstructError(f"cameras: mode: expected 'rig' or 'free', found {mode!r}")
     if mode == "rig" and (not has_axes or rig is None):
         raise ReconstructError(
             f"{session.path(SHOTS)}: rig mode needs every photo's axes_deg and the session's "
             "rig.toml (imported photos have neither: use --mode free)"
         )
-    if mode == "rig" and no_mesh:
-        raise ReconstructError("cameras: --no-mesh is photos-only bundle adjustment: use free mode")
     mesh_path = None
     if not no_mesh:
         from pathlib import Path
@@ -596,8 +571,8 @@ def run_cameras(
             mesh_path = Path(mesh) if Path(mesh).is_absolute() else session.path(mesh)
         if not mesh_path.exists():
             raise ReconstructError(
-                f"{mesh_path}: no mesh (run slf-reconstruct SESSION merge, or use --no-mesh "
-                "for photos-only bundle adjustment)"
+                f"{mesh_path}: no mesh (run slf-reconstruct SESSION merge, or --photos-only "
+                "for bundle adjustment without a mesh)"
             )
         inputs = inputs + [str(mesh_path)]
     config = {
@@ -612,7 +587,7 @@ def run_cameras(
     }
 
     def _photos_only(session, records, intrinsics, tracks, priors, timings, started):
-        """``--no-mesh``: every pose and point at once against the pose priors."""
+        """Photos only: every pose and point at once against the pose priors."""
         from ._bundle import bundle_adjust
 
         t0 = time.perf_counter()

@@ -179,7 +179,7 @@ def _errors(solved: dict, truth: dict, correction: np.ndarray | None) -> dict:
 
 def run(out: Path) -> dict:
     from capture import Session
-    from reconstruct._stages import run_cameras
+    from reconstruct import CamerasConfig, run_cameras
 
     session = Session.open(_session(out / "work" / "gantry-scans"))
     truth = json.loads(session.path("ground_truth/cameras.json").read_text())
@@ -190,14 +190,13 @@ def run(out: Path) -> dict:
     print("\ncameras on the simulated gantry (120 photos), errors against the true poses")
     for label, mesh, mode, features in RUNS:
         t0 = time.perf_counter()
-        result = run_cameras(
-            session,
+        config = CamerasConfig(
             mode=mode,
             mesh="ground_truth/mesh.ply" if mesh == "true" else None,
-            no_mesh=mesh == "none",
+            photos_only=mesh == "none",
             max_features=features,
-            force=True,
         )
+        result = run_cameras(session, config, force=True)
         seconds = time.perf_counter() - t0
         solved = json.loads(session.path("reconstruct/cameras.json").read_text())
         frame = None if mesh == "none" else np.eye(4) if mesh == "true" else correction

@@ -73,7 +73,7 @@ def _seeds() -> list[int]:
 
 def run(out: Path) -> dict:
     from capture import Session
-    from reconstruct._stages import run_cameras
+    from reconstruct import CamerasConfig, run_cameras
     from rigs import load_rig
     from tests.bench.bench_cameras import _anchor_correction, _errors, _mesh_fit_correction
     from tests.bench.bench_estimate import _csv
@@ -102,7 +102,9 @@ def run(out: Path) -> dict:
         for mesh in ("merged", "true"):
             t0 = time.perf_counter()
             result = run_cameras(
-                session, mesh="ground_truth/mesh.ply" if mesh == "true" else None, force=True
+                session,
+                CamerasConfig(mesh="ground_truth/mesh.ply" if mesh == "true" else None),
+                force=True,
             )
             seconds = round(time.perf_counter() - t0, 1)
             solved = json.loads(session.path("reconstruct/cameras.json").read_text())

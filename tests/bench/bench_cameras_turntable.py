@@ -78,7 +78,7 @@ def _errors(solved: dict, truth: dict, correction: np.ndarray, centre: np.ndarra
 
 def run(out: Path) -> dict:
     from capture import Session
-    from reconstruct._stages import run_cameras
+    from reconstruct import CamerasConfig, run_cameras
     from rigs import read_mesh
     from tests.bench.bench_cameras import _anchor_correction, _session
     from tests.bench.bench_estimate import _csv
@@ -94,7 +94,9 @@ def run(out: Path) -> dict:
     for mesh in ("merged", "true"):
         t0 = time.perf_counter()
         result = run_cameras(
-            session, mesh="ground_truth/mesh.ply" if mesh == "true" else None, force=True
+            session,
+            CamerasConfig(mesh="ground_truth/mesh.ply" if mesh == "true" else None),
+            force=True,
         )
         solved = json.loads(session.path("reconstruct/cameras.json").read_text())
         row = {

@@ -93,7 +93,7 @@ def _defaults() -> dict:
 def _effective(args: list[str], defaults: dict) -> tuple:
     """The settings the flags ``args`` amount to: each method's own default codebook
     size and lambda filled in, the codebook size only for the methods that have one."""
-    from estimate._stages import DEFAULT_CODEWORDS, DEFAULT_DIFFUSE_RMS, DEFAULT_LAMBDA
+    from estimate import DEFAULT_CODEWORDS, DEFAULT_DIFFUSE_RMS, DEFAULT_LAMBDA
 
     given = {**defaults, **dict(zip(args[::2], args[1::2], strict=True))}
     method = given["--method"]

@@ -278,16 +278,18 @@ def _merge(c: dict) -> dict:
 
 
 def _basemesh(c: dict) -> dict:
-    from reconstruct import run_basemesh
+    from reconstruct import BasemeshConfig, run_basemesh
 
-    basemesh = run_basemesh(c["session"], base_faces=c["base_faces"], force=True).summary
+    basemesh = run_basemesh(
+        c["session"], BasemeshConfig(base_faces=c["base_faces"]), force=True
+    ).summary
     return {"n": c["merge"]["faces"], "finest_faces": basemesh["finest_faces"],
             "normals_within_pct": basemesh["normals_within_pct"],
             "flipped_faces": basemesh["flipped_faces"]}  # fmt: skip
 
 
 def _cameras(c: dict) -> dict:
-    from reconstruct._stages import run_cameras
+    from reconstruct import run_cameras
 
     run_cameras(c["session"], force=True)
     shots = json.loads(c["session"].path("session.json").read_text())
@@ -296,9 +298,9 @@ def _cameras(c: dict) -> dict:
 
 
 def _estimate(c: dict) -> dict:
-    from estimate import run_estimate
+    from estimate import EstimateConfig, run_estimate
 
-    result = run_estimate(c["session"], method="pfa", force=True)
+    result = run_estimate(c["session"], EstimateConfig(method="pfa"), force=True)
     report = json.loads(c["session"].path(result.outputs[-1]).read_text())
     c["run"] = result.outputs[-1].split("/")[1]
     return {"n": report["num_photos_used"] * report["num_grid_points"],

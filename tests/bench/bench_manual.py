@@ -16,7 +16,7 @@ PICKS = 8
 
 def run(out: Path) -> dict:
     from capture import Session
-    from reconstruct._stages import run_cameras
+    from reconstruct import CamerasConfig, run_cameras
     from rigs import rotation_angle_deg
     from tests.bench.bench_estimate import _capture
     from tests.reconstruct.test_manual import simulated_picks
@@ -30,7 +30,7 @@ def run(out: Path) -> dict:
     print(f"\nmanual mode, {PICKS} picks a photo, {NOISE_PX} px noise, {len(shots)} photos")
     for mode in ("rig", "free"):
         t0 = time.perf_counter()
-        run_cameras(session, mode=mode, correspondences=str(picks), force=True)
+        run_cameras(session, CamerasConfig(mode=mode, correspondences=str(picks)), force=True)
         seconds = time.perf_counter() - t0
         solved = json.loads(session.path("reconstruct/cameras.json").read_text())
         pairs = [(np.asarray(a["world_from_cam"]), np.asarray(b["world_from_cam"]))

@@ -50,7 +50,7 @@ def run(out: Path) -> dict:
         perturb_poses,
         write_middlebury_par,
     )
-    from reconstruct._stages import run_cameras
+    from reconstruct import CamerasConfig, run_cameras
     from rigs import rotation_angle_deg
 
     views = parse_middlebury_par((TEMPLE / "templeR_par.txt").read_text(), source="par")
@@ -69,7 +69,7 @@ def run(out: Path) -> dict:
         import_photos_middlebury(Path(tmp) / "s", par, images_dir=TEMPLE, image_turns=turns)
         session = Session.open(Path(tmp) / "s")
         t0 = time.perf_counter()
-        result = run_cameras(session, no_mesh=True, force=True)
+        result = run_cameras(session, CamerasConfig(photos_only=True), force=True)
         seconds = time.perf_counter() - t0
         solved = json.loads(session.path("reconstruct/cameras.json").read_text())
     poses = [None if s["world_from_cam"] is None else np.asarray(s["world_from_cam"])

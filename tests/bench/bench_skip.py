@@ -87,7 +87,7 @@ def _small_session(folder: Path) -> Path:
 
 def _unchanged_stages(session_path: Path) -> list[dict]:
     from capture import Session
-    from estimate import run_estimate
+    from estimate import EstimateConfig, run_estimate
     from reconstruct import run_basemesh, run_merge, run_register
 
     session = Session.open(session_path)
@@ -98,7 +98,9 @@ def _unchanged_stages(session_path: Path) -> list[dict]:
         (
             "estimate",
             lambda force: run_estimate(
-                session, geometry="ground-truth", force=force, workers=1, gather_cache=False
+                session,
+                EstimateConfig(geometry="ground-truth", workers=1, gather_cache=False),
+                force=force,
             ),
         ),
     ]
@@ -126,13 +128,15 @@ def _unchanged_stages(session_path: Path) -> list[dict]:
 def _reused_gather(session_path: Path) -> dict:
     """PFA q2 gathering afresh, storing its gather, and reusing it: seconds and sha256."""
     from capture import Session
-    from estimate import run_estimate
+    from estimate import EstimateConfig, run_estimate
 
     session = Session.open(session_path)
     runs = {}
     for label, cache in (("fresh", False), ("store", True), ("reuse", True)):
         result = run_estimate(
-            session, geometry="ground-truth", force=True, workers=1, gather_cache=cache
+            session,
+            EstimateConfig(geometry="ground-truth", workers=1, gather_cache=cache),
+            force=True,
         )
         slf = session.path(f"estimate/{result.summary['run']}/slf.npz")
         runs[label] = (result.seconds, _sha(slf), result.summary["gather_cache"])

@@ -40,7 +40,8 @@ PAPER = {"uniform mesh": 0.59, "LOD": 0.31}
 
 def _run_name(args: list[str]) -> str:
     """The run folder ``bench_estimate`` left for these arguments (to reuse it)."""
-    from estimate._stages import DEFAULT_LAMBDA, run_name
+    from estimate import DEFAULT_LAMBDA
+    from estimate._stages import run_name
 
     method = args[args.index("--method") + 1]
     settings = {

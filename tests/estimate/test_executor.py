@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from capture import CaptureOptions, Session, run_capture
-from estimate import EstimateError, run_estimate
+from estimate import EstimateConfig, EstimateError, run_estimate
 from estimate._cli import main as estimate_main
 from estimate._executor import open_executor
 from estimate._stages import _gather_chunk
@@ -25,7 +25,6 @@ ESTIMATE = dict(
     levels=3,
     spacing_px=2.0,
     training_size=1500,
-    force=True,
     # Every run gathers on its own executor (a reused gather would compare nothing).
     gather_cache=False,
 )
@@ -53,7 +52,7 @@ def cluster():
 
 
 def _run(session, **kw):
-    result = run_estimate(session, **ESTIMATE, **kw)
+    result = run_estimate(session, EstimateConfig(**ESTIMATE, **kw), force=True)
     folder = session.path(f"estimate/{result.summary['run']}")
     with np.load(folder / "slf.npz") as z:
         arrays = {k: z[k] for k in z.files}
@@ -155,5 +154,5 @@ def test_bad_workers_are_usage_errors(session, capsys):
     assert "--workers" in capsys.readouterr().err
     args = [str(session.root), "--workers", "2", "--scheduler", "tcp://127.0.0.1:1"]
     assert estimate_main(args) == 2
-    with pytest.raises(EstimateError, match="--workers"):
-        run_estimate(session, geometry="ground-truth", workers=0)
+    with pytest.raises(EstimateError, match="workers: expected an integer >= 1"):
+        EstimateConfig(geometry="ground-truth", workers=0)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from capture import CaptureOptions, Session, run_capture
-from estimate import _gather_cache, run_estimate
+from estimate import EstimateConfig, _gather_cache, run_estimate
 from estimate._cli import main as estimate_main
 from rigs import load_rig
 from tests.conftest import SMALL, write_rig
@@ -34,7 +34,7 @@ def session(tmp_path_factory):
 
 def _run(session, **kw):
     """(arrays of slf.npz, report) of a forced run."""
-    result = run_estimate(session, **{**ESTIMATE, **kw}, force=True)
+    result = run_estimate(session, EstimateConfig(**{**ESTIMATE, **kw}), force=True)
     folder = session.path(f"estimate/{result.summary['run']}")
     with np.load(folder / "slf.npz") as z:
         arrays = {k: z[k] for k in z.files}

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimate import EstimateError
-from estimate._stages import DEFAULT_DIFFUSE_RMS, DEFAULT_LAMBDA, _heldout_photos, run_name
+from estimate import DEFAULT_DIFFUSE_RMS, DEFAULT_LAMBDA, EstimateError
+from estimate._stages import _heldout_photos, run_name
 
 
 def _ring(num=36, radius=0.5):
@@ -59,18 +59,14 @@ def test_the_cli_and_the_stage_share_one_default_estimate():
     # The default measured on the front (bench_front, bench_demo): four PFA subspaces of
     # q = 1 at s = 4, lambda 0.3; the CLI's flags leave the method's own defaults to the
     # stage, so both name the same run.
-    import inspect
+    from estimate import DEFAULT_CODEWORDS, EstimateConfig
+    from estimate._cli import parser
+    from rigs.config import from_args
 
-    from estimate._cli import _parser
-    from estimate._stages import DEFAULT_CODEWORDS, run_estimate
-
-    parsed = _parser().parse_args(["session"])
-    stage = inspect.signature(run_estimate).parameters
-    assert parsed.method == stage["method"].default == "hybrid"
-    assert parsed.codewords is None and stage["codewords"].default is None
-    assert parsed.lam is None and stage["lam"].default is None
-    assert parsed.dim == stage["dim"].default == 1
-    assert parsed.subdivision == stage["subdivision"].default == 4
+    config = from_args(EstimateConfig, parser().parse_args(["session"]))
+    assert config == EstimateConfig()
+    assert config.method == "hybrid" and config.dim == 1 and config.subdivision == 4
+    assert config.codebook_size == 4 and config.thin_plate_weight == 0.3
     settings = {"codewords": DEFAULT_CODEWORDS["hybrid"], "dim": 1, "subdivision": 4,
                 "lambda": DEFAULT_LAMBDA["hybrid"], "spacing_px": 1.0, "training_size": 10000,
                 "diffuse_rms": DEFAULT_DIFFUSE_RMS, "geometry": "reconstruct"}  # fmt: skip

@@ -45,7 +45,7 @@ def finished_session(tmp_path_factory) -> Path:
     """A session with every stage but ``cameras`` run; never modified (tests copy it)."""
     from capture import CaptureOptions, Session, run_capture
     from estimate._cli import main as estimate_main
-    from reconstruct import run_basemesh, run_merge, run_register
+    from reconstruct import BasemeshConfig, run_basemesh, run_merge, run_register
     from rigs import load_rig
 
     folder = tmp_path_factory.mktemp("faults")
@@ -58,7 +58,7 @@ def finished_session(tmp_path_factory) -> Path:
     session = Session.open(folder / "session")
     run_register(session)
     run_merge(session)
-    run_basemesh(session, base_faces=100, levels=2)
+    run_basemesh(session, BasemeshConfig(base_faces=100, levels=2))
     assert estimate_main([str(session.root), *ESTIMATE_ARGS]) == 0
     return session.root
 

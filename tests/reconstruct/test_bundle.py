@@ -154,7 +154,7 @@ def test_cameras_no_mesh_on_part_of_the_real_templering(tmp_path, shared_data):
         write_middlebury_par,
     )
     from capture._import_middlebury import detect_image_turns
-    from reconstruct._stages import run_cameras
+    from reconstruct import CamerasConfig, run_cameras
 
     temple = shared_data / "middlebury-templeRing"
     if not (temple / "templeR_par.txt").is_file():
@@ -181,7 +181,7 @@ def test_cameras_no_mesh_on_part_of_the_real_templering(tmp_path, shared_data):
         image_turns={v.name: int(k) for v, k in zip(views, turns, strict=True)},
     )
     session = Session.open(tmp_path / "s")
-    result = run_cameras(session, no_mesh=True)
+    result = run_cameras(session, CamerasConfig(photos_only=True))
     document = json.loads(session.path("reconstruct/cameras.json").read_text())
     assert document["mode"] == "photos-only"
     shots = document["shots"]

@@ -263,8 +263,7 @@ def test_sift_positions_are_corrected_to_pixel_centres():
 
 def test_cameras_stage_names_what_is_missing(tmp_path, small_rig_path):
     from capture import CaptureOptions, Session, run_capture
-    from reconstruct import ReconstructError
-    from reconstruct._stages import run_cameras
+    from reconstruct import CamerasConfig, ReconstructError, run_cameras
 
     empty = Session.open(tmp_path / "empty", create=True)
     with pytest.raises(ReconstructError, match=r"shots.jsonl: no photos"):
@@ -272,12 +271,12 @@ def test_cameras_stage_names_what_is_missing(tmp_path, small_rig_path):
     rig = load_rig(small_rig_path)
     run_capture(tmp_path / "s", rig, CaptureOptions(scans=False))
     session = Session.open(tmp_path / "s")
-    with pytest.raises(ReconstructError, match=r"merged.ply: no mesh .*--no-mesh"):
+    with pytest.raises(ReconstructError, match=r"merged.ply: no mesh .*--photos-only"):
         run_cameras(session)
-    with pytest.raises(ReconstructError, match="--no-mesh is photos-only"):
-        run_cameras(session, mode="rig", no_mesh=True)
-    with pytest.raises(ReconstructError, match="background level: .* 0 to 254, found 300"):
-        run_cameras(session, background_level=300)
+    with pytest.raises(ReconstructError, match="photos_only: expected free mode"):
+        CamerasConfig(mode="rig", photos_only=True)
+    with pytest.raises(ReconstructError, match="background_level: .* 0 to 254, found 300"):
+        CamerasConfig(background_level=300)
     # A mesh of nothing but zero-area faces is refused, naming the file, before the
     # photos' features (minutes on a real session) are computed.
     flat = session.path("flat.ply")
@@ -286,7 +285,7 @@ def test_cameras_stage_names_what_is_missing(tmp_path, small_rig_path):
     )
     reported = []
     with pytest.raises(ReconstructError, match=r"flat.ply: MeshSurface: .*no face of non-zero"):
-        run_cameras(session, mesh=str(flat), progress=lambda *a: reported.append(a))
+        run_cameras(session, CamerasConfig(mesh=str(flat)), progress=lambda *a: reported.append(a))
     assert not any("features" in str(a) for a in reported), reported
 
 

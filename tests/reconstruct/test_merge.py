@@ -124,7 +124,7 @@ def test_cli_refuses_a_negative_smoothing_window(capsys):
     from reconstruct._cli import main
 
     assert main(["no-such-session", "merge", "--smooth-cells", "-1"]) == 2
-    assert "--smooth-cells: expected >= 0, found -1" in capsys.readouterr().err
+    assert "--smooth-cells: expected an integer >= 0, found -1" in capsys.readouterr().err
 
 
 def test_band_voxels_are_the_samples_and_their_face_neighbours_once_in_order():

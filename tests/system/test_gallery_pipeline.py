@@ -17,9 +17,14 @@ import numpy as np
 import pytest
 
 from capture import CaptureOptions, Session, run_capture
-from estimate import run_estimate
-from reconstruct import run_basemesh, run_merge, run_register
-from reconstruct._stages import run_cameras
+from estimate import EstimateConfig, run_estimate
+from reconstruct import (
+    BasemeshConfig,
+    run_basemesh,
+    run_cameras,
+    run_merge,
+    run_register,
+)
 from rigs import load_rig
 from tests.gallery import BUNNY_MESH, gallery_rig
 
@@ -52,7 +57,7 @@ def chain(request, tmp_path_factory):
         "register": run_register(session).summary,
         "merge": run_merge(session).summary,
         "basemesh": run_basemesh(
-            session, base_faces=ESTIMATE["base_faces"], levels=ESTIMATE["levels"]
+            session, BasemeshConfig(base_faces=ESTIMATE["base_faces"], levels=ESTIMATE["levels"])
         ).summary,
         "cameras": run_cameras(session).summary,
     }
@@ -101,7 +106,9 @@ def test_the_light_field_on_the_objects_own_geometry_is_near_the_true_geometrys(
     held = ok[1::7]
     reports = {}
     for geometry in ("ground-truth", "reconstruct"):
-        result = run_estimate(session, geometry=geometry, heldout_shots=held, **ESTIMATE)
+        result = run_estimate(
+            session, EstimateConfig(geometry=geometry, heldout_shots=held, **ESTIMATE)
+        )
         reports[geometry] = json.loads(session.path(result.outputs[-1]).read_text())
     true, ours = reports["ground-truth"], reports["reconstruct"]
     assert np.isfinite(ours["psnr_heldout_db"]) and ours["points"]["fitted"] > 0

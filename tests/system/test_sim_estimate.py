@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from capture import CaptureOptions, Session, run_capture
-from estimate import EstimateError, LumisphereBasis, read_slf_npz, run_estimate
+from estimate import EstimateConfig, EstimateError, LumisphereBasis, read_slf_npz, run_estimate
 from estimate._cli import main as estimate_main
 from rigs import load_rig
 from tests.conftest import SMALL, write_rig
@@ -30,15 +30,11 @@ def session(tmp_path_factory):
 
 
 def _estimate(session, method, **kw):
-    return run_estimate(
-        session,
-        method=method,
-        geometry="ground-truth",
-        base_faces=200,
-        levels=3,
-        spacing_px=2.0,
-        **kw,
+    force = kw.pop("force", False)
+    config = EstimateConfig(
+        method=method, geometry="ground-truth", base_faces=200, levels=3, spacing_px=2.0, **kw
     )
+    return run_estimate(session, config, force=force)
 
 
 @pytest.fixture(scope="module")
@@ -156,24 +152,25 @@ def test_fq_with_lambda_chosen_by_set_aside_photos_beats_the_median_alone(sessio
     assert skipped.status == "skipped"  # same settings, inputs and code: not redone
 
 
-def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path):
-    with pytest.raises(EstimateError, match="--method: expected one of"):
-        run_estimate(session, method="svd")
+def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path, capsys):
+    with pytest.raises(EstimateError, match="method: expected one of"):
+        EstimateConfig(method="svd")
     with pytest.raises(EstimateError, match=r"reconstruct/cameras.json: not found"):
-        run_estimate(session, method="pfa")
+        run_estimate(session, EstimateConfig(method="pfa"))
     assert estimate_main([str(session.root), "--spacing-px", "0"]) == 2
     assert estimate_main([str(session.root), "--method", "pfa"]) == 1
     with pytest.raises(SystemExit) as usage:
         estimate_main([str(session.root), "--heldout-shots", "a,b"])
     assert usage.value.code == 2
-    with pytest.raises(EstimateError, match="--lambda: expected a number > 0 or 'auto'"):
-        run_estimate(session, method="pfa", geometry="ground-truth", lam=0.0)
-    with pytest.raises(EstimateError, match="--diffuse-rms: expected >= 0"):
-        run_estimate(session, method="pfa", geometry="ground-truth", diffuse_rms=-1.0)
-    with pytest.raises(EstimateError, match="--exclude-within-deg: needs held-out photos"):
-        run_estimate(
-            session, method="pfa", geometry="ground-truth", holdout=0, exclude_within_deg=10.0
-        )
+    with pytest.raises(EstimateError, match="lam: expected a number > 0 or 'auto'"):
+        EstimateConfig(method="pfa", lam=0.0)
+    with pytest.raises(EstimateError, match=r"diffuse_rms: expected a number >= 0"):
+        EstimateConfig(diffuse_rms=-1.0)
+    with pytest.raises(EstimateError, match="exclude_within_deg: expected held-out photos"):
+        EstimateConfig(heldout_every=0, exclude_within_deg=10.0)
+    # The command names its flag for the same refusal, and exits 2 (usage).
+    assert estimate_main([str(session.root), "--lambda", "0"]) == 2
+    assert "--lambda: expected a number > 0" in capsys.readouterr().err
 
 
 def test_ctrl_c_stops_the_estimate_with_one_line(session):

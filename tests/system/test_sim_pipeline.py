@@ -19,9 +19,14 @@ import numpy as np
 import pytest
 
 from capture import CaptureOptions, Session, run_capture
-from estimate import run_estimate
-from reconstruct import run_basemesh, run_merge, run_register
-from reconstruct._stages import run_cameras
+from estimate import EstimateConfig, run_estimate
+from reconstruct import (
+    BasemeshConfig,
+    run_basemesh,
+    run_cameras,
+    run_merge,
+    run_register,
+)
 from rigs import load_rig
 from tests.conftest import write_rig
 
@@ -38,7 +43,9 @@ def session(tmp_path_factory):
     opened = Session.open(folder / "session")
     run_register(opened)
     run_merge(opened)
-    run_basemesh(opened, base_faces=ESTIMATE["base_faces"], levels=ESTIMATE["levels"])
+    run_basemesh(
+        opened, BasemeshConfig(base_faces=ESTIMATE["base_faces"], levels=ESTIMATE["levels"])
+    )
     run_cameras(opened)
     return opened
 
@@ -54,7 +61,9 @@ def test_the_light_field_on_the_sessions_own_geometry_is_near_the_true_geometrys
     held = ok[1::7]
     reports = {}
     for geometry in ("ground-truth", "reconstruct"):
-        result = run_estimate(session, geometry=geometry, heldout_shots=held, **ESTIMATE)
+        result = run_estimate(
+            session, EstimateConfig(geometry=geometry, heldout_shots=held, **ESTIMATE)
+        )
         reports[geometry] = json.loads(session.path(result.outputs[-1]).read_text())
     true, ours = reports["ground-truth"], reports["reconstruct"]
     assert true["num_photos_used"] == ours["num_photos_used"] + (shots - len(ok))

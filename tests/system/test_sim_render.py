@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from estimate import read_slf_npz, run_estimate
+from estimate import EstimateConfig, read_slf_npz, run_estimate
 from render._cli import main as render_main
 from rigs import load_rig
 
@@ -80,10 +80,10 @@ def test_hole_filling_leaves_no_black_object_pixels(estimated):
     """Grid points no photo saw render black without hole filling; with it (the default)
     they take a diffused median, so object pixels are hardly ever black."""
     session, run = estimated
-    unfilled = run_estimate(
-        session, method="pfa", geometry="ground-truth", base_faces=200, levels=3,
-        spacing_px=2.0, fill_holes=False,
-    ).summary["run"]  # fmt: skip
+    unfilled = run_estimate(session, EstimateConfig(
+        method="pfa", geometry="ground-truth", base_faces=200, levels=3, spacing_px=2.0,
+        fill_holes=False,
+    )).summary["run"]  # fmt: skip
     report = json.loads(session.path(f"estimate/{run}/report.json").read_text())
     assert report["points"]["filled"] == report["points"]["unseen"] > 0
     from estimate import scene_occluders

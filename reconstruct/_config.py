@@ -1,0 +1,134 @@
+"""The geometry stages' settings: one frozen config per stage (``rigs.config``).
+
+``slf-reconstruct``'s flags, their help and ``docs/commands.md`` are built from these
+definitions; the stages validate nothing of their own beyond what only the session can
+tell (a named scan that is not there, a rig mode without axis readings).
+"""
+
+from __future__ import annotations
+
+import numbers
+from dataclasses import dataclass
+from typing import ClassVar
+
+from rigs.config import check, setting
+
+from ._errors import ReconstructError
+from ._scans import DEFAULT_SMOOTH_CELLS
+
+__all__ = ["BasemeshConfig", "CamerasConfig", "MergeConfig", "RegisterConfig"]
+
+
+def _int(value, low: int, high: int | None = None) -> bool:
+    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= low
+    return ok and (high is None or value <= high)
+
+
+@dataclass(frozen=True)
+class RegisterConfig:
+    """Settings of the ``register`` stage (ICP of the range scans)."""
+
+    error: ClassVar[type] = ReconstructError
+
+    anchor: str | None = setting(
+        None, "the scan that keeps its prior pose (its file name; default the first)"
+    )
+
+
+@dataclass(frozen=True)
+class MergeConfig:
+    """Settings of the ``merge`` stage (the volumetric merge of the registered scans)."""
+
+    error: ClassVar[type] = ReconstructError
+
+    voxel_mm: float | None = setting(None, "voxel size (default: the scans' sample spacing)")
+    smooth_cells: int = setting(
+        DEFAULT_SMOOTH_CELLS, "half-width in grid cells of the quadric fit that averages each "
+        "scan's range noise before merging (0: the raw ranges)",
+    )  # fmt: skip
+    fill_holes: bool = setting(
+        True, "fill what no scan saw by volumetric diffusion, a closed surface (off: left open)"
+    )
+
+    def __post_init__(self) -> None:
+        v = self.voxel_mm
+        check(self, v is None or (isinstance(v, numbers.Real) and v > 0), "voxel_mm",
+              "a size > 0 in millimetres")  # fmt: skip
+        check(self, _int(self.smooth_cells, 0), "smooth_cells", "an integer >= 0")
+
+    @property
+    def voxel_m(self) -> float | None:
+        """``voxel_mm`` in metres (the session's unit)."""
+        return None if self.voxel_mm is None else self.voxel_mm / 1000
+
+
+@dataclass(frozen=True)
+class BasemeshConfig:
+    """Settings of the ``basemesh`` stage (Wood et al. 2000, Sec. 3: K0 and its levels)."""
+
+    error: ClassVar[type] = ReconstructError
+
+    base_faces: int = setting(1000, "target face count of the base mesh K0")
+    levels: int = setting(4, "subdivision levels r snapped onto the merged surface")
+
+    def __post_init__(self) -> None:
+        check(self, _int(self.base_faces, 4), "base_faces", "an integer >= 4")
+        check(self, _int(self.levels, 0, 8), "levels", "an integer from 0 to 8")
+
+
+CONTOURS = ("auto", "on", "off")
+
+
+@dataclass(frozen=True)
+class CamerasConfig:
+    """Settings of the ``cameras`` stage (photo-to-mesh pose refinement)."""
+
+    error: ClassVar[type] = ReconstructError
+
+    mode: str | None = setting(
+        None, "pose model: rig (one rig pose, per-shot axis readings) or free (a pose per "
+        "photo); default rig when every photo has axis readings and the session a rig file",
+        choices=("rig", "free"),
+    )  # fmt: skip
+    mesh: str | None = setting(
+        None, "mesh to register to, session-relative or absolute (default reconstruct/merged.ply)"
+    )
+    photos_only: bool = setting(
+        False, "bundle adjustment of the photos against the pose priors, no mesh",
+        aliases=("--no-mesh",),
+    )  # fmt: skip
+    max_features: int = setting(4000, "SIFT keypoints per photo", aliases=("--features",))
+    neighbours: int = setting(8, "photos each photo is matched with (the nearest by prior pose)")
+    remeasure: bool = setting(
+        True, "after a first refinement, re-measure the observations by aligning mesh-warped "
+        "patches, then refine again (off: keep the SIFT positions)",
+        aliases=("--no-remeasure",),
+    )  # fmt: skip
+    contours: str = setting(
+        "auto", "rig mode: fit the mesh's outline to the photos' dark background (auto: when "
+        "the features leave a turn weakly pinned and at least 5% of the pixels are background)",
+        choices=CONTOURS,
+    )  # fmt: skip
+    background_level: int = setting(
+        0, "grey level (0-254) at or below which a pixel is background (0: the simulated "
+        "rigs'; a real black backdrop needs a few levels)",
+    )  # fmt: skip
+    correspondences: str | None = setting(
+        None, "manual mode: a JSON file of hand-picked 2D-3D pairs per photo, solved by PnP",
+        metavar="FILE.json",
+    )  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check(self, self.mode in (None, "rig", "free"), "mode", "'rig', 'free' or None")
+        check(self, _int(self.max_features, 1), "max_features", "an integer >= 1")
+        check(self, _int(self.neighbours, 1), "neighbours", "an integer >= 1")
+        check(self, self.contours in CONTOURS, "contours", "one of auto, on, off")
+        check(self, _int(self.background_level, 0, 254), "background_level",
+              "a grey level from 0 to 254")  # fmt: skip
+        check(self, not (self.mode == "rig" and self.photos_only), "photos_only",
+              "free mode (no rig pose without a mesh)", "with mode 'rig'")  # fmt: skip
+
+    @property
+    def contours_choice(self) -> bool | None:
+        """``contours`` as the stage uses it: True (on), False (off), None (auto)."""
+        return {"auto": None, "on": True, "off": False}[self.contours]
