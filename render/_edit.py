@@ -22,14 +22,25 @@ from __future__ import annotations
 
 import copy
 import json
+from collections.abc import Callable
+from dataclasses import asdict
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from capture import Session, atomic_write_bytes, atomic_write_json
+from capture import (
+    Session,
+    StageOutput,
+    StageResult,
+    atomic_write_bytes,
+    atomic_write_json,
+    code_version,
+    run_stage,
+)
 from estimate import PER_POINT_ARRAYS, SurfaceLightField, encode_unit, read_slf_npz
 from rigs import linear_to_srgb, srgb_to_linear
 
+from ._config import EditConfig
 from ._scene import RenderError
 from ._views import find_slf
 
@@ -38,7 +49,9 @@ __all__ = [
     "biased",
     "deform_points",
     "deformed",
-    "edit_session",
+    "edit_light_field",
+    "edit_run_name",
+    "run_edit",
     "environment_rotation",
     "fit_irradiance",
     "irradiance_basis",
@@ -226,18 +239,6 @@ def normal_matched(
     return out, summary
 
 
-def parse_deformation(text: str) -> tuple[str, float]:
-    """``bend:K`` or ``twist:K`` (K degrees over the object's height) -> (kind, K)."""
-    kind, _, value = str(text).partition(":")
-    try:
-        amount = float(value)
-    except ValueError:
-        amount = float("nan")
-    if kind not in ("bend", "twist") or not np.isfinite(amount):
-        raise RenderError(f"--deform: expected bend:K or twist:K (K in degrees), found {text!r}")
-    return kind, amount
-
-
 def deform_points(points: np.ndarray, kind: str, degrees: float, box) -> np.ndarray:
     """A volumetric deformation of world points, (n, 3) -> (n, 3).
 
@@ -333,69 +334,100 @@ def deformed(field: SurfaceLightField, geometry: dict, kind: str, degrees: float
     return out, new_geometry
 
 
-def edit_session(
-    session: Session,
-    *,
-    run: str | None = None,
-    bias_b: float | None = None,
-    rotate_deg=None,
-    relight_median: bool = True,
-    match_normals: bool = False,
-    deform: str | None = None,
-) -> str:
-    """Apply the edits to ``estimate/RUN/slf.npz`` and write ``estimate/RUN-edit-.../``.
-
-    ``relight_median`` (with ``rotate_deg``): also relight the medians
-    (:func:`relit_medians`); False keeps them, as the paper's edit does.
-    ``match_normals`` (with ``rotate_deg``, uniform materials): :func:`normal_matched`.
+def edit_light_field(
+    field: SurfaceLightField, geometry: dict, config: EditConfig
+) -> tuple[SurfaceLightField, dict, dict]:
+    """The edits of ``config`` applied to a light field and its geometry arrays.
 
     Returns
     -------
-    str, the new run's folder name (render it with ``slf-render SESSION --slf NAME``)
+    (SurfaceLightField, dict, dict)
+        The edited field, its geometry arrays, and the fits' figures:
+        ``median_relit`` and ``normals_matched`` (None when not done).
     """
-    if bias_b is None and rotate_deg is None and deform is None:
-        raise RenderError(
-            "edit: nothing to do; give --bias B, --rotate-environment AX,AY,AZ or --deform"
-        )
-    if match_normals and rotate_deg is None:
-        raise RenderError("edit: --match-normals needs --rotate-environment AX,AY,AZ")
-    deformation = parse_deformation(deform) if deform is not None else None
-    name, path = find_slf(session, run)
-    field, geometry = read_slf_npz(path)
-    parts, relight, matched = [], None, None
-    if bias_b is not None:
-        field = biased(field, float(bias_b))
-        parts.append(f"bias{bias_b:g}")
-    if rotate_deg is not None:
-        turn = environment_rotation(rotate_deg)
+    relight, matched = None, None
+    if config.bias is not None:
+        field = biased(field, float(config.bias))
+    rotate = config.rotate_environment_deg
+    if rotate is not None:
+        turn = environment_rotation(rotate)
         field = rotated(field, turn)
-        parts.append("rot" + "_".join(f"{a:g}" for a in rotate_deg))
-        if match_normals:
+        if config.match_normals:
             field, matched = normal_matched(field, turn)
-            parts.append("matched")
-        if relight_median:
+        if config.relight_median:
             field, relight = relit_medians(field, turn)
-        else:
+    if config.deformation is not None:
+        field, geometry = deformed(field, geometry, *config.deformation)
+    return field, geometry, {"median_relit": relight, "normals_matched": matched}
+
+
+def edit_run_name(source: str, config: EditConfig) -> str:
+    """The edited run's folder name, ``SOURCE-edit-bias0.7-rot0_0_90``."""
+    parts = []
+    if config.bias is not None:
+        parts.append(f"bias{config.bias:g}")
+    if config.rotate_environment_deg is not None:
+        parts.append("rot" + "_".join(f"{a:g}" for a in config.rotate_environment_deg))
+        if config.match_normals:
+            parts.append("matched")
+        if not config.relight_median:
             parts.append("keepmedian")
-    if deformation is not None:
-        field, geometry = deformed(field, geometry, *deformation)
-        parts.append(f"{deformation[0]}{deformation[1]:g}")
-    new = f"{name}-edit-{'-'.join(parts)}"
+    if config.deformation is not None:
+        parts.append(f"{config.deformation[0]}{config.deformation[1]:g}")
+    return f"{source}-edit-{'-'.join(parts)}"
+
+
+def run_edit(
+    session: Session,
+    config: EditConfig,
+    *,
+    force: bool = False,
+    progress: Callable[[int, int, str], None] | None = None,
+) -> StageResult:
+    """The edit stage: ``estimate/RUN/slf.npz`` edited into ``estimate/RUN-edit-.../``
+    (``slf.npz`` and ``edit.json``), recorded in the manifest as ``edit:<new run>``.
+
+    Skipped when the source, the edit and the code are those of the last run; the
+    source run is never changed. A folder of that name the manifest did not write is
+    not overwritten (``force`` replaces it).
+    """
+    name, path = find_slf(session, config.slf)
+    new = edit_run_name(name, config)
     out_dir = session.path(f"estimate/{new}")
-    if out_dir.exists():
-        raise RenderError(f"{out_dir}: exists; an edit never overwrites a run (remove it first)")
+    stage = f"edit:{new}"
+    if out_dir.exists() and session.stage_record(stage) is None and not force:
+        raise RenderError(
+            f"{out_dir}: exists and was not written by this edit; remove it or use --force"
+        )
     report_path = path.parent / "report.json"
-    settings = (
-        json.loads(report_path.read_text()).get("settings", {}) if report_path.is_file() else {}
-    )
-    atomic_write_bytes(out_dir / "slf.npz", field.encode_npz(geometry))
-    atomic_write_json(
-        out_dir / "edit.json",
-        {"schema": 1, "source": name, "bias": bias_b,
-         "rotate_environment_deg": None if rotate_deg is None else list(rotate_deg),
-         "median_relit": relight,
-         "normals_matched": matched,
-         "deform": deform,
-         "settings": settings},
-    )  # fmt: skip
-    return new
+    inputs = [path] + ([report_path] if report_path.is_file() else [])
+    settings = {**asdict(config), "slf": name}
+
+    def body() -> StageOutput:
+        if progress is not None:
+            progress(0, 1, f"edit {name}")
+        field, geometry = read_slf_npz(path)
+        field, geometry, done = edit_light_field(field, geometry, config)
+        source_settings = (
+            json.loads(report_path.read_text()).get("settings", {}) if report_path.is_file() else {}
+        )
+        rotate = config.rotate_environment_deg
+        atomic_write_bytes(out_dir / "slf.npz", field.encode_npz(geometry))
+        atomic_write_json(
+            out_dir / "edit.json",
+            {"schema": 1, "source": name, "bias": config.bias,
+             "rotate_environment_deg": None if rotate is None else list(rotate),
+             "median_relit": done["median_relit"],
+             "normals_matched": done["normals_matched"],
+             "deform": config.deform,
+             "settings": source_settings},
+        )  # fmt: skip
+        if progress is not None:
+            progress(1, 1, f"edit {name}: {new}")
+        return StageOutput(
+            [f"estimate/{new}/slf.npz", f"estimate/{new}/edit.json"],
+            {"run": new, "source": name},
+        )
+
+    code = code_version("rigs", "capture", "reconstruct", "estimate", "render")
+    return run_stage(session, stage, settings, inputs, body, force=force, code_version=code)

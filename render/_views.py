@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -30,11 +30,12 @@ from estimate import interior_mask, load_photo, psnr_db, scene_occluders, to_srg
 from reconstruct import read_cameras
 from rigs import CameraIntrinsics
 
+from ._config import RenderConfig
 from ._lod import LodOptions
 from ._scene import RenderError, SlfScene
 
 __all__ = [
-    "ViewSpec", "look_at", "orbit_poses", "render_session", "resized", "run_render", "sheet",
+    "look_at", "orbit_poses", "render_session", "resized", "run_render", "sheet",
 ]  # fmt: skip
 
 
@@ -136,22 +137,6 @@ def _png(rgb8: np.ndarray) -> bytes:
     return data.tobytes()
 
 
-@dataclass(frozen=True)
-class ViewSpec:
-    """What to render: photo shots, azimuth/elevation views, an orbit."""
-
-    cameras: tuple[int, ...] = ()
-    heldout: bool = False
-    views: tuple[tuple[float, ...], ...] = ()
-    orbit: int = 0
-    elevation_deg: float = 20.0
-    size: tuple[int, int] | None = None
-    video: str | None = None
-    fps: float = 30.0
-    lod: bool = False
-    lod_tolerance_px: float = 0.5
-
-
 def find_slf(session: Session, run: str | None) -> tuple[str, Path]:
     """The run folder name and its ``slf.npz``: ``run`` (a folder of ``estimate/``), or
     the newest one."""
@@ -184,9 +169,8 @@ def _report_of(session: Session, slf_path: Path) -> dict:
 
 def run_render(
     session: Session,
-    spec: ViewSpec,
+    config: RenderConfig | None = None,
     *,
-    run: str | None = None,
     force: bool = False,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> StageResult:
@@ -195,16 +179,17 @@ def run_render(
     spec and the code are those of the last run and its images are still there;
     ``force`` renders again. A video outside the session folder is written but not
     recorded as an output (a deleted one is not noticed)."""
-    name, slf_path = find_slf(session, run)
+    spec = RenderConfig() if config is None else config
+    name, slf_path = find_slf(session, spec.slf)
     folder = slf_path.parent
     report = _report_of(session, slf_path)
     geometry = report.get("settings", {}).get("geometry", "reconstruct")
     inputs = [slf_path, GT_CAMERAS if geometry == "ground-truth" else CAMERAS]
     inputs += [folder / f for f in ("report.json", "edit.json") if (folder / f).is_file()]
-    config = {"run": name, **asdict(spec)}
+    settings = {"run": name, **spec.manifest_settings()}
 
     def body() -> StageOutput:
-        summary = render_session(session, spec, run=name, progress=progress)
+        summary = render_session(session, replace(spec, slf=name), progress=progress)
         files = [e[key] for e in summary["images"] for key in ("file", "sheet") if key in e]
         files.append(f"render/{name}/render.json")
         if spec.video and Path(spec.video).resolve().is_relative_to(session.root.resolve()):
@@ -214,18 +199,18 @@ def run_render(
                                    "psnr_db": psnr, "video": spec.video})  # fmt: skip
 
     code = code_version("rigs", "capture", "reconstruct", "estimate", "render")
-    return run_stage(session, f"render:{name}", config, inputs, body, force=force,
+    return run_stage(session, f"render:{name}", settings, inputs, body, force=force,
                      code_version=code)  # fmt: skip
 
 
 def render_session(
     session: Session,
-    spec: ViewSpec,
+    spec: RenderConfig,
     *,
-    run: str | None = None,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> dict:
-    """Render ``spec`` from an estimate of ``session`` into ``render/<run>/``.
+    """Render ``spec`` from an estimate of ``session`` into ``render/<run>/``, outside
+    the manifest (:func:`run_render` records it).
 
     Returns
     -------
@@ -235,7 +220,7 @@ def render_session(
         PSNR against the photo over its interior object pixels (8-bit sRGB, as the
         estimate's report)
     """
-    name, slf_path = find_slf(session, run)
+    name, slf_path = find_slf(session, spec.slf)
     report = _report_of(session, slf_path)
     geometry = report.get("settings", {}).get("geometry", "reconstruct")
     scene = SlfScene.load(slf_path)
@@ -260,7 +245,7 @@ def render_session(
     for shot in dict.fromkeys(shot_list):
         if shot not in shots:
             raise RenderError(
-                f"--camera: shot {shot} is not a usable photo of {session.path(cameras_rel)} "
+                f"camera: shot {shot} is not a usable photo of {session.path(cameras_rel)} "
                 f"(shots {min(shots)}..{max(shots)})"
             )
         k = shots.index(shot)
@@ -275,15 +260,14 @@ def render_session(
     for k, pose in enumerate(orbit):
         jobs.append((f"orbit-{k:04d}", intrinsics, pose, None))
     if not jobs:
-        raise RenderError("nothing to render: give --camera, --heldout, --view or --orbit")
+        raise RenderError(
+            "nothing to render: the report has no held-out views; ask for cameras, views or "
+            "an orbit"
+        )
 
     writer = None
     if spec.video:
-        if not spec.orbit:
-            raise RenderError("--video: needs --orbit N (the frames of the video)")
         video_path = Path(spec.video)
-        if video_path.suffix.lower() != ".mp4":
-            raise RenderError(f"--video: expected a .mp4 file, found {spec.video!r}")
         video_path.parent.mkdir(parents=True, exist_ok=True)
         writer = cv2.VideoWriter(
             str(video_path), cv2.VideoWriter_fourcc(*"mp4v"), float(spec.fps), tuple(size)
@@ -293,10 +277,6 @@ def render_session(
     entries = []
     lod_options = None
     if spec.lod:
-        if not spec.lod_tolerance_px > 0:
-            raise RenderError(
-                f"--lod-tolerance-px: expected > 0 pixels, found {spec.lod_tolerance_px}"
-            )
         # The silhouette's tolerance is 0.4 of the interior's (measured: LOD against
         # uniform at 0.5 px stays above 47 dB on the default object).
         lod_options = LodOptions(spec.lod_tolerance_px, 0.4 * spec.lod_tolerance_px)

@@ -30,7 +30,16 @@ import typing
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
-__all__ = ["add_flags", "check", "flag_of", "flags_markdown", "from_args", "recorded", "setting"]
+__all__ = [
+    "add_flags",
+    "changed",
+    "check",
+    "flag_of",
+    "flags_markdown",
+    "from_args",
+    "recorded",
+    "setting",
+]
 
 
 def setting(
@@ -44,6 +53,7 @@ def setting(
     parse: Callable[[str], Any] | None = None,
     recorded: bool = True,
     cli: bool = True,
+    repeat: bool = False,
 ) -> Any:
     """A dataclass field with what a command and the docs need to show it.
 
@@ -57,7 +67,8 @@ def setting(
         The option string; default ``--`` and the field's name with dashes.
     aliases : sequence of str
         Older option strings that still work (not shown in the docs' table); for a
-        boolean, a hidden switch that sets False if it starts with ``--no-``.
+        boolean, a hidden switch that sets False if it starts with ``--no-`` or is
+        marked with a leading ``!`` (``"!--keep-median"``), else True.
     choices : sequence, optional
         The allowed values, shown in ``--help``.
     metavar : str, optional
@@ -69,10 +80,12 @@ def setting(
         False for settings that do not change the result (workers, caches).
     cli : bool
         False for settings only a program can pass (a callback, an array).
+    repeat : bool
+        A tuple field whose flag is given once per value (``--camera 3 --camera 7``).
     """
     meta = {
         "help": help, "flag": flag, "aliases": tuple(aliases), "choices": choices,
-        "metavar": metavar, "parse": parse, "recorded": recorded, "cli": cli,
+        "metavar": metavar, "parse": parse, "recorded": recorded, "cli": cli, "repeat": repeat,
     }  # fmt: skip
     return dataclasses.field(default=default, metadata=meta)
 
@@ -150,24 +163,22 @@ def add_flags(
     formatter. ``prefix`` goes before each help text (``"merge: "``). The parsed value
     lands in ``args.<field name>``; one flag may serve two configs that share a field.
     """
-    defaults = cls()
     for f in _fields(cls, only):
         m = f.metadata
         flag = flag_of(cls, f.name)
         # argparse formats help with %: a literal one is doubled.
         kw: dict[str, Any] = {"dest": f.name, "help": (prefix + m["help"]).replace("%", "%%")}
-        default = getattr(defaults, f.name)
+        default = f.default
         aliases = m["aliases"]
         if _value_type(cls, f) is bool:
             kw.update(action=argparse.BooleanOptionalAction, default=default)
-            # An old switch (``--no-fill``) keeps working, unlisted: it sets the field
-            # to False if it starts with --no-, else True.
+            # An old switch (``--no-fill``) keeps working, unlisted.
             for alias in aliases:
                 if alias == "--no-" + flag[2:]:  # BooleanOptionalAction's own
                     continue
-                value = not alias.startswith("--no-")
+                value = not alias.startswith(("--no-", "!"))
                 parser.add_argument(
-                    alias,
+                    alias.lstrip("!"),
                     dest=f.name,
                     action="store_const",
                     const=value,
@@ -181,7 +192,9 @@ def add_flags(
                 kw["choices"] = m["choices"]
             if m["choices"] is None:
                 kw["metavar"] = m["metavar"] or flag[2:].upper().replace("-", "_")
-            if isinstance(default, tuple):
+            if m["repeat"]:  # argparse appends to a list: None stands for the default
+                kw.update(action="append", default=None)
+            elif isinstance(default, tuple):
                 kw.update(nargs="+", default=default)
         if flag in _option_strings(parser):
             continue  # another config of the command declared the same field
@@ -198,11 +211,28 @@ def _option_strings(parser) -> set[str]:
 def from_args(cls: type, args: argparse.Namespace, **extra: Any) -> Any:
     """The config of class ``cls`` from parsed flags (fields the command did not
     declare keep their defaults); ``extra`` fields are passed through."""
-    values = {f.name: getattr(args, f.name) for f in _fields(cls) if hasattr(args, f.name)}
+    values = {}
+    for f in _fields(cls):
+        value = getattr(args, f.name, None)
+        if hasattr(args, f.name) and not (f.metadata["repeat"] and value is None):
+            values[f.name] = value
     for name, value in values.items():
         if isinstance(value, list):
             values[name] = tuple(value)
     return cls(**values, **extra)
+
+
+def changed(cls: type, args: argparse.Namespace) -> list[str]:
+    """The flags of config class ``cls`` whose parsed value is not the field's default
+    (for a command to refuse flags of a stage it is not running)."""
+    out = []
+    for f in _fields(cls):
+        value = getattr(args, f.name, None)
+        if f.metadata["repeat"] and value is None:
+            continue
+        if hasattr(args, f.name) and value != f.default:
+            out.append(flag_of(cls, f.name))
+    return out
 
 
 def recorded(config: Any) -> dict[str, Any]:
@@ -216,13 +246,12 @@ def recorded(config: Any) -> dict[str, Any]:
 
 def flags_markdown(cls: type, *, only: Iterable[str] | None = None) -> str:
     """A Markdown table of the command-line fields of ``cls``: flag, default, meaning."""
-    defaults = cls()
     rows = ["| flag | default | meaning |", "|---|---|---|"]
     for f in _fields(cls, only):
         flag = flag_of(cls, f.name)
         if _value_type(cls, f) is bool:
             flag = f"{flag}, --no-{flag[2:]}"
-        default = getattr(defaults, f.name)
+        default = f.default
         shown = "(none)" if default is None else str(default)
         if f.metadata["choices"] is not None:
             shown += " (one of " + ", ".join(str(c) for c in f.metadata["choices"]) + ")"

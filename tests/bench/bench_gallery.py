@@ -311,10 +311,11 @@ def _estimate(c: dict) -> dict:
 
 
 def _render(c: dict) -> dict:
-    from render._views import ViewSpec, render_session
+    from render import RenderConfig
+    from render._views import render_session
 
     t0 = time.perf_counter()
-    rendered = render_session(c["session"], ViewSpec(heldout=True), run=c["run"])
+    rendered = render_session(c["session"], RenderConfig(slf=c["run"], heldout=True))
     c["render_s"] = round(time.perf_counter() - t0, 1)
     pixels = sum(int(np.prod(rendered["size"])) for _ in rendered["images"])
     picture = c["out"] / f"gallery-{c['name']}.png" if c["size"] == "default" else None

@@ -45,10 +45,12 @@ def test_every_flag_with_a_default_says_it_in_the_help(prog, capsys):
     assert shown[prog] in text
 
 
-def test_render_help_names_the_edit_subcommand(capsys):
+def test_render_help_names_the_edit_stage_and_its_flags(capsys):
     with pytest.raises(SystemExit):
         render_main(["--help"])
-    assert "slf-render SESSION edit" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "{render,edit}" in text and "edit stage:" in text
+    assert "--rotate-environment-deg AX,AY,AZ" in text
 
 
 def test_flags_may_come_before_the_stage(tmp_path, capsys):
@@ -85,7 +87,8 @@ def test_run_maps_errors_to_exit_codes(capsys):
 
 def test_usage_errors_name_the_flag(capsys):
     assert estimate_main(["session", "--spacing-px", "0"]) == command.EXIT_USAGE
-    assert capsys.readouterr().err == "slf-estimate: --spacing-px: expected > 0, found 0.0\n"
+    expected = "slf-estimate: --spacing-px: expected a number > 0 (pixels), found 0.0\n"
+    assert capsys.readouterr().err == expected
 
 
 def test_every_package_error_is_an_slf_error():

@@ -85,12 +85,14 @@ def test_deformed_normals_stay_normal_to_the_deformed_surface(kind):
 
 
 def test_deformation_arguments_are_checked():
-    from render._edit import parse_deformation
+    from render import EditConfig
 
-    assert parse_deformation("twist:30") == ("twist", 30.0)
-    for bad in ("bend", "wave:3", "twist:x"):
-        with pytest.raises(RenderError, match="--deform: expected bend:K or twist:K"):
-            parse_deformation(bad)
+    assert EditConfig(deform="twist:30").deformation == ("twist", 30.0)
+    for bad in ("bend", "wave:3", "twist:x", "bend:inf"):
+        with pytest.raises(RenderError, match="deform: expected bend:K or twist:K"):
+            EditConfig(deform=bad)
+    with pytest.raises(RenderError, match="bias: expected 0 < B < 1, found 1.5"):
+        EditConfig(bias=1.5)
 
 
 def _lit_medians(normals, albedo, light_dirs, ambient=0.02):
@@ -142,7 +144,8 @@ def test_normal_matching_takes_the_rotated_normals_data_and_renders_it_exactly()
     """On a ring of normals that a 30-degree turn about z maps onto itself, each point's
     edited radiance towards v is the source point's (normal R^T n) towards R^T v."""
     from estimate import LumisphereBasis, SurfaceLightField
-    from render._edit import edit_session, normal_matched
+    from render import EditConfig
+    from render._edit import normal_matched
 
     rng = np.random.default_rng(5)
     azimuth = np.radians(np.arange(0, 360, 10.0))
@@ -177,5 +180,5 @@ def test_normal_matching_takes_the_rotated_normals_data_and_renders_it_exactly()
     lit = ~diffuse[source]
     np.testing.assert_allclose(got[lit], expected[lit], atol=2e-3)
     assert np.abs(got[~lit]).max() < 1e-6  # a diffuse source: the median alone
-    with pytest.raises(RenderError, match="--match-normals needs --rotate-environment"):
-        edit_session(None, match_normals=True, bias_b=0.6)
+    with pytest.raises(RenderError, match="match_normals: expected a rotated environment"):
+        EditConfig(match_normals=True, bias=0.6)

@@ -68,9 +68,9 @@ def test_bad_requests_are_named(estimated, tmp_path, capsys):
     assert render_main([str(session.root), "--slf", "no-such-run"]) == 1
     assert "no-such-run/slf.npz: not found (runs in this session: ['" in capsys.readouterr().err
     assert render_main([str(session.root), "--slf", run, "--camera", "999"]) == 1
-    assert "--camera: shot 999 is not a usable photo" in capsys.readouterr().err
-    assert render_main([str(session.root), "--video", str(tmp_path / "v.mp4")]) == 1
-    assert "--video: needs --orbit N" in capsys.readouterr().err
+    assert "camera: shot 999 is not a usable photo" in capsys.readouterr().err
+    assert render_main([str(session.root), "--video", str(tmp_path / "v.mp4")]) == 2
+    assert "--video: expected an orbit of N > 0 frames" in capsys.readouterr().err
     with pytest.raises(SystemExit) as usage:
         render_main([str(session.root), "--size", "640by480"])
     assert usage.value.code == 2
@@ -119,8 +119,17 @@ def test_edit_writes_a_new_run_and_never_touches_the_original(estimated, capsys)
     assert render_main(argv) == 0
     new = f"{run}-edit-rot0_0_30"
     assert f"--slf {new}" in capsys.readouterr().out
-    assert render_main(argv) == 1  # a second edit of the same name would overwrite
-    assert "exists; an edit never overwrites a run" in capsys.readouterr().err
+    assert render_main(argv) == 0  # the same edit again: up to date, skipped
+    assert "edit: skipped" in capsys.readouterr().out
+    assert render_main(argv + ["--force"]) == 0  # a derived run: --force writes it again
+    # A folder of that name the manifest did not write is never overwritten.
+    stray = session.path(f"estimate/{run}-edit-bias0.3")
+    stray.mkdir()
+    assert render_main([str(session.root), "edit", "--slf", run, "--bias", "0.3"]) == 1
+    assert "exists and was not written by this edit" in capsys.readouterr().err
+    # A flag of the other stage is refused, not ignored.
+    assert render_main([str(session.root), "--slf", run, "--bias", "0.3"]) == 2
+    assert "--bias: a flag of the edit stage, not of render" in capsys.readouterr().err
     assert hashlib.sha256(original.read_bytes()).hexdigest() == digest
     # The medians were relit by default; --keep-median leaves them as photographed.
     assert render_main(argv + ["--keep-median"]) == 0
@@ -158,7 +167,7 @@ def test_edit_writes_a_new_run_and_never_touches_the_original(estimated, capsys)
     assert first.shape == second.shape and views[0]["object_pixels"] > 300
     assert np.any(np.all(first == 0, axis=2) != np.all(second == 0, axis=2))
     assert render_main([str(session.root), "edit", "--slf", run]) == 1
-    assert "nothing to do" in capsys.readouterr().err
+    assert "nothing to do: expected an edit" in capsys.readouterr().err
 
 
 def test_level_of_detail_matches_the_uniform_mesh_without_cracks(estimated):
@@ -198,7 +207,7 @@ def test_lod_orbit_records_its_settings_and_faces(estimated):
     # Photo poses stay on the uniform mesh: their PSNR is the report's.
     photos = [e for e in rendered["images"] if "psnr_db" in e]
     assert photos and all(e["faces_shown"] == rendered["faces"] for e in photos)
-    assert render_main([*argv, "--lod-tolerance", "0"]) == 1
+    assert render_main([*argv, "--lod-tolerance", "0"]) == 2  # a bad value: usage
 
 
 def test_render_goes_through_the_manifest_and_skips_when_unchanged(estimated, capsys):
