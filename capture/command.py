@@ -29,8 +29,8 @@ from collections.abc import Callable, Sequence
 
 __all__ = [
     "EXIT_ERROR", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_PAUSED", "EXIT_USAGE",
-    "HelpFormatter", "add_preset_flag", "limit_blas_threads", "make_parser", "parse", "run",
-    "usage", "version",
+    "HelpFormatter", "add_preset_flag", "limit_blas_threads", "make_parser", "parse", "refused",
+    "run", "usage", "version",
 ]  # fmt: skip
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_PAUSED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -128,6 +128,18 @@ def limit_blas_threads() -> None:
     threadpool_limits(limits=1, user_api="blas")
 
 
+def refused(prog: str, exc: Exception) -> int:
+    """Print an ``SlfError``'s message and return its exit code: 2 (usage) for a value a
+    config refused (``rigs.config.check``; the message names the flag instead of the
+    field), else 1."""
+    flag = getattr(exc, "flag", None)
+    if flag:
+        field, text = getattr(exc, "field", ""), str(exc)
+        return usage(prog, flag + text[len(field) :] if text.startswith(field) else text)
+    print(f"{prog}: error: {exc}", file=sys.stderr)
+    return EXIT_ERROR
+
+
 def run(prog: str, body: Callable[[], int | None]) -> int:
     """Call ``body`` and map its outcome to an exit code: its own return value (None
     counts as 0), 1 with the message for an ``SlfError``, 130 on Ctrl-C."""
@@ -136,13 +148,7 @@ def run(prog: str, body: Callable[[], int | None]) -> int:
     try:
         code = body()
     except SlfError as exc:
-        flag = getattr(exc, "flag", None)
-        if flag:  # a config's check (``rigs.config.check``): a bad flag value
-            field = getattr(exc, "field", "")
-            text = str(exc)
-            return usage(prog, flag + text[len(field) :] if text.startswith(field) else text)
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
+        return refused(prog, exc)
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -12,7 +12,7 @@ from rigs.config import check, setting
 
 from ._scene import RenderError
 
-__all__ = ["EditConfig", "RenderConfig"]
+__all__ = ["EditConfig", "RenderConfig", "ViewerConfig"]
 
 
 def _numbers(text: str, count: tuple[int, ...], what: str) -> tuple[float, ...]:
@@ -117,6 +117,28 @@ class RenderConfig:
         values = asdict(self)
         del values["slf"]
         return values
+
+
+@dataclass(frozen=True)
+class ViewerConfig:
+    """``slf-view``'s settings: which light field, where to serve it, or where to export it."""
+
+    error: ClassVar[type] = RenderError
+
+    slf: str | None = setting(
+        None, "the light field, estimate/RUN/slf.npz (default: the newest)", metavar="RUN"
+    )
+    port: int = setting(8000, "the port on 127.0.0.1 (0: any free one)")
+    export: str | None = setting(
+        None, "write the page, its scripts, slf.json and the run's photograph.slf into DIR "
+        "(for any static web server) and exit", metavar="DIR",
+    )  # fmt: skip
+    open_browser: bool = setting(True, "open the page in the default browser")
+
+    def __post_init__(self) -> None:
+        port = self.port
+        check(self, isinstance(port, numbers.Integral) and 0 <= port <= 65535, "port",
+              "a port from 0 to 65535")  # fmt: skip
 
 
 DEFORMATIONS = ("bend", "twist")

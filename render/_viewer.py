@@ -42,7 +42,9 @@ from capture.layout import CAMERAS, GT_CAMERAS
 from estimate import scene_occluders
 from reconstruct import read_cameras
 from rigs import CameraIntrinsics, SlfError, srgb_to_linear
+from rigs.config import add_flags, from_args
 
+from ._config import ViewerConfig
 from ._scene import RenderError, SlfScene
 from ._views import _report_of, find_slf
 
@@ -568,62 +570,47 @@ def _printable(text: str) -> str:
 # -- the command ----------------------------------------------------------------------
 
 
-def _yes_no(text: str) -> bool:
-    if text.lower() in ("yes", "y", "true", "1"):
-        return True
-    if text.lower() in ("no", "n", "false", "0"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected yes or no, found {text!r}")
-
-
-def _parser() -> argparse.ArgumentParser:
+def parser() -> argparse.ArgumentParser:
+    """The command's parser (also read by ``docs/commands.md``'s generator)."""
     p = command.make_parser(
         "slf-view",
         "Serve the browser viewer (WebGL2) of an estimated surface light field on 127.0.0.1.",
     )
     p.add_argument("session", help="session folder")
-    p.add_argument("--slf", metavar="RUN", help="estimate/RUN/slf.npz (default: the newest)")
-    p.add_argument("--port", type=int, default=8000, help="port (0: any free one)")
-    p.add_argument(
-        "--export", metavar="DIR",
-        help="write the page, its scripts, slf.json and the run's photograph.slf into DIR "
-        "(for any static web server) and exit",
-    )  # fmt: skip
-    p.add_argument(
-        "--open-browser", type=_yes_no, default=True, metavar="yes|no",
-        help="open the page in the default browser (default yes)",
-    )  # fmt: skip
+    add_flags(p, ViewerConfig)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (0 stopped by Ctrl-C or SIGTERM, 1 error, 2 usage)."""
-    args = command.parse(_parser(), argv)
-    if not 0 <= args.port <= 65535:
-        return command.usage("slf-view", f"--port: expected 0..65535, found {args.port}")
+    args = command.parse(parser(), argv)
+    try:
+        config = from_args(ViewerConfig, args)
+    except SlfError as exc:  # a refused value
+        return command.refused("slf-view", exc)
 
     def on_log(level, message):
         print(f"slf-view: page {level}: {message}", file=sys.stderr, flush=True)
 
     try:
         session = Session.open(args.session)
-        if args.export:
-            folder = export_viewer(session, Path(args.export), args.slf)
+        if config.export:
+            folder = export_viewer(session, Path(config.export), config.slf)
             print(f"slf-view: wrote {folder} (serve it with any static web server, e.g. "
                   f"python -m http.server -d {folder})")  # fmt: skip
             return 0
         try:
-            settings, path, _scene = view_settings(session, args.slf)
+            settings, path, _scene = view_settings(session, config.slf)
         except RenderError as exc:
             if "no such file" not in str(exc):
                 raise
             # A run estimated before the container existed: the packed arrays instead.
-            header, blob, _scene = session_payload(session, args.slf)
-            server = ViewerServer(header, blob, args.port, on_log=on_log)
+            header, blob, _scene = session_payload(session, config.slf)
+            server = ViewerServer(header, blob, config.port, on_log=on_log)
             what = f"{header['bytes']['sent']} bytes packed from slf.npz"
         else:
             data = path.read_bytes()
-            server = ViewerServer(settings, b"", args.port, on_log=on_log,
+            server = ViewerServer(settings, b"", config.port, on_log=on_log,
                                   files={f"/{path.name}": data})  # fmt: skip
             header = {"run": settings["run"], "method": _scene.field.method,
                       "faces": len(_scene.faces[-1])}  # fmt: skip
@@ -636,7 +623,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{server.url} (Ctrl-C to stop)",
         flush=True,
     )
-    if args.open_browser:
+    if config.open_browser:
         webbrowser.open(server.url)
     # SIGTERM stops as Ctrl-C does (a background job may have SIGINT ignored).
     signal.signal(signal.SIGTERM, signal.default_int_handler)

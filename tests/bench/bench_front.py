@@ -83,9 +83,9 @@ KEYS = ["world", "label", "default", "front", "mb_file", "mb_geometry", "mb_colo
 
 def _defaults() -> dict:
     """``slf-estimate``'s defaults of the flags the runs vary, as their text."""
-    from estimate._cli import _parser
+    from estimate._cli import parser
 
-    parsed = _parser().parse_args(["session"])
+    parsed = parser().parse_args(["session"])
     return {"--method": parsed.method, "--dim": str(parsed.dim),
             "--subdivision": str(parsed.subdivision)}  # fmt: skip
 

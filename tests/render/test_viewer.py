@@ -353,34 +353,36 @@ def test_bad_input_is_named(small_pfa_estimate, tmp_path, capsys):
     session, run = small_pfa_estimate
     empty = tmp_path / "empty"
     Session.open(empty, create=True)
-    assert main([str(empty), "--open-browser", "no"]) == 1
+    assert main([str(empty), "--no-open-browser"]) == 1
     assert "no estimate/<run>/slf.npz (run slf-estimate first)" in capsys.readouterr().err
-    assert main([str(session.root), "--slf", "no-such-run", "--open-browser", "no"]) == 1
+    assert main([str(session.root), "--slf", "no-such-run", "--no-open-browser"]) == 1
     assert "no-such-run/slf.npz: not found (runs in this session: [" in capsys.readouterr().err
     # A session of its own for broken files: the shared one's newest run must stay good.
     bad = tmp_path / "bad"
     shutil.copytree(session.root, bad, ignore=shutil.ignore_patterns("estimate", "render"))
     (bad / "estimate" / "garbage").mkdir(parents=True)
     (bad / "estimate" / "garbage" / "slf.npz").write_bytes(b"not a zip")
-    assert main([str(bad), "--slf", "garbage", "--open-browser", "no"]) == 1
+    assert main([str(bad), "--slf", "garbage", "--no-open-browser"]) == 1
     assert "garbage/slf.npz: cannot read as npz" in capsys.readouterr().err
     with np.load(session.path(f"estimate/{run}/slf.npz")) as data:
         arrays = {k: data[k] for k in data.files}
     arrays["schema"] = np.array(1)
     (bad / "estimate" / "old").mkdir()
     np.savez(bad / "estimate" / "old" / "slf.npz", **arrays)
-    assert main([str(bad), "--slf", "old", "--open-browser", "no"]) == 1
+    assert main([str(bad), "--slf", "old", "--no-open-browser"]) == 1
     assert "old/slf.npz: schema: expected 2, found 1" in capsys.readouterr().err
     del arrays["medians_srgb"]
     arrays["schema"] = np.array(2)
     np.savez(bad / "estimate" / "old" / "slf.npz", **arrays)
-    assert main([str(bad), "--slf", "old", "--open-browser", "no"]) == 1
+    assert main([str(bad), "--slf", "old", "--no-open-browser"]) == 1
     assert "expected an array 'medians_srgb', found none" in capsys.readouterr().err
-    assert main([str(tmp_path / "nowhere"), "--open-browser", "no"]) == 1
+    assert main([str(tmp_path / "nowhere"), "--no-open-browser"]) == 1
     assert "session folder not found" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as usage:
+    with pytest.raises(SystemExit) as usage:  # a switch takes no value
         main([str(session.root), "--open-browser", "maybe"])
     assert usage.value.code == 2
+    assert main([str(session.root), "--port", "70000"]) == 2
+    assert "--port: expected a port from 0 to 65535, found 70000" in capsys.readouterr().err
 
 
 def test_a_port_in_use_is_named(small_pfa_estimate, capsys):
@@ -389,7 +391,7 @@ def test_a_port_in_use_is_named(small_pfa_estimate, capsys):
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        argv = [str(session.root), "--slf", run, "--port", str(port), "--open-browser", "no"]
+        argv = [str(session.root), "--slf", run, "--port", str(port), "--no-open-browser"]
         assert main(argv) == 1
     err = capsys.readouterr().err
     assert f"--port: 127.0.0.1:{port} is in use" in err and "--port 0" in err
@@ -398,7 +400,7 @@ def test_a_port_in_use_is_named(small_pfa_estimate, capsys):
 def test_the_command_serves_the_page_until_stopped(small_pfa_estimate):
     session, run = small_pfa_estimate
     argv = [sys.executable, "-m", "render._viewer", str(session.root), "--slf", run,
-            "--port", "0", "--open-browser", "no"]  # fmt: skip
+            "--port", "0", "--no-open-browser"]  # fmt: skip
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
                                text=True, cwd=ROOT)  # fmt: skip
