@@ -24,6 +24,14 @@ from ._calib import (
     detect_charuco,
     rig_from_arm,
 )
+from ._calib_stage import BoardSpec, run_calibrate_hand_eye, run_calibrate_intrinsics
+from ._config import (
+    CaptureConfig,
+    HandEyeConfig,
+    ImportPhotosConfig,
+    ImportScansConfig,
+    IntrinsicsConfig,
+)
 from ._contact import contact_sheet
 from ._errors import CaptureError
 from ._import_common import perturb_poses
@@ -31,6 +39,7 @@ from ._import_middlebury import (
     MiddleburyView,
     import_photos_middlebury,
     parse_middlebury_par,
+    run_import_photos,
     write_middlebury_par,
 )
 from ._import_stanford import (
@@ -38,11 +47,12 @@ from ._import_stanford import (
     StanfordScan,
     import_scans_stanford,
     parse_stanford_conf,
+    run_import_scans,
     write_stanford_conf,
 )
 from ._plan import CapturePlan, PlannedShot, fibonacci_zone, order_poses, plan_capture
 from ._progress import ProgressPrinter
-from ._run import CaptureOptions, CapturePaused, CaptureStopped, plan_only, run_capture
+from ._run import CapturePaused, CaptureStopped, plan_only, run_capture
 from ._session import (
     SESSION_SCHEMA,
     Session,
@@ -55,11 +65,20 @@ from ._session import (
 )
 
 __all__ = [
+    "BoardSpec",
+    "HandEyeConfig",
+    "ImportPhotosConfig",
+    "ImportScansConfig",
+    "IntrinsicsConfig",
+    "run_calibrate_hand_eye",
+    "run_calibrate_intrinsics",
+    "run_import_photos",
+    "run_import_scans",
     "command",
     "layout",
     "ProgressPrinter",
     "CaptureError",
-    "CaptureOptions",
+    "CaptureConfig",
     "CapturePaused",
     "CapturePlan",
     "CaptureStopped",

@@ -25,6 +25,7 @@ from ._calib import (
     charuco_board,
     rig_from_arm,
 )
+from ._config import HandEyeConfig, IntrinsicsConfig
 from ._errors import CaptureError
 from ._session import Session, StageOutput, StageResult, code_version, run_stage
 from .layout import HAND_EYE, INTRINSICS
@@ -50,14 +51,14 @@ class BoardSpec:
             spec = cls(sx, sy, float(parts[1]), float(parts[2]), *(parts[3:4] or []))
         except (ValueError, IndexError):
             raise CaptureError(
-                f"--board: expected SXxSY:SQUARE_M:MARKER_M[:DICT] (e.g. 10x7:0.02:0.015), "
+                f"board: expected SXxSY:SQUARE_M:MARKER_M[:DICT] (e.g. 10x7:0.02:0.015), "
                 f"found {text!r}"
             ) from None
         if not hasattr(cv2.aruco, spec.dictionary):
-            raise CaptureError(f"--board: unknown ArUco dictionary {spec.dictionary!r}")
+            raise CaptureError(f"board: unknown ArUco dictionary {spec.dictionary!r}")
         if not 0 < spec.marker_m < spec.square_m:
             raise CaptureError(
-                f"--board: expected 0 < marker ({spec.marker_m}) < square ({spec.square_m})"
+                f"board: expected 0 < marker ({spec.marker_m}) < square ({spec.square_m})"
             )
         return spec
 
@@ -82,15 +83,16 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 
 def run_calibrate_intrinsics(
-    session_root: str | Path, images_dir: str | Path, board: BoardSpec, *, force: bool = False
+    session_root: str | Path, config: IntrinsicsConfig, *, force: bool = False
 ) -> StageResult:
-    """Calibrate the camera from ChArUco photos in ``images_dir`` (PNG or JPEG)."""
+    """Calibrate the camera from the ChArUco photos (PNG or JPEG) in ``config.images``."""
     session = Session.open(session_root, create=True)
-    folder = Path(images_dir)
+    board = BoardSpec.parse(config.board)
+    folder = Path(config.images)
     paths = sorted(p for p in folder.glob("*") if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
     if not paths:
         raise CaptureError(f"{folder}: no PNG or JPEG board photos found")
-    config = {
+    settings = {
         "board": board.to_json(),
         "images": {p.name: sha256_file(p) for p in paths},
     }
@@ -123,7 +125,7 @@ def run_calibrate_intrinsics(
     return run_stage(
         session,
         "calibrate-intrinsics",
-        config,
+        settings,
         [],
         body,
         force=force,
@@ -132,9 +134,11 @@ def run_calibrate_intrinsics(
 
 
 def run_calibrate_hand_eye(
-    session_root: str | Path, board: BoardSpec, *, method: str = "tsai", force: bool = False
+    session_root: str | Path, config: HandEyeConfig | None = None, *, force: bool = False
 ) -> StageResult:
     """Hand-eye calibration from a session's photos of a board fixed on the platform."""
+    config = HandEyeConfig() if config is None else config
+    board, method = BoardSpec.parse(config.board), config.method
     session = Session.open(session_root)
     rig = load_rig(session.path("rig.toml"))
     shots_path = session.path("capture/shots.jsonl")

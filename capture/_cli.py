@@ -11,153 +11,75 @@ import threading
 from collections.abc import Sequence
 
 from rigs import SlfError, load_rig
+from rigs.config import add_flags, flag_of, from_args
 
 from . import command
+from ._calib_stage import run_calibrate_hand_eye, run_calibrate_intrinsics
+from ._config import (
+    CaptureConfig,
+    HandEyeConfig,
+    ImportPhotosConfig,
+    ImportScansConfig,
+    IntrinsicsConfig,
+)
+from ._import_middlebury import run_import_photos
+from ._import_stanford import run_import_scans
 from ._progress import ProgressPrinter
-from ._run import CaptureOptions, CapturePaused, plan_only, run_capture
+from ._run import CapturePaused, plan_only, run_capture
 
 __all__ = ["main"]
 
 
-def _parser() -> argparse.ArgumentParser:
+# Subcommand -> (config class, stage function, one line of help): the actions that
+# take the place of a capture run.
+ACTIONS = {
+    "import-scans": (ImportScansConfig, run_import_scans,
+                     "import range scans from a scanner's software (Stanford layout)"),
+    "import-photos": (ImportPhotosConfig, run_import_photos,
+                      "import calibrated photos (Middlebury layout)"),
+    "calibrate-intrinsics": (IntrinsicsConfig, run_calibrate_intrinsics,
+                             "calibrate the camera from ChArUco photos -> "
+                             "capture/calib/intrinsics.json"),
+    "calibrate-hand-eye": (HandEyeConfig, run_calibrate_hand_eye,
+                           "hand-eye calibration from this session's photos of a board on "
+                           "the platform -> capture/calib/hand_eye.json"),
+}  # fmt: skip
+REQUIRED = {"import-scans": "stanford_conf", "import-photos": "middlebury",
+            "calibrate-intrinsics": "images"}  # fmt: skip
+
+
+def parser() -> argparse.ArgumentParser:
+    """The command's parser (also read by ``docs/commands.md``'s generator)."""
     p = command.make_parser(
         "slf-capture", "Plan and run a capture (photos and range scans) into a session folder."
     )
     p.add_argument("session", help="session folder (created when missing)")
     p.add_argument("--rig", help="rig description file, e.g. rigs/sim.toml (capture runs)")
     p.add_argument("--plan-only", action="store_true", help="print the plan and stop")
-    p.add_argument(
-        "--shots",
-        type=int,
-        default=None,
-        metavar="N",
-        help="photos (gantry) or photos per ring (turntable); default: rig file",
-    )
-    p.add_argument("--no-scans", action="store_true", help="skip the range scans")
-    p.add_argument("--resume", action="store_true", help="continue a capture that stopped")
-    p.add_argument(
-        "--force",
-        action="store_true",
-        help="retake a finished capture (the old one is moved to superseded/)",
-    )
-    p.add_argument(
-        "--real-time",
-        action="store_true",
-        help="simulated rigs: move on the wall clock instead of a virtual one",
-    )
+    add_flags(p, CaptureConfig)
     sub = p.add_subparsers(
         dest="action", metavar="ACTION", help="instead of a capture run:",
         parser_class=functools.partial(argparse.ArgumentParser,
                                        formatter_class=command.HelpFormatter),
     )  # fmt: skip
-    scans = sub.add_parser(
-        "import-scans", help="import range scans (Stanford layout) into the session"
-    )
-    scans.add_argument(
-        "--stanford-conf",
-        required=True,
-        metavar="PATH",
-        help="bun.conf-style file: 'bmesh FILE tx ty tz qx qy qz qw' lines",
-    )
-    scans.add_argument("--scans", metavar="DIR", help="folder of the scans (default: the conf's)")
-    scans.add_argument(
-        "--force",
-        action="store_true",
-        dest="import_force",
-        help="replace an earlier, different import (moved to superseded/)",
-    )
-    photos = sub.add_parser("import-photos", help="import calibrated photos into the session")
-    photos.add_argument(
-        "--middlebury",
-        required=True,
-        metavar="PATH",
-        help="Middlebury xxx_par.txt: 'name k11..k33 r11..r33 t1 t2 t3' lines",
-    )
-    photos.add_argument(
-        "--images", metavar="DIR", help="folder of the images (default: the par file's)"
-    )
-    photos.add_argument(
-        "--image-turns",
-        default="auto",
-        choices=["auto", "0", "1", "2", "3"],
-        help="quarter turns clockwise that bring the files back to their "
-        "calibrated orientation (auto: measured from epipolar geometry)",
-    )
-    photos.add_argument(
-        "--force",
-        action="store_true",
-        dest="import_force",
-        help="replace an earlier, different import (moved to superseded/)",
-    )
-    intr = sub.add_parser(
-        "calibrate-intrinsics",
-        help="calibrate the camera from ChArUco photos -> capture/calib/intrinsics.json",
-    )
-    intr.add_argument("--images", required=True, metavar="DIR", help="folder of board photos")
-    intr.add_argument(
-        "--board",
-        default="10x7:0.02:0.015:DICT_5X5_100",
-        help="SXxSY:SQUARE_M:MARKER_M[:DICT] (default: %(default)s)",
-    )
-    intr.add_argument(
-        "--force",
-        action="store_true",
-        dest="import_force",
-        help="recalibrate even if nothing changed",
-    )
-    he = sub.add_parser(
-        "calibrate-hand-eye",
-        help="hand-eye calibration from this session's photos of a board on the platform "
-        "-> capture/calib/hand_eye.json",
-    )
-    he.add_argument(
-        "--board",
-        default="10x7:0.02:0.015:DICT_5X5_100",
-        help="SXxSY:SQUARE_M:MARKER_M[:DICT] (default: %(default)s)",
-    )
-    he.add_argument(
-        "--method",
-        default="tsai",
-        choices=["tsai", "park", "daniilidis"],
-        help="first method tried; the others are fallbacks",
-    )
-    he.add_argument(
-        "--force",
-        action="store_true",
-        dest="import_force",
-        help="recalibrate even if nothing changed",
-    )
+    for name, (cls, _, text) in ACTIONS.items():
+        action = sub.add_parser(name, help=text, description=text)
+        add_flags(action, cls)
+        action.add_argument(
+            "--force", action="store_true", dest="action_force",
+            help="run again even if nothing changed (an import: replace an earlier, "
+            "different one, moved to superseded/)",
+        )  # fmt: skip
     return p
 
 
-def _calibrate(args):
-    from ._calib_stage import BoardSpec, run_calibrate_hand_eye, run_calibrate_intrinsics
-
-    board = BoardSpec.parse(args.board)
-    if args.action == "calibrate-intrinsics":
-        return run_calibrate_intrinsics(args.session, args.images, board, force=args.import_force)
-    return run_calibrate_hand_eye(args.session, board, method=args.method, force=args.import_force)
-
-
-def _import(args) -> int:
-    from ._import_middlebury import import_photos_middlebury
-    from ._import_stanford import import_scans_stanford
-
-    if args.action.startswith("calibrate"):
-        result = _calibrate(args)
-    elif args.action == "import-scans":
-        result = import_scans_stanford(
-            args.session, args.stanford_conf, scans_dir=args.scans, force=args.import_force
-        )
-    else:
-        turns = args.image_turns if args.image_turns == "auto" else int(args.image_turns)
-        result = import_photos_middlebury(
-            args.session,
-            args.middlebury,
-            images_dir=args.images,
-            image_turns=turns,
-            force=args.import_force,
-        )
+def _action(args) -> int:
+    cls, run, _ = ACTIONS[args.action]
+    required = REQUIRED.get(args.action)
+    if required and not getattr(args, required):
+        flag = flag_of(cls, required)
+        return command.usage("slf-capture", f"{args.action}: {flag} is required")
+    result = run(args.session, from_args(cls, args), force=args.action_force)
     if result.status == "skipped":
         print(f"{args.action}: skipped, {result.reason}")
     else:
@@ -214,19 +136,15 @@ def main(argv: Sequence[str] | None = None, *, own_process: bool = False) -> int
     """Entry point; returns the exit code (0 ok, 1 error, 2 usage, 3 paused by a device
     fault, 130 interrupted). ``own_process``: called by :func:`console`, which exits
     right after (the Ctrl-C handler is then left installed)."""
-    args = _parser().parse_args(argv)
+    args = parser().parse_args(argv)
     # Drivers log retried packets and other recoverable faults as warnings.
     logging.basicConfig(level=logging.WARNING, format="slf-capture: %(name)s: %(message)s")
-    if args.shots is not None and args.shots < 1:
-        return command.usage(
-            "slf-capture", f"--shots: expected a positive integer, found {args.shots}"
-        )
     if args.action is not None:
-        try:
-            return _import(args)
-        except SlfError as exc:
-            print(f"slf-capture: error: {exc}", file=sys.stderr)
-            return 1
+        return command.run("slf-capture", lambda: _action(args))
+    try:
+        from_args(CaptureConfig, args)  # a bad value is a usage error before the rig opens
+    except SlfError as exc:
+        return command.refused("slf-capture", exc)
     if not args.rig:
         return command.usage("slf-capture", "--rig: required for a capture run")
     stop = _StopOnInterrupt(restore=not own_process)
@@ -240,17 +158,10 @@ def _run_capture(args: argparse.Namespace, stop: _StopOnInterrupt) -> int:
     try:
         rig = load_rig(args.rig)
         if args.plan_only:
-            for line in plan_only(rig, num_shots=args.shots).summary_lines():
+            for line in plan_only(rig, num_shots=args.num_shots).summary_lines():
                 print(line)
             return 0
-        options = CaptureOptions(
-            num_shots=args.shots,
-            scans=not args.no_scans,
-            resume=args.resume,
-            force=args.force,
-            real_time=args.real_time,
-            should_stop=stop,
-        )
+        options = from_args(CaptureConfig, args, should_stop=stop)
         try:
             result = run_capture(args.session, rig, options, progress=ProgressPrinter("capture"))
         finally:

@@ -42,6 +42,7 @@ import numpy as np
 from rigs import CameraIntrinsics, invert_transform
 
 from ._atomic import atomic_write_json, plain_json, sha256_bytes, sha256_file
+from ._config import ImportPhotosConfig
 from ._errors import CaptureError
 from ._import_common import (
     _PHOTOS,
@@ -65,6 +66,7 @@ __all__ = [
     "detect_image_turns",
     "import_photos_middlebury",
     "parse_middlebury_par",
+    "run_import_photos",
     "turn_back",
     "write_middlebury_par",
 ]
@@ -634,3 +636,14 @@ def import_photos_middlebury(
         return [INTRINSICS, IMPORT_PHOTOS]
 
     return _run_import(session_root, _PHOTOS, config, build, finish, force=force)
+
+
+def run_import_photos(
+    session_root: str | Path, config: ImportPhotosConfig, *, force: bool = False
+) -> StageResult:
+    """The ``import-photos`` stage from its config (one source format so far:
+    Middlebury's ``_par.txt`` layout, :func:`import_photos_middlebury`)."""
+    return import_photos_middlebury(
+        session_root, config.middlebury, images_dir=config.images_dir,
+        image_turns=config.turns, force=force,
+    )  # fmt: skip

@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation
 from rigs import PlyError, encode_ply, read_ply
 
 from ._atomic import atomic_write_json, plain_json, sha256_bytes, sha256_file
+from ._config import ImportScansConfig
 from ._errors import CaptureError
 from ._import_common import (
     _SCANS,
@@ -48,6 +49,7 @@ __all__ = [
     "StanfordScan",
     "import_scans_stanford",
     "parse_stanford_conf",
+    "run_import_scans",
     "write_stanford_conf",
 ]
 
@@ -364,3 +366,13 @@ def import_scans_stanford(
         return [IMPORT_SCANS]
 
     return _run_import(session_root, _SCANS, config, build, finish, force=force)
+
+
+def run_import_scans(
+    session_root: str | Path, config: ImportScansConfig, *, force: bool = False
+) -> StageResult:
+    """The ``import-scans`` stage from its config (one source format so far: Stanford's
+    ``.conf`` layout, :func:`import_scans_stanford`)."""
+    return import_scans_stanford(
+        session_root, config.stanford_conf, scans_dir=config.scans_dir, force=force
+    )

@@ -13,7 +13,6 @@ import math
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -31,13 +30,14 @@ from ._atomic import (
     sha256_file,
     write_new_bytes,
 )
+from ._config import CaptureConfig
 from ._contact import contact_sheet
 from ._errors import CaptureError
 from ._plan import CapturePlan, PlannedShot, plan_capture
 from ._session import Session, StageOutput, StageResult, run_stage, stage_status
 from .layout import CONTACT_SHEET, INTRINSICS, PLAN, SCANS, SHOTS
 
-__all__ = ["CaptureOptions", "CapturePaused", "CaptureStopped", "Progress", "run_capture"]
+__all__ = ["CaptureConfig", "CapturePaused", "CaptureStopped", "Progress", "run_capture"]
 
 Progress = Callable[[int, int, str], None]
 
@@ -50,33 +50,6 @@ class CaptureStopped(KeyboardInterrupt):
 
 class CapturePaused(CaptureError):
     """A device fault or an out-of-band reading paused the run; ``--resume`` continues."""
-
-
-@dataclass(frozen=True)
-class CaptureOptions:
-    """Options of one capture run.
-
-    Attributes
-    ----------
-    num_shots : int or None
-        Override the rig file's photo count (gantry) or photos per ring (turntable).
-    scans : bool
-        Take the range scans too.
-    resume : bool
-        Continue a capture that stopped part-way.
-    force : bool
-        Supersede a finished capture: the old one is moved to ``superseded/``.
-    real_time : bool
-        Simulated rigs: move on the wall clock.
-    """
-
-    num_shots: int | None = None
-    scans: bool = True
-    resume: bool = False
-    force: bool = False
-    real_time: bool = False
-    should_stop: Callable[[], bool] | None = None
-    """Polled between shots: True ends the run cleanly after the current shot (Ctrl-C)."""
 
 
 def _utc() -> str:
@@ -177,7 +150,7 @@ def _take_shots(
     devices: RigDevices,
     plan: CapturePlan,
     done: dict[int, dict],
-    options: CaptureOptions,
+    options: CaptureConfig,
     rig_started: float,
     progress: Progress | None,
 ) -> dict[int, dict]:
@@ -226,7 +199,7 @@ def _take_scans(
     session: Session,
     devices: RigDevices,
     done: dict[int, dict],
-    options: CaptureOptions,
+    options: CaptureConfig,
     progress: Progress | None,
 ) -> dict[int, dict]:
     records = dict(done)
@@ -382,10 +355,10 @@ def _freeze_rig(session: Session, rig: RigConfig) -> None:
 def run_capture(
     session_root: str | Path,
     rig: RigConfig,
-    options: CaptureOptions = CaptureOptions(),
+    options: CaptureConfig | None = None,
     *,
     progress: Progress | None = None,
-    open_devices: Callable[[RigConfig, CaptureOptions], RigDevices] | None = None,
+    open_devices: Callable[[RigConfig, CaptureConfig], RigDevices] | None = None,
 ) -> StageResult:
     """Plan and run a capture into a session folder (the ``capture`` stage).
 
@@ -395,7 +368,7 @@ def run_capture(
         Session folder; created when missing.
     rig : RigConfig
         Validated rig file (``rigs.load_rig``).
-    options : CaptureOptions
+    options : CaptureConfig
     progress : callable(done, total, message), optional
     open_devices : callable(rig, options) -> RigDevices, optional
         Opens the rig (default ``rigs.open_rig``); tests pass devices they inspect.
@@ -410,6 +383,7 @@ def run_capture(
     CaptureError
         Partial capture without ``--resume``, a different rig, a failed axis, ...
     """
+    options = CaptureConfig() if options is None else options
     session = Session.open(session_root, create=True)
     superseded = None
     if options.force:
@@ -526,7 +500,7 @@ def run_capture(
         raise CaptureError(str(exc)) from exc
 
 
-def _open(rig: RigConfig, options: CaptureOptions) -> RigDevices:
+def _open(rig: RigConfig, options: CaptureConfig) -> RigDevices:
     return open_rig(rig, real_time=options.real_time)
 
 

@@ -74,13 +74,13 @@ def small_pfa_estimate(tmp_path_factory):
     with a PFA estimate on its true geometry (200 base faces, 3 levels), made once for
     the render and viewer tests (about 10 s). Tests add runs and renders to it but never
     change this run; pass ``--slf run`` rather than relying on the newest run."""
-    from capture import CaptureOptions, Session, run_capture
+    from capture import CaptureConfig, Session, run_capture
     from estimate import EstimateConfig, run_estimate
     from rigs import load_rig
 
     folder = tmp_path_factory.mktemp("small-pfa")
     rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="24")
-    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=False))
+    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=False))
     session = Session.open(folder / "session")
     result = run_estimate(session, EstimateConfig(
         method="pfa", geometry="ground-truth", base_faces=200, levels=3, spacing_px=2.0

@@ -37,7 +37,7 @@ RUNS = [
 def _session(folder: Path, rig: Path | None = None) -> Path:
     """The session of ``rig`` (default: the shipped gantry) in ``folder``, with scans,
     captured once, registered and merged."""
-    from capture import CaptureOptions, Session, run_capture
+    from capture import CaptureConfig, Session, run_capture
     from reconstruct import run_merge, run_register
     from rigs import load_rig
 
@@ -45,7 +45,7 @@ def _session(folder: Path, rig: Path | None = None) -> Path:
     if not (session / "ground_truth" / "cameras.json").is_file():
         print(f"capturing {session} (photos and scans) ...", flush=True)
         rig = rig or Path(__file__).resolve().parents[2] / "rigs/sim.toml"
-        run_capture(session, load_rig(rig), CaptureOptions())
+        run_capture(session, load_rig(rig), CaptureConfig())
     opened = Session.open(session)
     run_register(opened)
     run_merge(opened)

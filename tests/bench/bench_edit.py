@@ -81,7 +81,7 @@ def _session(out: Path, world: str) -> Path:
 
     if world == "gantry":
         return _capture(out / "work" / "gantry")
-    from capture import CaptureOptions, run_capture
+    from capture import CaptureConfig, run_capture
     from rigs import load_rig
 
     folder = out / "work" / world
@@ -91,7 +91,7 @@ def _session(out: Path, world: str) -> Path:
         rig = folder / "rigs" / f"sim-{world}.toml"
         rig.write_text(glossy_rig_text(ALBEDO[world]))
         print(f"capturing {session} ...", flush=True)
-        run_capture(session, load_rig(rig), CaptureOptions(scans=False))
+        run_capture(session, load_rig(rig), CaptureConfig(scans=False))
     return session
 
 

@@ -93,7 +93,7 @@ _CHILD = "\n".join([
 
 def _capture(folder: Path, **overrides: str) -> Path:
     """The session of ``rigs/sim.toml`` with ``key = value`` overrides, captured once."""
-    from capture import CaptureOptions, run_capture
+    from capture import CaptureConfig, run_capture
     from rigs import load_rig
     from tests.conftest import write_rig
 
@@ -102,7 +102,7 @@ def _capture(folder: Path, **overrides: str) -> Path:
         return session
     rig = write_rig(folder / "rigs", "sim.toml", **overrides)
     print(f"capturing {session} ...", flush=True)
-    run_capture(session, load_rig(rig), CaptureOptions(scans=False))
+    run_capture(session, load_rig(rig), CaptureConfig(scans=False))
     return session
 
 

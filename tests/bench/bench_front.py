@@ -227,7 +227,7 @@ def _capture_world(folder: Path, base: str, overrides: dict) -> Path:
     """``bench_estimate._capture`` for another shipped rig file than ``sim.toml``."""
     if base == "sim.toml":
         return _capture(folder, **overrides)
-    from capture import CaptureOptions, run_capture
+    from capture import CaptureConfig, run_capture
     from rigs import load_rig
     from tests.conftest import write_rig
 
@@ -235,7 +235,7 @@ def _capture_world(folder: Path, base: str, overrides: dict) -> Path:
     if not (session / "ground_truth" / "cameras.json").is_file():
         rig = write_rig(folder / "rigs", base, **overrides)
         print(f"capturing {session} ...", flush=True)
-        run_capture(session, load_rig(rig), CaptureOptions(scans=False))
+        run_capture(session, load_rig(rig), CaptureConfig(scans=False))
     return session
 
 

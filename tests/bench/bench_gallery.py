@@ -227,7 +227,7 @@ def _seconds(session, stage: str) -> float:
 def _chain(folder: Path, name: str, size: str, out: Path) -> list[dict]:
     """The whole chain on one object at one size: a row per stage. A stage that fails
     ends the chain with a row holding its error (a result, not a crash of the bench)."""
-    from capture import CaptureOptions, Session, run_capture
+    from capture import CaptureConfig, Session, run_capture
     from rigs import load_rig
     from tests.gallery import gallery_rig
 
@@ -236,7 +236,7 @@ def _chain(folder: Path, name: str, size: str, out: Path) -> list[dict]:
     if not (path / "ground_truth" / "cameras.json").is_file():
         print(f"gallery: capturing {name} ({size}) ...", flush=True)
         rig = gallery_rig(folder / "rigs", name, **overrides)
-        run_capture(path, load_rig(rig), CaptureOptions())
+        run_capture(path, load_rig(rig), CaptureConfig())
     session = Session.open(path)
     capture = json.loads(session.path("session.json").read_text())["stages"]["capture"]
     rows = {"capture": {"n": capture["summary"]["num_shots"]}}

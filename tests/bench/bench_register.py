@@ -207,7 +207,7 @@ def _sim_rows(folder: Path) -> list[dict]:
     registered by the default fit and by the weighted ones; each scan's pose relative to
     the anchor against the truth's, the shift at its samples' centroid (as in
     ``tests/system/test_sim_reconstruct.py``)."""
-    from capture import CaptureOptions, Session, run_capture
+    from capture import CaptureConfig, Session, run_capture
     from reconstruct import RegistrationOptions, load_scans, register_scans
     from rigs import load_rig
     from tests.conftest import SMALL, write_rig
@@ -216,7 +216,7 @@ def _sim_rows(folder: Path) -> list[dict]:
     if not (session / "ground_truth" / "scans.json").is_file():
         photos = {k: SMALL[k] for k in ("width", "height", "cx", "cy")}
         rig = write_rig(folder / "rigs", "sim.toml", **photos, num_shots="4")
-        run_capture(session, load_rig(rig), CaptureOptions())
+        run_capture(session, load_rig(rig), CaptureConfig())
     opened = Session.open(session)
     scans = load_scans(opened)
     truth = json.loads(opened.path("ground_truth/scans.json").read_text())["scans"]
@@ -254,7 +254,7 @@ def _seed_rows(folder: Path) -> list[dict]:
     with and without the re-check after the joint fit
     (``RegistrationOptions.recheck_through``); errors against the truth relative to
     the anchor. Seed 13 is the case the re-check is for."""
-    from capture import CaptureOptions, Session, run_capture
+    from capture import CaptureConfig, Session, run_capture
     from reconstruct import RegistrationOptions, load_scans, register_scans
     from rigs import load_rig
     from tests.conftest import SMALL, write_rig
@@ -266,7 +266,7 @@ def _seed_rows(folder: Path) -> list[dict]:
         if not (session / "ground_truth" / "scans.json").is_file():
             rig = write_rig(folder / f"rigs-{seed}", "sim.toml", **photos, num_shots="4",
                             seed=str(seed))  # fmt: skip
-            run_capture(session, load_rig(rig), CaptureOptions())
+            run_capture(session, load_rig(rig), CaptureConfig())
         opened = Session.open(session)
         scans = load_scans(opened)
         truth = json.loads(opened.path("ground_truth/scans.json").read_text())["scans"]

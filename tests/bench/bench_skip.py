@@ -73,7 +73,7 @@ def _load() -> float:
 
 def _small_session(folder: Path) -> Path:
     """``rigs/sim.toml`` at 320 x 240 with 60 photos and its scans, captured once."""
-    from capture import CaptureOptions, run_capture
+    from capture import CaptureConfig, run_capture
     from rigs import load_rig
     from tests.conftest import write_rig
 
@@ -81,7 +81,7 @@ def _small_session(folder: Path) -> Path:
     if not (session / "ground_truth" / "cameras.json").is_file():
         rig = write_rig(folder / "rigs", "sim.toml", **SMALL_RIG)
         print(f"capturing {session} ...", flush=True)
-        run_capture(session, load_rig(rig), CaptureOptions(scans=True))
+        run_capture(session, load_rig(rig), CaptureConfig(scans=True))
     return session
 
 

@@ -460,21 +460,21 @@ def test_calibrate_intrinsics_stage_writes_the_result_and_skips_a_rerun(
 ):
     import json
 
-    from capture._calib_stage import BoardSpec, run_calibrate_intrinsics
+    from capture import IntrinsicsConfig, run_calibrate_intrinsics
 
     names, photos, _ = calib_set
     folder = tmp_path / "board-photos"
     folder.mkdir()
     for name, photo in zip(names, photos, strict=True):
         cv2.imwrite(str(folder / f"{name}.png"), photo[:, :, ::-1])
-    spec = BoardSpec.parse("14x10:0.014:0.0105")
-    result = run_calibrate_intrinsics(tmp_path / "session", folder, spec)
+    spec = IntrinsicsConfig(images=str(folder), board="14x10:0.014:0.0105")
+    result = run_calibrate_intrinsics(tmp_path / "session", spec)
     assert result.status == "ran"
     data = json.loads((tmp_path / "session/capture/calib/intrinsics.json").read_text())
     assert data["schema"] == 1 and data["rms_px"] <= 0.3
     assert abs(data["intrinsics"]["fx"] / intrinsics.fx - 1) < 0.005
     assert set(data["rejected"]) == {f"{ROLLING}.png", f"{BLURRED}.png"}
-    again = run_calibrate_intrinsics(tmp_path / "session", folder, spec)
+    again = run_calibrate_intrinsics(tmp_path / "session", spec)
     assert again.status == "skipped"
 
 
@@ -485,7 +485,7 @@ def test_calibrate_hand_eye_stage_from_a_session_of_board_photos(
     import shutil
 
     from capture import Session, append_jsonl, atomic_write_json
-    from capture._calib_stage import BoardSpec, run_calibrate_hand_eye
+    from capture import run_calibrate_hand_eye
 
     session = Session.open(tmp_path / "session", create=True)
     shutil.copyfile(SIM, session.path("rig.toml"))
@@ -503,7 +503,7 @@ def test_calibrate_hand_eye_stage_from_a_session_of_board_photos(
             session.path("capture/shots.jsonl"),
             {"index": i, "image": rel, "axes_deg": {"azimuth": h, "elevation": e}},
         )
-    result = run_calibrate_hand_eye(session.root, BoardSpec())
+    result = run_calibrate_hand_eye(session.root)
     assert result.status == "ran" and result.summary["views"] == 20
     data = json.loads(session.path("capture/calib/hand_eye.json").read_text())
     rotation_deg, translation_m = _errors(
@@ -512,10 +512,14 @@ def test_calibrate_hand_eye_stage_from_a_session_of_board_photos(
     assert rotation_deg < 0.2 and translation_m < 0.001
 
 
-def test_board_spec_errors_name_the_flag():
-    from capture._calib_stage import BoardSpec
+def test_board_spec_errors_name_the_field_and_the_flag(tmp_path, capsys):
+    from capture import HandEyeConfig, IntrinsicsConfig
+    from capture._cli import main
 
-    with pytest.raises(CaptureError, match="--board: expected SXxSY"):
-        BoardSpec.parse("10by7")
+    with pytest.raises(CaptureError, match="board: expected SXxSY"):
+        HandEyeConfig(board="10by7")
     with pytest.raises(CaptureError, match="unknown ArUco dictionary"):
-        BoardSpec.parse("10x7:0.02:0.015:DICT_NOPE")
+        IntrinsicsConfig(images="photos", board="10x7:0.02:0.015:DICT_NOPE")
+    argv = [str(tmp_path), "calibrate-intrinsics", "--images", "x", "--board", "10by7"]
+    assert main(argv) == 2
+    assert "slf-capture: --board: expected SXxSY" in capsys.readouterr().err

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from capture import CaptureOptions, Session, run_capture
+from capture import CaptureConfig, Session, run_capture
 from estimate import EstimateConfig, EstimateError, run_estimate
 from estimate._cli import main as estimate_main
 from estimate._executor import open_executor
@@ -34,7 +34,7 @@ ESTIMATE = dict(
 def session(tmp_path_factory):
     folder = tmp_path_factory.mktemp("executor")
     rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="12")
-    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=False))
+    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=False))
     return Session.open(folder / "session")
 
 

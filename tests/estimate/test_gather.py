@@ -10,7 +10,7 @@ import open3d as o3d
 import pytest
 
 import rigs
-from capture import CaptureOptions, run_capture
+from capture import CaptureConfig, run_capture
 from estimate import grid_points
 from estimate._gather import (
     PhotoError,
@@ -36,7 +36,7 @@ def scene(tmp_path_factory):
     folder = tmp_path_factory.mktemp("gather")
     rig = rigs.load_rig(write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots=str(NUM_SHOTS)))
     session = folder / "session"
-    run_capture(session, rig, CaptureOptions(scans=False))
+    run_capture(session, rig, CaptureConfig(scans=False))
     world, _ = build_world(rig)
     cameras, images, _, _ = read_cameras(session, "ground_truth/cameras.json")
     obj = read_ply(session / "ground_truth/mesh.ply")

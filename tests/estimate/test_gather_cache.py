@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from capture import CaptureOptions, Session, run_capture
+from capture import CaptureConfig, Session, run_capture
 from estimate import EstimateConfig, _gather_cache, run_estimate
 from estimate._cli import main as estimate_main
 from rigs import load_rig
@@ -28,7 +28,7 @@ ESTIMATE = dict(
 def session(tmp_path_factory):
     folder = tmp_path_factory.mktemp("gather-cache")
     rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="12")
-    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=False))
+    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=False))
     return Session.open(folder / "session")
 
 
@@ -151,7 +151,7 @@ def test_only_the_newest_entries_are_kept(tmp_path):
 def test_cli_no_gather_cache_keeps_nothing(tmp_path):
     folder = tmp_path / "s"
     rig = write_rig(tmp_path / "rigs", "sim.toml", **SMALL, num_shots="6")
-    run_capture(folder, load_rig(rig), CaptureOptions(scans=False))
+    run_capture(folder, load_rig(rig), CaptureConfig(scans=False))
     args = [str(folder), "--geometry", "ground-truth", "--base-faces", "100", "--levels", "2",
             "--spacing-px", "3", "--holdout", "3", "--workers", "1"]  # fmt: skip
     assert estimate_main([*args, "--no-gather-cache"]) == 0

@@ -43,7 +43,7 @@ ESTIMATE_ARGS = [
 @pytest.fixture(scope="session")
 def finished_session(tmp_path_factory) -> Path:
     """A session with every stage but ``cameras`` run; never modified (tests copy it)."""
-    from capture import CaptureOptions, Session, run_capture
+    from capture import CaptureConfig, Session, run_capture
     from estimate._cli import main as estimate_main
     from reconstruct import BasemeshConfig, run_basemesh, run_merge, run_register
     from rigs import load_rig
@@ -54,7 +54,7 @@ def finished_session(tmp_path_factory) -> Path:
     # These tests need every stage to run, not its accuracy (here 7 to 14 degrees).
     rig = write_rig(folder / "rigs", "sim.toml", **{**SMALL, "grid_cols": "120", "grid_rows": "90"},
                     num_shots=str(NUM_SHOTS))  # fmt: skip
-    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=True))
+    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=True))
     session = Session.open(folder / "session")
     run_register(session)
     run_merge(session)

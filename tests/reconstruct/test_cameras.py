@@ -214,14 +214,14 @@ def test_cameras_stage_writes_the_poses_formal_standard_deviations(tmp_path):
     the photos' real errors (measured 0.154 degrees and 1.39 mm against 0.20 and 1.75)."""
     import json
 
-    from capture import CaptureOptions, Session, run_capture
+    from capture import CaptureConfig, Session, run_capture
     from reconstruct._cli import main as reconstruct_main
     from tests.conftest import write_rig
 
     size = {"width": "320", "height": "240", "fx": "700.0", "fy": "700.0", "cx": "159.5",
             "cy": "119.5", "object_triangles": "4000"}  # fmt: skip
     rig = write_rig(tmp_path / "rigs", "sim.toml", **size, num_shots="40")
-    run_capture(tmp_path / "s", load_rig(rig), CaptureOptions(scans=False))
+    run_capture(tmp_path / "s", load_rig(rig), CaptureConfig(scans=False))
     session = Session.open(tmp_path / "s")
     argv = [str(session.root), "cameras", "--mesh", "ground_truth/mesh.ply"]
     assert reconstruct_main(argv) == 0
@@ -262,14 +262,14 @@ def test_sift_positions_are_corrected_to_pixel_centres():
 
 
 def test_cameras_stage_names_what_is_missing(tmp_path, small_rig_path):
-    from capture import CaptureOptions, Session, run_capture
+    from capture import CaptureConfig, Session, run_capture
     from reconstruct import CamerasConfig, ReconstructError, run_cameras
 
     empty = Session.open(tmp_path / "empty", create=True)
     with pytest.raises(ReconstructError, match=r"shots.jsonl: no photos"):
         run_cameras(empty)
     rig = load_rig(small_rig_path)
-    run_capture(tmp_path / "s", rig, CaptureOptions(scans=False))
+    run_capture(tmp_path / "s", rig, CaptureConfig(scans=False))
     session = Session.open(tmp_path / "s")
     with pytest.raises(ReconstructError, match=r"merged.ply: no mesh .*--photos-only"):
         run_cameras(session)

@@ -192,14 +192,14 @@ def test_cameras_stage_fits_the_outlines_where_features_leave_a_turn_loose(tmp_p
     with ``--contours off``; the turn about the torus's axis stays reported as weak."""
     import json
 
-    from capture import CaptureOptions, Session, run_capture
+    from capture import CaptureConfig, Session, run_capture
     from reconstruct._cli import main as reconstruct_main
     from rigs import load_rig, read_mesh, rotation_angle_deg
     from tests.conftest import write_rig
 
     # Full size: at 320 x 240 the marble leaves too few features to place the torus.
     rig = write_rig(tmp_path / "rigs", "sim-turntable.toml", shots_per_ring="20")
-    run_capture(tmp_path / "s", load_rig(rig), CaptureOptions(scans=False))
+    run_capture(tmp_path / "s", load_rig(rig), CaptureConfig(scans=False))
     session = Session.open(tmp_path / "s")
     truth = json.loads(session.path("ground_truth/cameras.json").read_text())
     true_poses = {s["index"]: np.asarray(s["world_from_cam"]) for s in truth["shots"]}

@@ -8,7 +8,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from capture import CaptureOptions, Session, run_capture
+from capture import CaptureConfig, Session, run_capture
 from reconstruct import ReconstructError
 from reconstruct._cli import main as reconstruct_main
 from reconstruct._manual import read_correspondences, solve_manual
@@ -102,7 +102,7 @@ def test_manual_mode_on_the_simulated_rig(tmp_path):
     size = {"width": "320", "height": "240", "fx": "700.0", "fy": "700.0", "cx": "159.5",
             "cy": "119.5", "object_triangles": "4000"}  # fmt: skip
     rig = write_rig(tmp_path / "rigs", "sim.toml", **size, num_shots="40")
-    run_capture(tmp_path / "s", load_rig(rig), CaptureOptions(scans=False))
+    run_capture(tmp_path / "s", load_rig(rig), CaptureConfig(scans=False))
     session = Session.open(tmp_path / "s")
     truth = json.loads(session.path("ground_truth/cameras.json").read_text())
     argv = [str(session.root), "cameras", "--correspondences", str(tmp_path / "picks.json")]

@@ -16,7 +16,7 @@ import json
 import numpy as np
 import pytest
 
-from capture import CaptureOptions, Session, run_capture
+from capture import CaptureConfig, Session, run_capture
 from estimate import EstimateConfig, run_estimate
 from reconstruct import (
     BasemeshConfig,
@@ -51,7 +51,7 @@ def chain(request, tmp_path_factory):
         pytest.skip(f"{BUNNY_MESH} not present")
     folder = tmp_path_factory.mktemp(f"gallery-{name}")
     rig = gallery_rig(folder / "rigs", name, **{**SMALL, **SIZES.get(name, {})})
-    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=True))
+    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=True))
     session = Session.open(folder / "session")
     summaries = {
         "register": run_register(session).summary,

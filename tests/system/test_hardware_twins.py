@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import rigs
-from capture import CaptureOptions, CapturePaused, read_jsonl, run_capture, sha256_file
+from capture import CaptureConfig, CapturePaused, read_jsonl, run_capture, sha256_file
 from capture._cli import main
 from rigs import open_rig
 from rigs.dynamixel import EmulatorFaults
@@ -83,7 +83,7 @@ def test_dynamixel_faults_are_survived_and_servos_end_torque_off(tmp_path):
     rig = rigs.load_rig(rig_path)
     recorder = Recorder({"dynamixel": EmulatorFaults(drop_rate=0.04, corrupt_rate=0.04, seed=3)})
     session = tmp_path / "s"
-    result = run_capture(session, rig, CaptureOptions(scans=False), open_devices=recorder)
+    result = run_capture(session, rig, CaptureConfig(scans=False), open_devices=recorder)
     assert result.status == "ran"
     _check(session, 6)
     assert result.summary["comm_retries"] > 0  # retried, and the manifest says how often
@@ -101,7 +101,7 @@ def test_overload_pauses_the_run_then_resume_completes(tmp_path):
     recorder = Recorder({"dynamixel": EmulatorFaults(alert={2: (60, 0x20)})})
     session = tmp_path / "s"
     with pytest.raises(CapturePaused) as info:
-        run_capture(session, rig, CaptureOptions(scans=False), open_devices=recorder)
+        run_capture(session, rig, CaptureConfig(scans=False), open_devices=recorder)
     message = str(info.value)
     assert "ID 2" in message and "overload" in message.lower() and "--resume" in message
     (emulator,) = recorder.emulators()
@@ -112,7 +112,7 @@ def test_overload_pauses_the_run_then_resume_completes(tmp_path):
     manifest = json.loads((session / "session.json").read_text())
     assert manifest["stages"]["capture"]["status"] == "failed"
     # The operator fixed it: resume on a healthy bus completes without retaking anything.
-    result = run_capture(session, rig, CaptureOptions(scans=False, resume=True))
+    result = run_capture(session, rig, CaptureConfig(scans=False, resume=True))
     assert result.summary["resumed_shots"] == len(done)
     records = _check(session, 6)
     by_index = {r["index"]: r["sha256"] for r in records}
@@ -133,7 +133,7 @@ def test_ctrl_c_stops_after_the_shot_with_servos_torque_off(tmp_path):
         run_capture(
             tmp_path / "s",
             rig,
-            CaptureOptions(scans=False, should_stop=stop_after_two),
+            CaptureConfig(scans=False, should_stop=stop_after_two),
             open_devices=recorder,
         )
     done, torn = read_jsonl(tmp_path / "s" / "capture" / "shots.jsonl")
@@ -149,7 +149,7 @@ def test_grbl_faults_are_survived(tmp_path):
     # Seed 12 drops the 5th of this capture's 8 oks (the drops follow the order of the
     # lines, whatever the timing).
     recorder = Recorder({"grbl": GrblFaults(drop_ok_rate=0.05, garbage_rate=0.05, seed=12)})
-    result = run_capture(tmp_path / "s", rig, CaptureOptions(scans=False), open_devices=recorder)
+    result = run_capture(tmp_path / "s", rig, CaptureConfig(scans=False), open_devices=recorder)
     assert result.status == "ran"
     _check(tmp_path / "s", 6)
     (emulator,) = recorder.emulators()
@@ -162,8 +162,8 @@ def test_grbl_alarm_pauses_the_run(tmp_path):
     rig = rigs.load_rig(rig_path)
     recorder = Recorder({"grbl": GrblFaults(alarm_after_moves=3)})
     with pytest.raises(CapturePaused, match=r"ALARM:1.*--resume"):
-        run_capture(tmp_path / "s", rig, CaptureOptions(scans=False), open_devices=recorder)
-    result = run_capture(tmp_path / "s", rig, CaptureOptions(scans=False, resume=True))
+        run_capture(tmp_path / "s", rig, CaptureConfig(scans=False), open_devices=recorder)
+    result = run_capture(tmp_path / "s", rig, CaptureConfig(scans=False, resume=True))
     assert result.status == "ran"
     _check(tmp_path / "s", 6)
 
@@ -187,6 +187,6 @@ def test_overheating_servo_pauses_the_run_before_the_next_shot(tmp_path):
     rig = rigs.load_rig(rig_path)  # safety.max_temperature_c defaults to 70 C
     recorder = Recorder({"dynamixel": EmulatorFaults(overheat={1: 75.0})})
     with pytest.raises(CapturePaused, match=r"temperature 75 C is above safety.max_temperature_c"):
-        run_capture(tmp_path / "s", rig, CaptureOptions(scans=False), open_devices=recorder)
+        run_capture(tmp_path / "s", rig, CaptureConfig(scans=False), open_devices=recorder)
     (emulator,) = recorder.emulators()
     assert emulator.read_register(1, ct.TORQUE_ENABLE) == 0

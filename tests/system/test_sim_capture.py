@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import rigs
-from capture import CaptureError, CaptureOptions, read_jsonl, run_capture, sha256_file
+from capture import CaptureError, CaptureConfig, read_jsonl, run_capture, sha256_file
 from capture._cli import main
 from rigs import invert_transform, read_ply, rotation_angle_deg, transform_points
 from rigs.sim import build_world
@@ -180,16 +180,16 @@ def test_interrupted_capture_resumes_without_retaking(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        run_capture(session, rig, CaptureOptions(scans=False), progress=stop_after_three)
+        run_capture(session, rig, CaptureConfig(scans=False), progress=stop_after_three)
     first = {s["index"]: s["sha256"] for s in _shots(session)}
     assert sorted(first) == [0, 1, 2]
     manifest = json.loads((session / "session.json").read_text())
     assert manifest["stages"]["capture"]["status"] == "interrupted"
     with pytest.raises(CaptureError, match="--resume"):
-        run_capture(session, rig, CaptureOptions(scans=False))
+        run_capture(session, rig, CaptureConfig(scans=False))
     # A torn, unrecorded image (a crash mid-write) is removed and retaken.
     (session / "capture/images/0003.png").write_bytes(b"\x89PNG torn")
-    result = run_capture(session, rig, CaptureOptions(scans=False, resume=True))
+    result = run_capture(session, rig, CaptureConfig(scans=False, resume=True))
     assert result.status == "ran" and result.summary["resumed_shots"] == 3
     shots = _shots(session)
     assert [s["index"] for s in shots] == list(range(6))

@@ -14,7 +14,7 @@ import json
 import numpy as np
 import pytest
 
-from capture import CaptureOptions, Session, run_capture
+from capture import CaptureConfig, Session, run_capture
 from estimate import EstimateConfig, EstimateError, LumisphereBasis, read_slf_npz, run_estimate
 from estimate._cli import main as estimate_main
 from rigs import load_rig
@@ -25,7 +25,7 @@ from tests.conftest import SMALL, write_rig
 def session(tmp_path_factory):
     folder = tmp_path_factory.mktemp("sim-estimate")
     rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="24")
-    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=False))
+    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=False))
     return Session.open(folder / "session")
 
 

@@ -18,7 +18,7 @@ import json
 import numpy as np
 import pytest
 
-from capture import CaptureOptions, Session, run_capture
+from capture import CaptureConfig, Session, run_capture
 from estimate import EstimateConfig, run_estimate
 from reconstruct import (
     BasemeshConfig,
@@ -39,7 +39,7 @@ ESTIMATE = {"method": "pfa", "base_faces": 200, "levels": 3, "spacing_px": 2.0}
 def session(tmp_path_factory):
     folder = tmp_path_factory.mktemp("sim-pipeline")
     rig = write_rig(folder / "rigs", "sim.toml", **SIZE)
-    run_capture(folder / "session", load_rig(rig), CaptureOptions(scans=True))
+    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=True))
     opened = Session.open(folder / "session")
     run_register(opened)
     run_merge(opened)
