@@ -29,8 +29,8 @@ from collections.abc import Callable, Sequence
 
 __all__ = [
     "EXIT_ERROR", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_PAUSED", "EXIT_USAGE",
-    "HelpFormatter", "add_preset_flag", "limit_blas_threads", "make_parser", "parse", "refused",
-    "run", "usage", "version",
+    "HelpFormatter", "add_preset_flag", "limit_blas_threads", "make_parser", "parse",
+    "parser_markdown", "refused", "run", "usage", "version",
 ]  # fmt: skip
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_PAUSED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -153,3 +153,43 @@ def run(prog: str, body: Callable[[], int | None]) -> int:
         print(f"{prog}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     return EXIT_OK if code is None else int(code)
+
+
+def parser_markdown(parser: argparse.ArgumentParser, *, title: str | None = None) -> str:
+    """A command's reference in Markdown, from its parser: the usage line, the
+    description, and per group a table of its flags (every option string, the
+    default, the help); subcommands follow, each with its own."""
+    heading = title or parser.prog
+    lines = [f"### `{heading}`", "", parser.description or "", "", "```text"]
+    # A fixed width: the page must not depend on the terminal it was generated in.
+    formatter = parser.formatter_class(prog=parser.prog, width=100)
+    formatter.add_usage(parser.usage, parser._actions, parser._mutually_exclusive_groups)
+    lines += [formatter.format_help().strip().removeprefix("usage: "), "```", ""]
+    subparsers = []
+    for group in parser._action_groups:
+        rows = []
+        for action in group._group_actions:
+            if isinstance(action, argparse._SubParsersAction):
+                subparsers.append(action)
+                continue
+            if action.help == argparse.SUPPRESS or isinstance(
+                action, argparse._HelpAction | argparse._VersionAction
+            ):
+                continue
+            names = ", ".join(f"`{o}`" for o in action.option_strings) or f"`{action.dest}`"
+            if action.choices is not None and not isinstance(action.choices, dict):
+                names += " (" + ", ".join(str(c) for c in action.choices) + ")"
+            default = action.default
+            shown = "" if default in (None, argparse.SUPPRESS) or default is False else default
+            text = (action.help or "").replace("%%", "%").replace("|", "\\|")
+            rows.append(f"| {names} | {shown} | {text} |")
+        if rows:
+            name = {"positional arguments": "arguments", "options": "options"}.get(
+                group.title, group.title
+            )
+            lines += [f"**{name}**", "", "| flag | default | meaning |", "|---|---|---|"]
+            lines += [*rows, ""]
+    for action in subparsers:
+        for name, sub in action.choices.items():
+            lines.append(parser_markdown(sub, title=f"{parser.prog} SESSION {name}"))
+    return "\n".join(lines)

@@ -13,8 +13,8 @@ one place,
 
 From that one definition, :func:`add_flags` builds a command's flags (booleans in one
 style, ``--x`` / ``--no-x``), :func:`from_args` builds the config from parsed flags,
-and :func:`flags_markdown` writes the flag tables of ``docs/commands.md``, so the help,
-the docs and the stage cannot disagree.
+and ``docs/commands.md`` is generated from the parsers built that way
+(``python -m render.commands_doc``), so the help, the docs and the stage cannot disagree.
 
 Validation lives in the config's ``__post_init__`` and speaks of fields, not flags
 (``spacing_px: expected > 0, found -1``): the same config is built by the commands,
@@ -35,7 +35,6 @@ __all__ = [
     "changed",
     "check",
     "flag_of",
-    "flags_markdown",
     "from_args",
     "recorded",
     "setting",
@@ -242,19 +241,3 @@ def recorded(config: Any) -> dict[str, Any]:
         for f in dataclasses.fields(config)
         if f.metadata.get("recorded", True)
     }
-
-
-def flags_markdown(cls: type, *, only: Iterable[str] | None = None) -> str:
-    """A Markdown table of the command-line fields of ``cls``: flag, default, meaning."""
-    rows = ["| flag | default | meaning |", "|---|---|---|"]
-    for f in _fields(cls, only):
-        flag = flag_of(cls, f.name)
-        if _value_type(cls, f) is bool:
-            flag = f"{flag}, --no-{flag[2:]}"
-        default = f.default
-        shown = "(none)" if default is None else str(default)
-        if f.metadata["choices"] is not None:
-            shown += " (one of " + ", ".join(str(c) for c in f.metadata["choices"]) + ")"
-        text = f.metadata["help"].replace("|", "\\|")
-        rows.append(f"| `{flag}` | {shown} | {text} |")
-    return "\n".join(rows)

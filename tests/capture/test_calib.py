@@ -484,8 +484,7 @@ def test_calibrate_hand_eye_stage_from_a_session_of_board_photos(
     import json
     import shutil
 
-    from capture import Session, append_jsonl, atomic_write_json
-    from capture import run_calibrate_hand_eye
+    from capture import Session, append_jsonl, atomic_write_json, run_calibrate_hand_eye
 
     session = Session.open(tmp_path / "session", create=True)
     shutil.copyfile(SIM, session.path("rig.toml"))

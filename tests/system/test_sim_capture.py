@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import rigs
-from capture import CaptureError, CaptureConfig, read_jsonl, run_capture, sha256_file
+from capture import CaptureConfig, CaptureError, read_jsonl, run_capture, sha256_file
 from capture._cli import main
 from rigs import invert_transform, read_ply, rotation_angle_deg, transform_points
 from rigs.sim import build_world
