@@ -28,6 +28,7 @@ from ._grid import (
     locate_finest,
     texel_of,
 )
+from ._heldout import HeldoutScore, heldout_photos, interior_mask, score_heldout
 from ._lumisphere import (
     EstimateError,
     LumisphereBasis,
@@ -35,10 +36,13 @@ from ._lumisphere import (
     octahedron_from_direction,
 )
 from ._photograph import PHOTOGRAPH, read_photograph, write_photograph
-from ._stages import interior_mask, run_estimate, scene_occluders
+from ._stages import run_estimate, scene_occluders
 from ._views import ViewRenderer, blend_grid_points, psnr_db, to_srgb8
 
 __all__ = [
+    "HeldoutScore",
+    "heldout_photos",
+    "score_heldout",
     "DEFAULT_CODEWORDS",
     "DEFAULT_DIFFUSE_RMS",
     "DEFAULT_LAMBDA",

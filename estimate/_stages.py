@@ -22,10 +22,10 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
 from capture import (
     Session,
@@ -57,10 +57,11 @@ from ._field import SurfaceLightField
 from ._fill import fill_unseen
 from ._gather import check_photos, default_depth_tolerance, depth_images, gather, load_photo
 from ._grid import finest_face_parameters, grid_points
+from ._heldout import _Footprint, heldout_photos, score_heldout
 from ._lambda import select_lambda
 from ._lumisphere import EstimateError, LumisphereBasis
 from ._photograph import PHOTOGRAPH, encode_photograph, photograph_section_bytes
-from ._views import ViewRenderer, psnr_db, to_srgb8
+from ._views import ViewRenderer, to_srgb8
 
 __all__ = ["run_estimate", "run_name"]
 
@@ -555,6 +556,356 @@ def _residual_rms(lumis: DataLumispheres) -> np.ndarray:
     return np.sqrt(sq / np.maximum(3 * counts, 1))
 
 
+@dataclass
+class _Gathered:
+    """The grid points and data lumispheres of a run, gathered or reused: per point the
+    median, sample count and median-only flag; the fitted points' residual samples are
+    in the spill folder, chunk by chunk (``fitted_parts``: their indices)."""
+
+    grid: object
+    tolerance: float
+    medians: np.ndarray
+    counts: np.ndarray
+    diffuse: np.ndarray
+    fitted_parts: list
+    totals: dict | None
+    executor: ChunkExecutor
+    ctx_ref: object
+    cache_state: str
+    started: float
+
+
+def _gather_data(
+    mesh, occluders, used_cameras, photo_paths, basis, spill, key, spacing_px, diffuse_rms,
+    executor_for, run_stack, pending, step, timings,
+) -> _Gathered:  # fmt: skip
+    """Grid points and data lumispheres (Wood et al. 2000, Sec. 4.1), or another run's
+    from the gather cache (``key``; same geometry, photos, cameras, spacing and
+    threshold). The executor it opens is entered on ``run_stack``; a gather to keep for
+    later runs is added to ``pending`` (it goes into place once the run's outputs are
+    written)."""
+    estimate_dir = spill.parent
+    finest = (mesh.vertices[-1], mesh.faces[-1])
+    t0 = time.perf_counter()
+    cached = _gather_cache.load(estimate_dir, key, spill.folder) if key else None
+    if cached is not None:
+        # Another run's grid and data lumispheres (same geometry, photos, cameras,
+        # spacing and threshold): the fit starts from its chunk files.
+        cache_state = "reused"
+        step(1, 4, "grid points and data lumispheres: reused (estimate/.gather/)")
+        grid, tolerance = cached.grid, cached.tolerance
+        medians, counts, diffuse = cached.medians, cached.counts, cached.diffuse
+        fitted_parts, totals = cached.fitted_parts, cached.totals
+        n = grid.num_points
+        executor = executor_for(n)
+        run_stack.enter_context(contextlib.closing(executor))
+        executor.warm_up(__name__)
+        ctx_ref = _ChunkContext(spill.folder, *[None] * 6, basis)
+        if executor.kind != "in-process":
+            ctx_ref = _ChunkContext.write_fit_only(spill.folder, basis)
+        timings["gather_cache_s"] = round(time.perf_counter() - t0, 1)
+    else:
+        # Grid points and data lumispheres, chunk by chunk of base faces.
+        t0 = time.perf_counter()
+        step(0, 4, "grid points")
+        grid = grid_points(mesh, cameras=used_cameras, max_spacing_px=spacing_px)
+        # Workers start (and import) while the depth images are cast.
+        executor = executor_for(grid.num_points)
+        run_stack.enter_context(contextlib.closing(executor))
+        executor.warm_up(__name__)
+        step(1, 4, "depth images")
+        depths = depth_images(used_cameras, [finest, *occluders])
+        tolerance = default_depth_tolerance(grid, used_cameras)
+        timings["grid_s"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        n = grid.num_points
+        m0 = len(mesh.faces[0])
+        chunk_faces = max(1, int(np.ceil(m0 / 32)))
+        ranges = [
+            grid.point_range(first, min(m0, first + chunk_faces))
+            for first in range(0, m0, chunk_faces)
+        ]
+        # Data lumispheres chunk by chunk of base faces, each chunk a task on the
+        # executor: median removal, reflection and the skip test per chunk; only the
+        # fitted points' residual samples are kept, on disk, so memory follows the
+        # chunk, not the grid. Worker processes read the photos and depth images
+        # from files in the spill folder (written once here, photo by photo).
+        if executor.kind == "in-process":
+            pairs = zip(photo_paths, used_cameras, strict=True)
+            photos = [load_photo(path, camera[0]) for path, camera in pairs]
+            ctx_ref = _ChunkContext(
+                spill.folder, grid, used_cameras, photos.__getitem__, depths, tolerance,
+                diffuse_rms, basis,
+            )  # fmt: skip
+            del photos
+        else:
+            t1 = time.perf_counter()
+            ctx_ref = _ChunkContext.write(
+                spill.folder, grid, used_cameras, photo_paths, depths, tolerance,
+                diffuse_rms, basis,
+            )  # fmt: skip
+            timings["share_s"] = round(time.perf_counter() - t1, 1)
+        del depths
+        medians = np.zeros((n, 3), np.float32)
+        diffuse = np.zeros(n, bool)
+        counts = np.zeros(n, np.int64)
+        fitted_parts, totals = [], None
+        tasks = [(c, (ctx_ref, c, p0, p1)) for c, (p0, p1) in enumerate(ranges)]
+        results = executor.map(_gather_chunk, tasks, label="data lumispheres")
+        for (p0, p1), part in zip(ranges, results, strict=True):
+            medians[p0:p1] = part["medians"]
+            counts[p0:p1] = part["counts"]
+            diffuse[p0:p1] = part["diffuse"]
+            fitted_parts.append(p0 + part["local"])
+            s = part["stats"]
+            totals = s if totals is None else {k: totals[k] + s[k] for k in totals}
+            step(p1, n, f"data lumispheres, grid points {p1}/{n}")
+        del part, results
+        if isinstance(ctx_ref, _ChunkContext):  # the photos are no longer needed
+            ctx_ref = _ChunkContext(spill.folder, *[None] * 6, basis)
+        cache_state = "off"
+        if key is not None:
+            gathered = _gather_cache.Gathered(
+                grid, tolerance, medians, counts, diffuse, fitted_parts, totals
+            )
+            tmp = _gather_cache.prepare(estimate_dir, key, spill.folder, gathered)
+            if tmp is not None:
+                pending.append(tmp)
+                cache_state = "stored"
+    return _Gathered(
+        grid, tolerance, medians, counts, diffuse, fitted_parts, totals, executor, ctx_ref,
+        cache_state, t0,
+    )  # fmt: skip
+
+
+def recorded_settings(config: EstimateConfig) -> dict:
+    """The settings a run records (manifest, ``report.json``, the field's file) and is
+    named by (:func:`run_name`): the method's resolved defaults, and the optional ones
+    only when they are not at their default, so older runs keep their names."""
+    lam = config.thin_plate_weight
+    settings = {
+        "method": config.method,
+        "codewords": config.codebook_size,
+        "dim": int(config.dim),
+        "lambda": lam if lam == "auto" else float(lam),
+        "mu": float(config.mu),
+        "subdivision": int(config.subdivision),
+        "holdout": int(config.heldout_every),
+        "geometry": config.geometry,
+        "spacing_px": float(config.spacing_px),
+        "diffuse_rms": float(config.diffuse_rms),
+        "training_size": int(config.training_size),
+        "max_heldout_views": int(config.max_heldout_views),
+    }
+    if config.heldout_shots:
+        settings["heldout_shots"] = list(config.heldout_shots)
+    if config.exclude_within_deg:
+        settings["exclude_within_deg"] = float(config.exclude_within_deg)
+    if not config.fill_holes:
+        settings["fill_holes"] = False
+    if config.geometry == "ground-truth":
+        settings.update(base_faces=int(config.base_faces), levels=int(config.levels))
+    return settings
+
+
+def _scene_and_photos(session, config, cameras, images, shot_indices, cameras_path):
+    """The run's geometry (the subdivision mesh, or the true mesh subdivided here), the
+    occluders, and which photos are held out or left out of the fit.
+
+    Returns
+    -------
+    (SubdivisionMesh, list, (k,) bool, (k,) bool): mesh, occluders, held, excluded
+    """
+    from reconstruct import build_base_mesh, read_subdivision_npz
+
+    check_photos([session.path(p) for p in images], cameras)
+    if config.geometry == "ground-truth":
+        vertices, faces = _read_mesh(session.path(GT_MESH))
+        mesh = build_base_mesh(vertices, faces, base_faces=config.base_faces, levels=config.levels)
+    else:
+        mesh = read_subdivision_npz(session.path(SUBDIV))
+    occluders = scene_occluders(session, config.geometry, mesh.vertices[-1])
+    held, excluded = heldout_photos(
+        cameras, shot_indices, mesh.vertices[-1], config.heldout_every,
+        list(config.heldout_shots) if config.heldout_shots else None,
+        config.exclude_within_deg, cameras_path,
+    )  # fmt: skip
+    used = int(np.sum(~held & ~excluded))
+    if used < 2:
+        raise EstimateError(f"{cameras_path}: too few photos left ({used})")
+    return mesh, occluders, held, excluded
+
+
+@dataclass(frozen=True)
+class _Run:
+    """One estimate run's inputs, read by :func:`run_estimate` before the manifest's
+    check: the settings, its name, the cameras and where they came from."""
+
+    session: Session
+    config: EstimateConfig
+    settings: dict
+    name: str
+    cameras: list
+    images: list
+    shot_indices: list
+    cameras_rel: str
+    step: Callable[[int, int, str], None]
+
+
+def _estimate_run(
+    run: _Run, executor_for: Callable[[int], ChunkExecutor], pending: list
+) -> StageOutput:
+    """The estimate itself: geometry and photos, gather, fit, report, written together."""
+    session, config, settings, name = run.session, run.config, run.settings, run.name
+    cameras, images, shot_indices, cameras_rel = (
+        run.cameras, run.images, run.shot_indices, run.cameras_rel
+    )  # fmt: skip
+    step, out_dir = run.step, f"estimate/{run.name}"
+    method, dim, mu, subdivision = config.method, config.dim, config.mu, config.subdivision
+    codewords, lam = config.codebook_size, config.thin_plate_weight
+    spacing_px, diffuse_rms = config.spacing_px, config.diffuse_rms
+    training_size, max_heldout_views = config.training_size, config.max_heldout_views
+    started = time.perf_counter()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    mesh, occluders, held, excluded = _scene_and_photos(
+        session, config, cameras, images, shot_indices, session.path(cameras_rel)
+    )
+    used = np.flatnonzero(~held & ~excluded)
+    timings["geometry_s"] = round(time.perf_counter() - t0, 1)
+    used_cameras = [cameras[k] for k in used]
+    photo_paths = [session.path(images[k]) for k in used]
+    finest = (mesh.vertices[-1], mesh.faces[-1])
+    basis = LumisphereBasis.build(subdivision)
+    estimate_dir = session.path("estimate")
+    key = None
+    if config.gather_cache:
+        key = _gather_cache.gather_key(
+            code=_code(), mesh=mesh, occluders=occluders, cameras=used_cameras,
+            photo_paths=photo_paths, spacing_px=spacing_px, diffuse_rms=diffuse_rms,
+        )  # fmt: skip
+    # The executor closes first (on an error too): no task writes to a removed spill.
+    with contextlib.ExitStack() as run_stack:
+        spill = run_stack.enter_context(_Spill(estimate_dir))
+        g = _gather_data(
+            mesh, occluders, used_cameras, photo_paths, basis, spill, key, spacing_px,
+            diffuse_rms, executor_for, run_stack, pending, step, timings,
+        )  # fmt: skip
+        grid, tolerance, medians, counts = g.grid, g.tolerance, g.medians, g.counts
+        diffuse, fitted_parts, totals = g.diffuse, g.fitted_parts, g.totals
+        executor, ctx_ref, cache_state, t0 = g.executor, g.ctx_ref, g.cache_state, g.started
+        fitted = np.concatenate(fitted_parts)
+        timings["gather_s"] = round(time.perf_counter() - t0, 1)
+
+        t0 = time.perf_counter()
+        step(2, 4, f"fitting ({method}, {len(fitted)} points)")
+        fit_timings: dict[str, float] = {}
+        fit, lam_used, lam_curve = _fit_chunks(
+            spill,
+            [len(f) for f in fitted_parts],
+            basis,
+            method=method,
+            codewords=codewords,
+            dim=dim,
+            lam=lam,
+            mu=mu,
+            training_size=training_size,
+            executor=executor,
+            ctx_ref=ctx_ref,
+            timings=fit_timings,
+        )
+        del ctx_ref
+        executor_info = executor.describe()
+        executor.broadcast(_forget_worker_cache)
+        executor.close()  # before the report: the workers' memory is free again
+        timings["fit_s"] = round(time.perf_counter() - t0, 1)
+        timings.update(fit_timings)  # the training and the projection, within fit_s
+        field, filled, median_only = _field_of_fit(
+            method, basis, grid, medians, counts, diffuse, fit, settings, config.fill_holes
+        )
+
+    # The report: the stored field rendered at held-out poses.
+    step(3, 4, "report: rendering held-out views")
+    t0 = time.perf_counter()
+    base_of, corner_bary = finest_face_parameters(mesh)
+    renderer = ViewRenderer(finest[0], finest[1], base_of, corner_bary, grid, occluders)
+    held_idx = np.flatnonzero(held)
+    if len(held_idx) > max_heldout_views:
+        pick = np.linspace(0, len(held_idx) - 1, max_heldout_views).round().astype(int)
+        held_idx = held_idx[pick]
+    world = None
+    if session.path("ground_truth/world.json").exists() and session.path("rig.toml").exists():
+        world = _truth_camera(session)
+    footprint = _Footprint(finest[0], finest[1], occluders[0]) if occluders else None
+    score = score_heldout(
+        lambda intrinsics, pose: renderer.render(field, basis, intrinsics, pose),
+        [(shot_indices[k], images[k], *cameras[k]) for k in held_idx],
+        lambda image, intrinsics: to_srgb8(load_photo(session.path(image), intrinsics)),
+        world,
+        footprint,
+    )
+    per_view = score.views
+    timings["report_s"] = round(time.perf_counter() - t0, 1)
+
+    geometry_arrays = _geometry_arrays(mesh, grid)
+    photograph = encode_photograph(field, geometry_arrays)
+    photo_bytes = int(sum(cameras[k][0].width * cameras[k][0].height * 3 for k in used))
+    report = {
+        "schema": 1,
+        "method": method,
+        "settings": settings,
+        "lambda_used": lam_used,
+        "lambda_selection": lam_curve,
+        "num_grid_points": int(grid.num_points),
+        "num_photos_used": int(len(used)),
+        "num_photos_heldout": int(held.sum()),
+        "num_photos_excluded": int(excluded.sum()),
+        "num_heldout_rendered": len(per_view),
+        **score.pooled,
+        **_size_figures(field, geometry_arrays, photograph, basis, photo_bytes),
+        "points": _point_figures(fitted, diffuse, counts, filled, median_only),
+        "samples": int(counts.sum()),
+        "visibility": totals,
+        "depth_tolerance_m": tolerance,
+        "views": per_view,
+        "executor": executor_info,
+        # "reused": the grid and data lumispheres of an earlier run (estimate/.gather/);
+        # "stored": gathered here and kept; "off": --no-gather-cache.
+        "gather_cache": cache_state,
+        "seconds": {**timings, "total_s": round(time.perf_counter() - started, 1)},
+    }
+    # Together: a new slf.npz never sits beside an old report (a full disk).
+    atomic_write_files(
+        [
+            (session.path(f"{out_dir}/slf.npz"), field.encode_npz(geometry_arrays)),
+            (session.path(f"{out_dir}/{PHOTOGRAPH}"), photograph),
+            (session.path(f"{out_dir}/report.json"), _report_bytes(report)),
+        ]
+    )
+    while pending:
+        _gather_cache.commit(pending.pop(), key)
+    summary = {
+        "run": name,
+        "grid_points": report["num_grid_points"],
+        "photos_used": report["num_photos_used"],
+        "heldout": report["num_photos_heldout"],
+        "psnr_heldout_db": report["psnr_heldout_db"],
+        "psnr_truth_db": report["psnr_truth_db"],
+        "coverage_pct": report.get("coverage_pct"),
+        "psnr_union_db": report.get("psnr_union_db"),
+        "bytes_file": report["bytes_file"],
+        "bytes_color": report["bytes_color"],
+        "compression_ratio": report["compression_ratio"],
+        "diffuse_points": report["points"]["diffuse_median_only"],
+        "gather_cache": cache_state,
+        "seconds": report["seconds"]["total_s"],
+    }
+    return StageOutput(
+        outputs=[f"{out_dir}/slf.npz", f"{out_dir}/{PHOTOGRAPH}", f"{out_dir}/report.json"],
+        summary=summary,
+    )
+
+
 def run_estimate(
     session: Session,
     config: EstimateConfig | None = None,
@@ -579,37 +930,9 @@ def run_estimate(
         ``skipped`` when up to date; else the summary of ``estimate/<run>/report.json``.
     """
     config = EstimateConfig() if config is None else config
-    method, dim, mu, subdivision = config.method, config.dim, config.mu, config.subdivision
-    codewords, lam = config.codebook_size, config.thin_plate_weight
-    holdout, geometry, spacing_px = config.heldout_every, config.geometry, config.spacing_px
-    base_faces, levels, diffuse_rms = config.base_faces, config.levels, config.diffuse_rms
-    training_size, max_heldout_views = config.training_size, config.max_heldout_views
-    heldout_shots, exclude_within_deg = config.heldout_shots, config.exclude_within_deg
-    fill_holes, gather_cache = config.fill_holes, config.gather_cache
-    workers, scheduler = config.workers, config.scheduler
-    heldout_shots = list(heldout_shots) if heldout_shots else None
-    settings = {
-        "method": method,
-        "codewords": int(codewords),
-        "dim": int(dim),
-        "lambda": lam if lam == "auto" else float(lam),
-        "mu": float(mu),
-        "subdivision": int(subdivision),
-        "holdout": int(holdout),
-        "geometry": geometry,
-        "spacing_px": float(spacing_px),
-        "diffuse_rms": float(diffuse_rms),
-        "training_size": int(training_size),
-        "max_heldout_views": int(max_heldout_views),
-    }
-    if heldout_shots:
-        settings["heldout_shots"] = heldout_shots
-    if exclude_within_deg:
-        settings["exclude_within_deg"] = float(exclude_within_deg)
-    if not fill_holes:
-        settings["fill_holes"] = False
+    geometry, workers, scheduler = config.geometry, config.workers, config.scheduler
+    settings = recorded_settings(config)
     if geometry == "ground-truth":
-        settings.update(base_faces=int(base_faces), levels=int(levels))
         inputs = [GT_CAMERAS, GT_MESH]
         if session.path(GT_PLATFORM).exists():
             inputs.append(GT_PLATFORM)
@@ -628,8 +951,7 @@ def run_estimate(
             raise EstimateError(f"{session.path(rel)}: not found {hint}")
     cameras, images, shot_indices, _ = read_cameras(session, cameras_rel)
     inputs += sorted(set(images))
-    name = run_name(method, settings)
-    out_dir = f"estimate/{name}"
+    name = run_name(config.method, settings)
 
     def step(k, total, text):
         if progress is not None:
@@ -652,324 +974,79 @@ def run_estimate(
             # are written: a run that fails adds nothing to the session.
             pending: list = []
             try:
-                return estimate_body(executor_for, pending)
+                run = _Run(session, config, settings, name, cameras, images, shot_indices,
+                           cameras_rel, step)  # fmt: skip
+                return _estimate_run(run, executor_for, pending)
             finally:
                 for tmp in pending:
                     _gather_cache.discard(tmp, session.path("estimate"))
 
-    def estimate_body(executor_for: Callable[[int], ChunkExecutor], pending: list) -> StageOutput:
-        from reconstruct import build_base_mesh, read_subdivision_npz
-
-        started = time.perf_counter()
-        timings: dict[str, float] = {}
-        t0 = time.perf_counter()
-        check_photos([session.path(p) for p in images], cameras)
-        if geometry == "ground-truth":
-            vertices, faces = _read_mesh(session.path(GT_MESH))
-            mesh = build_base_mesh(vertices, faces, base_faces=base_faces, levels=levels)
-        else:
-            mesh = read_subdivision_npz(session.path(SUBDIV))
-        occluders = scene_occluders(session, geometry, mesh.vertices[-1])
-        timings["geometry_s"] = round(time.perf_counter() - t0, 1)
-        held, excluded = _heldout_photos(
-            cameras,
-            shot_indices,
-            mesh.vertices[-1],
-            holdout,
-            heldout_shots,
-            exclude_within_deg,
-            session.path(cameras_rel),
-        )
-        used = np.flatnonzero(~held & ~excluded)
-        if len(used) < 2:
-            raise EstimateError(f"{session.path(cameras_rel)}: too few photos left ({len(used)})")
-        used_cameras = [cameras[k] for k in used]
-        photo_paths = [session.path(images[k]) for k in used]
-        finest = (mesh.vertices[-1], mesh.faces[-1])
-        basis = LumisphereBasis.build(subdivision)
-        estimate_dir = session.path("estimate")
-        key = None
-        if gather_cache:
-            key = _gather_cache.gather_key(
-                code=_code(), mesh=mesh, occluders=occluders, cameras=used_cameras,
-                photo_paths=photo_paths, spacing_px=spacing_px, diffuse_rms=diffuse_rms,
-            )  # fmt: skip
-        # The executor closes first (on an error too): no task writes to a removed spill.
-        with contextlib.ExitStack() as run_stack:
-            spill = run_stack.enter_context(_Spill(estimate_dir))
-            t0 = time.perf_counter()
-            cached = _gather_cache.load(estimate_dir, key, spill.folder) if key else None
-            if cached is not None:
-                # Another run's grid and data lumispheres (same geometry, photos, cameras,
-                # spacing and threshold): the fit starts from its chunk files.
-                cache_state = "reused"
-                step(1, 4, "grid points and data lumispheres: reused (estimate/.gather/)")
-                grid, tolerance = cached.grid, cached.tolerance
-                medians, counts, diffuse = cached.medians, cached.counts, cached.diffuse
-                fitted_parts, totals = cached.fitted_parts, cached.totals
-                n = grid.num_points
-                executor = executor_for(n)
-                run_stack.enter_context(contextlib.closing(executor))
-                executor.warm_up(__name__)
-                ctx_ref = _ChunkContext(spill.folder, *[None] * 6, basis)
-                if executor.kind != "in-process":
-                    ctx_ref = _ChunkContext.write_fit_only(spill.folder, basis)
-                timings["gather_cache_s"] = round(time.perf_counter() - t0, 1)
-            else:
-                # Grid points and data lumispheres, chunk by chunk of base faces.
-                t0 = time.perf_counter()
-                step(0, 4, "grid points")
-                grid = grid_points(mesh, cameras=used_cameras, max_spacing_px=spacing_px)
-                # Workers start (and import) while the depth images are cast.
-                executor = executor_for(grid.num_points)
-                run_stack.enter_context(contextlib.closing(executor))
-                executor.warm_up(__name__)
-                step(1, 4, "depth images")
-                depths = depth_images(used_cameras, [finest, *occluders])
-                tolerance = default_depth_tolerance(grid, used_cameras)
-                timings["grid_s"] = round(time.perf_counter() - t0, 1)
-                t0 = time.perf_counter()
-                n = grid.num_points
-                m0 = len(mesh.faces[0])
-                chunk_faces = max(1, int(np.ceil(m0 / 32)))
-                ranges = [
-                    grid.point_range(first, min(m0, first + chunk_faces))
-                    for first in range(0, m0, chunk_faces)
-                ]
-                # Data lumispheres chunk by chunk of base faces, each chunk a task on the
-                # executor: median removal, reflection and the skip test per chunk; only the
-                # fitted points' residual samples are kept, on disk, so memory follows the
-                # chunk, not the grid. Worker processes read the photos and depth images
-                # from files in the spill folder (written once here, photo by photo).
-                if executor.kind == "in-process":
-                    pairs = zip(photo_paths, used_cameras, strict=True)
-                    photos = [load_photo(path, camera[0]) for path, camera in pairs]
-                    ctx_ref = _ChunkContext(
-                        spill.folder, grid, used_cameras, photos.__getitem__, depths, tolerance,
-                        diffuse_rms, basis,
-                    )  # fmt: skip
-                    del photos
-                else:
-                    t1 = time.perf_counter()
-                    ctx_ref = _ChunkContext.write(
-                        spill.folder, grid, used_cameras, photo_paths, depths, tolerance,
-                        diffuse_rms, basis,
-                    )  # fmt: skip
-                    timings["share_s"] = round(time.perf_counter() - t1, 1)
-                del depths
-                medians = np.zeros((n, 3), np.float32)
-                diffuse = np.zeros(n, bool)
-                counts = np.zeros(n, np.int64)
-                fitted_parts, totals = [], None
-                tasks = [(c, (ctx_ref, c, p0, p1)) for c, (p0, p1) in enumerate(ranges)]
-                results = executor.map(_gather_chunk, tasks, label="data lumispheres")
-                for (p0, p1), part in zip(ranges, results, strict=True):
-                    medians[p0:p1] = part["medians"]
-                    counts[p0:p1] = part["counts"]
-                    diffuse[p0:p1] = part["diffuse"]
-                    fitted_parts.append(p0 + part["local"])
-                    s = part["stats"]
-                    totals = s if totals is None else {k: totals[k] + s[k] for k in totals}
-                    step(p1, n, f"data lumispheres, grid points {p1}/{n}")
-                del part, results
-                if isinstance(ctx_ref, _ChunkContext):  # the photos are no longer needed
-                    ctx_ref = _ChunkContext(spill.folder, *[None] * 6, basis)
-                cache_state = "off"
-                if key is not None:
-                    gathered = _gather_cache.Gathered(
-                        grid, tolerance, medians, counts, diffuse, fitted_parts, totals
-                    )
-                    tmp = _gather_cache.prepare(estimate_dir, key, spill.folder, gathered)
-                    if tmp is not None:
-                        pending.append(tmp)
-                        cache_state = "stored"
-            fitted = np.concatenate(fitted_parts)
-            timings["gather_s"] = round(time.perf_counter() - t0, 1)
-
-            t0 = time.perf_counter()
-            step(2, 4, f"fitting ({method}, {len(fitted)} points)")
-            fit_timings: dict[str, float] = {}
-            fit, lam_used, lam_curve = _fit_chunks(
-                spill,
-                [len(f) for f in fitted_parts],
-                basis,
-                method=method,
-                codewords=codewords,
-                dim=dim,
-                lam=lam,
-                mu=mu,
-                training_size=training_size,
-                executor=executor,
-                ctx_ref=ctx_ref,
-                timings=fit_timings,
-            )
-            del ctx_ref
-            executor_info = executor.describe()
-            executor.broadcast(_forget_worker_cache)
-            executor.close()  # before the report: the workers' memory is free again
-            timings["fit_s"] = round(time.perf_counter() - t0, 1)
-            timings.update(fit_timings)  # the training and the projection, within fit_s
-            filled = 0
-            median_only = diffuse | (counts == 0)
-            if fill_holes:
-                names = [
-                    k for k in ("values", "indices", "coefficients", "assignments") if k in fit
-                ]
-                holes = fill_unseen(
-                    grid.positions, counts > 0, medians, ~median_only,
-                    {k: fit[k] for k in names},
-                )  # fmt: skip
-                medians, median_only, filled = holes.medians, ~holes.active, holes.filled
-                fit.update(holes.per_point)
-            field = SurfaceLightField.from_fit(
-                method, basis, grid.normals, medians, median_only, fit, settings
-            )
-
-        # The report: the stored field rendered at held-out poses.
-        step(3, 4, "report: rendering held-out views")
-        t0 = time.perf_counter()
-        base_of, corner_bary = finest_face_parameters(mesh)
-        renderer = ViewRenderer(finest[0], finest[1], base_of, corner_bary, grid, occluders)
-        held_idx = np.flatnonzero(held)
-        if len(held_idx) > max_heldout_views:
-            pick = np.linspace(0, len(held_idx) - 1, max_heldout_views).round().astype(int)
-            held_idx = held_idx[pick]
-        world = None
-        if session.path("ground_truth/world.json").exists() and session.path("rig.toml").exists():
-            world = _truth_camera(session)
-        per_view, sq_photo, sq_truth, num_px, num_px_truth = [], 0.0, 0.0, 0, 0
-        outline = _OutlineScore()
-        footprint = _Footprint(finest[0], finest[1], occluders[0]) if occluders else None
-        for k in held_idx:
-            intrinsics, world_from_cam = cameras[k]
-            view = renderer.render(field, basis, intrinsics, world_from_cam)
-            photo8 = to_srgb8(load_photo(session.path(images[k]), intrinsics))
-            rendered8 = to_srgb8(view.linear)
-            mask = interior_mask(view.object_mask)
-            psnr, rms8 = psnr_db(rendered8, photo8, mask)
-            entry = {
-                "shot": shot_indices[k],
-                "image": images[k],
-                "pixels": int(mask.sum()),
-                "psnr_db": round(psnr, 3),
-                "rms": round(rms8, 3),
-            }
-            sq_photo += rms8**2 * mask.sum()
-            entry.update(
-                outline.add(
-                    "photo", view, rendered8, photo8, _photo_object(photo8, view, footprint)
-                )
-            )
-            if world is not None:
-                truth8, truth_mask = world(shot_indices[k], intrinsics)
-                entry.update(outline.add("truth", view, rendered8, photo8, truth_mask))
-                both = mask & truth_mask
-                psnr_t, _ = psnr_db(rendered8, truth8, both)
-                entry["psnr_truth_db"] = round(psnr_t, 3)
-                d = rendered8[both].astype(np.float64) - truth8[both].astype(np.float64)
-                sq_truth += float(np.sum(d**2)) / 3.0
-                num_px_truth += int(both.sum())
-            num_px += int(mask.sum())
-            per_view.append(entry)
-        timings["report_s"] = round(time.perf_counter() - t0, 1)
-
-        def psnr_of(mse):
-            return None if not num_px else round(10 * np.log10(255.0**2 / max(mse, 1e-12)), 3)
-
-        values_per_point = len(basis.directions) * 3
-        geometry_arrays = _geometry_arrays(mesh, grid)
-        bytes_color = field.color_bytes()
-        bytes_geometry = int(sum(a.nbytes for a in geometry_arrays.values()) + field.normals.nbytes)
-        bytes_faired = int(grid.num_points * values_per_point)
-        photograph = encode_photograph(field, geometry_arrays)
-        coded = photograph_section_bytes(photograph)
-        bytes_photos = int(sum(cameras[k][0].width * cameras[k][0].height * 3 for k in used))
-        report = {
-            "schema": 1,
-            "method": method,
-            "settings": settings,
-            "lambda_used": lam_used,
-            "lambda_selection": lam_curve,
-            "num_grid_points": int(grid.num_points),
-            "num_photos_used": int(len(used)),
-            "num_photos_heldout": int(held.sum()),
-            "num_photos_excluded": int(excluded.sum()),
-            "num_heldout_rendered": len(per_view),
-            "psnr_heldout_db": psnr_of(sq_photo / num_px) if num_px else None,
-            "rms_heldout": round(float(np.sqrt(sq_photo / num_px)), 3) if num_px else None,
-            "psnr_truth_db": psnr_of(sq_truth / num_px_truth) if num_px_truth else None,
-            # Over the photos' object (backdrop, less the platform) and, on simulated
-            # sessions, the true outline: a missing part of the object counts as error.
-            **outline.pooled(),
-            # The deliverable (estimate._photograph): its bytes on disk, split as coded,
-            # and against the 8-bit RGB photos the estimate used.
-            "file": PHOTOGRAPH,
-            "bytes_file": len(photograph),
-            "bytes_geometry": coded["geometry"],
-            "bytes_color": coded["color"],
-            "ratio_to_photos": round(bytes_photos / len(photograph), 1),
-            # The paper's measure (Wood et al. 2000, Sec. 4.7): the colour arrays as
-            # stored before entropy coding (slf.npz), against the faired field.
-            "bytes_color_arrays": bytes_color,
-            "bytes_geometry_arrays": bytes_geometry,
-            "bytes_faired": bytes_faired,
-            "compression_ratio": round(bytes_faired / bytes_color, 2),
-            "points": {
-                "fitted": int(len(fitted)),
-                "diffuse_median_only": int(np.sum(diffuse & (counts > 0))),
-                "unseen": int(np.sum(counts == 0)),
-                # Unseen points given a diffused median and their nearest seen point's
-                # view-dependent part (0 with --no-fill).
-                "filled": int(filled),
-                "filled_view_dependent": int(np.count_nonzero(~median_only & (counts == 0))),
-                # Median-only points skip the fit and the projection (the time saved
-                # shows in fit_s) and store 3 bytes and a bit (the bytes saved show in
-                # bytes_color_arrays).
-            },
-            "samples": int(counts.sum()),
-            "visibility": totals,
-            "depth_tolerance_m": tolerance,
-            "views": per_view,
-            "executor": executor_info,
-            # "reused": the grid and data lumispheres of an earlier run (estimate/.gather/);
-            # "stored": gathered here and kept; "off": --no-gather-cache.
-            "gather_cache": cache_state,
-            "seconds": {**timings, "total_s": round(time.perf_counter() - started, 1)},
-        }
-        # Together: a new slf.npz never sits beside an old report (a full disk).
-        atomic_write_files(
-            [
-                (session.path(f"{out_dir}/slf.npz"), field.encode_npz(geometry_arrays)),
-                (session.path(f"{out_dir}/{PHOTOGRAPH}"), photograph),
-                (session.path(f"{out_dir}/report.json"), _report_bytes(report)),
-            ]
-        )
-        while pending:
-            _gather_cache.commit(pending.pop(), key)
-        summary = {
-            "run": name,
-            "grid_points": report["num_grid_points"],
-            "photos_used": report["num_photos_used"],
-            "heldout": report["num_photos_heldout"],
-            "psnr_heldout_db": report["psnr_heldout_db"],
-            "psnr_truth_db": report["psnr_truth_db"],
-            "coverage_pct": report.get("coverage_pct"),
-            "psnr_union_db": report.get("psnr_union_db"),
-            "bytes_file": report["bytes_file"],
-            "bytes_color": report["bytes_color"],
-            "compression_ratio": report["compression_ratio"],
-            "diffuse_points": report["points"]["diffuse_median_only"],
-            "gather_cache": cache_state,
-            "seconds": report["seconds"]["total_s"],
-        }
-        return StageOutput(
-            outputs=[f"{out_dir}/slf.npz", f"{out_dir}/{PHOTOGRAPH}", f"{out_dir}/report.json"],
-            summary=summary,
-        )
-
     return run_stage(
         session, f"estimate:{name}", settings, inputs, body, force=force, code_version=_code()
     )
+
+
+def _field_of_fit(method, basis, grid, medians, counts, diffuse, fit, settings, fill_holes):
+    """The light field from the fit's per-point arrays; unseen grid points filled
+    (``estimate._fill``) unless ``fill_holes`` is False.
+
+    Returns
+    -------
+    (SurfaceLightField, int, (n,) bool): the field, the points filled, the median-only
+    points
+    """
+    filled = 0
+    median_only = diffuse | (counts == 0)
+    if fill_holes:
+        names = [k for k in ("values", "indices", "coefficients", "assignments") if k in fit]
+        holes = fill_unseen(
+            grid.positions, counts > 0, medians, ~median_only, {k: fit[k] for k in names}
+        )
+        medians, median_only, filled = holes.medians, ~holes.active, holes.filled
+        fit.update(holes.per_point)
+    field = SurfaceLightField.from_fit(
+        method, basis, grid.normals, medians, median_only, fit, settings
+    )
+    return field, filled, median_only
+
+
+def _size_figures(field, geometry_arrays, photograph: bytes, basis, photo_bytes: int) -> dict:
+    """The report's sizes: the deliverable (``estimate._photograph``) as coded, against
+    the 8-bit RGB photos the estimate used; and the paper's measure (Wood et al. 2000,
+    Sec. 4.7), the colour arrays as stored before entropy coding (``slf.npz``) against
+    the faired field."""
+    coded = photograph_section_bytes(photograph)
+    bytes_color = field.color_bytes()
+    bytes_faired = int(field.num_points * len(basis.directions) * 3)
+    return {
+        "file": PHOTOGRAPH,
+        "bytes_file": len(photograph),
+        "bytes_geometry": coded["geometry"],
+        "bytes_color": coded["color"],
+        "ratio_to_photos": round(photo_bytes / len(photograph), 1),
+        "bytes_color_arrays": bytes_color,
+        "bytes_geometry_arrays": int(
+            sum(a.nbytes for a in geometry_arrays.values()) + field.normals.nbytes
+        ),
+        "bytes_faired": bytes_faired,
+        "compression_ratio": round(bytes_faired / bytes_color, 2),
+    }
+
+
+def _point_figures(fitted, diffuse, counts, filled: int, median_only) -> dict:
+    """The report's count of grid points by what they store."""
+    return {
+        "fitted": int(len(fitted)),
+        "diffuse_median_only": int(np.sum(diffuse & (counts > 0))),
+        "unseen": int(np.sum(counts == 0)),
+        # Unseen points given a diffused median and their nearest seen point's
+        # view-dependent part (0 with fill_holes off).
+        "filled": int(filled),
+        "filled_view_dependent": int(np.count_nonzero(~median_only & (counts == 0))),
+        # Median-only points skip the fit and the projection (the time saved shows in
+        # fit_s) and store 3 bytes and a bit (the bytes saved show in
+        # bytes_color_arrays).
+    }
 
 
 def _report_bytes(report: dict) -> bytes:
@@ -987,155 +1064,6 @@ def _report_bytes(report: dict) -> bytes:
 
     plain = json.loads(json.dumps(report, default=lambda o: o.tolist()))  # NaN kept
     return (json.dumps(finite(plain), indent=2, allow_nan=False) + "\n").encode()
-
-
-def _heldout_photos(
-    cameras, shot_indices, surface_points, holdout, heldout_shots, exclude_within_deg, path
-) -> tuple[np.ndarray, np.ndarray]:
-    """Which photos are held out, and which are left out of the estimate for being
-    within ``exclude_within_deg`` of a held-out one (seen from the object's centre).
-
-    Returns
-    -------
-    held, excluded : (num_photos,) bool each, disjoint
-    """
-    num = len(cameras)
-    if heldout_shots:
-        index = {int(s): k for k, s in enumerate(shot_indices)}
-        missing = [s for s in heldout_shots if s not in index]
-        if missing:
-            raise EstimateError(
-                f"--heldout-shots: shots {missing} are not usable photos of {path} "
-                f"(usable shots: {min(index)}..{max(index)}, {len(index)} in all)"
-            )
-        held = np.zeros(num, bool)
-        held[[index[s] for s in heldout_shots]] = True
-    else:
-        held = np.zeros(num, bool) if holdout == 0 else (np.arange(num) % holdout == 0)
-    excluded = np.zeros(num, bool)
-    if exclude_within_deg > 0:
-        centre = 0.5 * (surface_points.min(axis=0) + surface_points.max(axis=0))
-        dirs = np.stack([w[:3, 3] for _, w in cameras]) - centre
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        cos_limit = np.cos(np.radians(exclude_within_deg))
-        excluded = np.any(dirs @ dirs[held].T > cos_limit, axis=1) & ~held
-    return held, excluded
-
-
-# A photo's pixel at or below this grey level is backdrop (the simulated rigs' is 0;
-# reconstruct._contours.ContourOptions.background_level for the outline fitting).
-BACKGROUND_LEVEL = 0
-MIN_BACKGROUND = 0.05
-
-
-def _photo_object(photo8: np.ndarray, view, footprint=None) -> np.ndarray | None:
-    """The object's pixels in a photo (h, w) bool: brighter than the backdrop, less the
-    platform where the rendered occluders put it, except where they put it under the
-    object's base (``footprint``): a part of the object the mesh lacks shows the platform
-    there, which no camera above the platform can see. None when the photo has too
-    little backdrop to tell (a lit background)."""
-    lit = photo8.max(axis=2) > BACKGROUND_LEVEL
-    if np.mean(~lit) < MIN_BACKGROUND:
-        return None
-    if view.occluder_mask is not None:
-        platform = view.occluder_mask.copy()
-        if footprint is not None and view.occluder_points is not None:
-            platform[platform] = ~footprint.under(view.occluder_points)
-        lit &= ~platform
-    return lit
-
-
-class _Footprint:
-    """Where the object stands over the platform: the platform points inside the mesh's
-    solid, by the parity of a vertical ray's crossings of the mesh.
-
-    A ray up from a platform point (lifted by ``lift`` of the object's size) crosses the
-    mesh an odd number of times when the point lies under the object: under a base the
-    mesh lacks, it crosses only the top. Under an overhang (a torus's outer rim) it
-    crosses twice and through an opening (the torus's hole) never: that platform is in
-    sight of the cameras and stays platform. (A convex hull of the object's lowest
-    part, used before, took the torus's hole for object: 82 % coverage on the true
-    geometry of the simulated turntable.)
-
-    Parameters
-    ----------
-    vertices : (n, 3) the object's mesh, world frame
-    faces : (m, 3) int
-    platform : ((v, 3), (f, 3)) the platform occluder (its top is a plane)
-    """
-
-    def __init__(self, vertices, faces, platform, lift: float = 0.005):
-        import open3d as o3d  # as the view renderer: its ray casting
-
-        self._tensor = o3d.core.Tensor
-        points = np.asarray(platform[0], np.float64)
-        origin = points.mean(axis=0)
-        normal = np.linalg.svd(points - origin, full_matrices=False)[2][2]
-        v = np.asarray(vertices, np.float64)
-        if np.median((v - origin) @ normal) < 0:
-            normal = -normal
-        self.up = normal
-        self.lift = lift * float(np.linalg.norm(np.ptp(v, axis=0)))
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(
-            o3d.core.Tensor(v.astype(np.float32)),
-            o3d.core.Tensor(np.asarray(faces).astype(np.uint32)),
-        )
-
-    def under(self, points: np.ndarray) -> np.ndarray:
-        """(k,) bool: platform points (k, 3) under the object."""
-        points = np.asarray(points, np.float64).reshape(-1, 3)
-        if len(points) == 0:
-            return np.zeros(0, bool)
-        rays = np.hstack([points + self.lift * self.up, np.broadcast_to(self.up, points.shape)])
-        counts = self.scene.count_intersections(self._tensor(rays.astype(np.float32)))
-        return counts.numpy() % 2 == 1
-
-
-class _OutlineScore:
-    """Coverage (the reference object pixels the render draws) and PSNR against the photo
-    over the union of the reference and rendered object, both eroded by one pixel (a
-    pixel at the outline mixes object and backdrop); per view and pooled, for each kind
-    of reference ("photo": from the backdrop; "truth": the simulator's outline)."""
-
-    NAMES = {"photo": ("coverage_pct", "psnr_union_db"),
-             "truth": ("coverage_true_outline_pct", "psnr_union_true_outline_db")}  # fmt: skip
-
-    def __init__(self):
-        self.sums = {k: [0, 0, 0.0, 0] for k in self.NAMES}  # covered, reference, sq, union
-
-    def add(self, kind, view, rendered8, photo8, reference) -> dict:
-        if reference is None:
-            return {}
-        drawn = view.object_mask
-        union = interior_mask(drawn | reference)
-        covered, total = int(np.sum(drawn & reference)), int(reference.sum())
-        d = rendered8[union].astype(np.float64) - photo8[union].astype(np.float64)
-        sq, n = float(np.sum(d**2)) / 3.0, int(union.sum())
-        acc = self.sums[kind]
-        for i, value in enumerate((covered, total, sq, n)):
-            acc[i] += value
-        return self._figures(kind, covered, total, sq, n)
-
-    def _figures(self, kind, covered, total, sq, n) -> dict:
-        cov, psnr = self.NAMES[kind]
-        return {
-            cov: round(100.0 * covered / total, 2) if total else None,
-            psnr: round(float(10 * np.log10(255.0**2 / max(sq / n, 1e-12))), 3) if n else None,
-        }
-
-    def pooled(self) -> dict:
-        out = {}
-        for kind, acc in self.sums.items():
-            if acc[1] or acc[3]:
-                out.update(self._figures(kind, *acc))
-        return out
-
-
-def interior_mask(mask: np.ndarray) -> np.ndarray:
-    """Object pixels whose 8 neighbours are object pixels too: silhouette pixels of a
-    photo mix object and background, a pixel-centre render cannot match them."""
-    return ndimage.binary_erosion(mask, structure=np.ones((3, 3), bool), border_value=1)
 
 
 def _truth_camera(session: Session):

@@ -26,26 +26,38 @@ not listed (`--holdout`, `--no-mesh`, `--features`, `--no-fill`, `--keep-median`
 """
 
 
+# Command -> the section it goes in, in the order a session runs them.
+SECTIONS = {
+    "slf-capture": "Capture, import, calibrate",
+    "slf-reconstruct": "Geometry",
+    "slf-estimate": "Appearance",
+    "slf-render": "Rendering and editing",
+    "slf-view": "The viewer",
+}
+
+
+def command_parsers() -> dict:
+    """Each installed ``slf-*`` command's parser, found through its entry point (the
+    module that defines the command also builds its parser, as ``parser()``)."""
+    import importlib
+    from importlib.metadata import entry_points
+
+    found = {ep.name: ep.module for ep in entry_points(group="console_scripts")}
+    missing = [name for name in SECTIONS if name not in found]
+    if missing:
+        raise RuntimeError(f"commands not installed: {missing} (run make setup)")
+    return {name: importlib.import_module(found[name]).parser() for name in SECTIONS}
+
+
 def commands_markdown() -> str:
     """The whole page."""
-    from capture._cli import parser as capture_parser
     from capture.command import parser_markdown
     from estimate import PRESETS
-    from estimate._cli import parser as estimate_parser
-    from reconstruct._cli import parser as reconstruct_parser
-    from render._cli import parser as render_parser
-    from render._viewer import parser as view_parser
 
     parts = [HEADER]
-    for title, build in (
-        ("Capture, import, calibrate", capture_parser),
-        ("Geometry", reconstruct_parser),
-        ("Appearance", estimate_parser),
-        ("Rendering and editing", render_parser),
-        ("The viewer", view_parser),
-    ):
-        parts += [f"## {title}", "", parser_markdown(build())]
-        if build is estimate_parser:
+    for name, parser in command_parsers().items():
+        parts += [f"## {SECTIONS[name]}", "", parser_markdown(parser)]
+        if name == "slf-estimate":
             parts += [_presets(PRESETS)]
     return "\n".join(parts).rstrip() + "\n"
 

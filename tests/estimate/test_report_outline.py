@@ -8,7 +8,7 @@ import json
 import numpy as np
 import open3d as o3d
 
-from estimate._stages import _OutlineScore, _photo_object
+from estimate._heldout import _OutlineScore, _photo_object
 from estimate._views import View
 
 
@@ -66,7 +66,7 @@ def test_platform_under_the_objects_base_counts_as_object():
     """Where the mesh lacks its lower part, the render shows the platform under the
     object's base: no camera above the platform sees it there, so it is a missed part of
     the object, not platform."""
-    from estimate._stages import _Footprint
+    from estimate._heldout import _Footprint
 
     angles = np.linspace(0, 2 * np.pi, 32, endpoint=False)
     disc = np.vstack([[0, 0, 0], np.stack([np.cos(angles), np.sin(angles), 0 * angles], 1)])
@@ -97,7 +97,7 @@ def test_platform_under_the_objects_base_counts_as_object():
 def test_platform_seen_through_an_opening_or_under_an_overhang_stays_platform():
     """A torus on the platform: under its tube is object; its hole and the ground under
     its outer overhang are in the cameras' sight and stay platform."""
-    from estimate._stages import _Footprint
+    from estimate._heldout import _Footprint
 
     torus = o3d.geometry.TriangleMesh.create_torus(
         torus_radius=0.1, tube_radius=0.04, radial_resolution=60, tubular_resolution=30

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimate import DEFAULT_DIFFUSE_RMS, DEFAULT_LAMBDA, EstimateError
-from estimate._stages import _heldout_photos, run_name
+from estimate import DEFAULT_DIFFUSE_RMS, DEFAULT_LAMBDA, EstimateError, heldout_photos
+from estimate._stages import run_name
 
 
 def _ring(num=36, radius=0.5):
@@ -21,19 +21,19 @@ def _ring(num=36, radius=0.5):
 
 
 def test_every_kth_photo_is_held_out_and_none_excluded_by_default():
-    held, excluded = _heldout_photos(_ring(), list(range(36)), np.zeros((2, 3)), 8, None, 0.0, "x")
+    held, excluded = heldout_photos(_ring(), list(range(36)), np.zeros((2, 3)), 8, None, 0.0, "x")
     assert list(np.flatnonzero(held)) == [0, 8, 16, 24, 32] and not excluded.any()
 
 
 def test_the_cone_leaves_out_exactly_the_photos_within_it():
     cameras, shots = _ring(), list(range(100, 136))
     object_points = np.array([[-0.05, -0.05, -0.05], [0.05, 0.05, 0.05]])  # centred at 0
-    held, excluded = _heldout_photos(cameras, shots, object_points, 0, [118], 25.0, "x")
+    held, excluded = heldout_photos(cameras, shots, object_points, 0, [118], 25.0, "x")
     assert list(np.flatnonzero(held)) == [18]
     # 10 and 20 degrees away on both sides; 30 degrees is outside the cone.
     assert list(np.flatnonzero(excluded)) == [16, 17, 19, 20]
-    with pytest.raises(EstimateError, match=r"--heldout-shots: shots \[7\] are not usable"):
-        _heldout_photos(cameras, shots, object_points, 0, [7], 0.0, "cameras.json")
+    with pytest.raises(EstimateError, match=r"heldout_shots: shots \[7\] are not usable"):
+        heldout_photos(cameras, shots, object_points, 0, [7], 0.0, "cameras.json")
 
 
 def test_run_names_differ_whenever_the_true_base_mesh_does():

@@ -129,7 +129,7 @@ def test_fig4_cone_of_photos_left_out_around_a_held_out_view(session):
     assert kept.summary["photos_used"] == 23
     # Fewer nearby photos: the held-out view is predicted worse.
     assert cone.summary["psnr_truth_db"] < kept.summary["psnr_truth_db"]
-    with pytest.raises(EstimateError, match=r"--heldout-shots: shots \[99\] are not usable"):
+    with pytest.raises(EstimateError, match=r"heldout_shots: shots \[99\] are not usable"):
         _estimate(session, "pfa", heldout_shots=[99])
 
 
