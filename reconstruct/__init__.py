@@ -21,6 +21,7 @@ from ._scans import (
     sight_directions,
     smooth_ranges,
 )
+from ._solve import CamerasSolution, solve_cameras
 from ._stages import (
     BASE,
     MERGED,
@@ -33,6 +34,8 @@ from ._stages import (
 )
 
 __all__ = [
+    "CamerasSolution",
+    "solve_cameras",
     "BasemeshConfig",
     "CamerasConfig",
     "MergeConfig",

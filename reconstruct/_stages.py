@@ -28,6 +28,7 @@ from ._merge import merge_scans
 from ._mesh import base_mesh_quality, build_base_mesh, clean_mesh, encode_subdivision_npz
 from ._register import RegistrationOptions, register_scans
 from ._scans import load_scans, smooth_ranges
+from ._solve import solve_cameras, weak_turns
 
 __all__ = ["BASE", "MERGED", "REGISTRATION", "SUBDIV", "run_basemesh", "run_merge", "run_register"]
 
@@ -449,13 +450,6 @@ def _shot_entry(record: dict, k: int, result, **extra: float) -> dict:
     return entry
 
 
-# A turn of the whole camera set against the mesh pinned worse than this (1 sigma) is
-# reported: the issue's rotation target is 0.05 degrees; the simulated gantry's is
-# pinned to 0.02-0.045, the turntable's torus (symmetric about its axis, few features)
-# to 1.8 about its axis and 0.14-0.34 about the others.
-WEAK_TURN_DEG = 0.1
-
-
 def _sigmas(result, k: int) -> dict:
     """Rig mode: the shot's formal rotation and centre standard deviations (null for a
     failed shot, which has no pose to qualify)."""
@@ -474,21 +468,34 @@ def _median_sigma(result, ok: list) -> float | None:
     return round(float(np.median(u.rotation_sigma_deg[ok])), 4)
 
 
-def _weak_turns(u) -> list[str]:
-    """One message per axis of the camera set's common turn pinned worse than
-    ``WEAK_TURN_DEG``, the worst first."""
-    out = []
-    order = np.argsort(-u.turn_sigma_deg, kind="stable")
-    for sigma, axis in zip(u.turn_sigma_deg[order], u.turn_axes_world[order], strict=True):
-        if sigma > WEAK_TURN_DEG:
-            shown = f"{sigma:.3g}" if sigma < 180 else "more than 180"
-            out.append(
-                f"the cameras' common turn about the mesh-frame axis "
-                f"({axis[0]:+.3f}, {axis[1]:+.3f}, {axis[2]:+.3f}) is pinned to {shown} degrees "
-                f"(1 sigma; limit {WEAK_TURN_DEG}): the object's shape and texture hardly fix it "
-                "(an object symmetric about that axis, or too few features on it)"
-            )
-    return out
+def _photos_only_output(session, records, intrinsics, solved, timings, started) -> StageOutput:
+    """``cameras.json`` and the summary of a bundle adjustment without a mesh."""
+    result, tracks, n = solved.result, solved.tracks, len(records)
+    document = {
+        "schema": 1,
+        "mode": "photos-only",
+        "intrinsics": intrinsics.to_json(),
+        "world_from_rig": None,
+        "shots": [
+            _shot_entry(r, k, result, rotation_sigma_deg=result.rotation_sigma_deg[k])
+            for k, r in enumerate(records)
+        ],
+        "rounds": result.history,
+    }
+    atomic_write_json(session.path(CAMERAS), document)
+    ok = [k for k in range(n) if result.status[k] == "ok"]
+    summary = {
+        "photos": n,
+        "registered": len(ok),
+        "failed": [f"{records[k]['image']}: {result.status[k]}" for k in range(n) if k not in ok],
+        "mode": "photos-only",
+        "tracks": int(tracks.num_tracks),
+        "tracks_used": int(np.isfinite(result.points).all(axis=1).sum()),
+        "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
+        **timings,
+        "seconds": round(time.perf_counter() - started, 1),
+    }
+    return StageOutput(outputs=[CAMERAS], summary=summary)
 
 
 def run_cameras(
@@ -522,12 +529,8 @@ def run_cameras(
 
     from rigs import CameraIntrinsics, PlyError, RigKinematics, load_rig, read_mesh
 
-    from ._contours import ContourOptions, Contours, background_fraction
-    from ._features import build_tracks, extract_features, match_photos
-    from ._poses import OutlineCheck, PoseModel, coarse_placement
-    from ._refine import refine_poses
-    from ._remeasure import platform_tracks, remeasure_on_mesh
-    from ._tracks import MeshSurface, _inv, neighbour_pairs, triangulate
+    from ._features import extract_features
+    from ._tracks import MeshSurface
 
     records, inputs = _photo_inputs(session)
     if not session.path(INTRINSICS).exists():
@@ -575,7 +578,7 @@ def run_cameras(
                 "for bundle adjustment without a mesh)"
             )
         inputs = inputs + [str(mesh_path)]
-    config = {
+    settings = {
         "mode": mode,
         "mesh": None if mesh_path is None else str(mesh),
         "no_mesh": no_mesh,
@@ -585,42 +588,6 @@ def run_cameras(
         "contours": contours,
         "background_level": background_level,
     }
-
-    def _photos_only(session, records, intrinsics, tracks, priors, timings, started):
-        """Photos only: every pose and point at once against the pose priors."""
-        from ._bundle import bundle_adjust
-
-        t0 = time.perf_counter()
-        result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
-        timings["refine_s"] = round(time.perf_counter() - t0, 1)
-        n = len(records)
-        document = {
-            "schema": 1,
-            "mode": "photos-only",
-            "intrinsics": intrinsics.to_json(),
-            "world_from_rig": None,
-            "shots": [
-                _shot_entry(r, k, result, rotation_sigma_deg=result.rotation_sigma_deg[k])
-                for k, r in enumerate(records)
-            ],
-            "rounds": result.history,
-        }
-        atomic_write_json(session.path(CAMERAS), document)
-        ok = [k for k in range(n) if result.status[k] == "ok"]
-        summary = {
-            "photos": n,
-            "registered": len(ok),
-            "failed": [
-                f"{records[k]['image']}: {result.status[k]}" for k in range(n) if k not in ok
-            ],
-            "mode": "photos-only",
-            "tracks": int(tracks.num_tracks),
-            "tracks_used": int(np.isfinite(result.points).all(axis=1).sum()),
-            "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
-            **timings,
-            "seconds": round(time.perf_counter() - started, 1),
-        }
-        return StageOutput(outputs=[CAMERAS], summary=summary)
 
     def body() -> StageOutput:
         started = time.perf_counter()
@@ -652,125 +619,20 @@ def run_cameras(
                 progress(k + 1, n, f"features {k}")
         timings["features_s"] = round(time.perf_counter() - started, 1)
         priors = np.array([r["rig_from_cam_prior"] for r in records], dtype=float)
-        pairs = neighbour_pairs(priors, neighbours=neighbours)
-        t0 = time.perf_counter()
-        matches = match_photos(features, pairs, intrinsics, progress=progress)
-        tracks = build_tracks(features, matches)
-        timings["matching_s"] = round(time.perf_counter() - t0, 1)
-        if tracks.num_tracks == 0:
-            raise ReconstructError(f"{session.path(SHOTS)}: no feature matched between photos")
-        world_from_rig = np.eye(4)
-        placement_fitness = None
-        t0 = time.perf_counter()
-        if surface is not None:
-            points, angle = triangulate(tracks, _inv(priors), intrinsics)
-            ok = np.isfinite(points).all(axis=1) & (angle >= 2.0)
-            if has_axes:
-                # Rig frame: the platform's top is z = 0; its points are not the object's.
-                ok &= points[:, 2] > 0.003
-            if ok.sum() < 20:
-                raise ReconstructError(
-                    f"cameras: only {int(ok.sum())} triangulated points on the object; "
-                    "cannot place it on the mesh"
-                )
-            check = None
-            if background_fraction(grey, background_level) >= ContourOptions().min_background:
-                check = OutlineCheck.from_photos(grey, priors, intrinsics, level=background_level)
-            world_from_rig, placement_fitness = coarse_placement(
-                points[ok], surface, outlines=check
-            )
-        timings["placement_s"] = round(time.perf_counter() - t0, 1)
-        t0 = time.perf_counter()
-        if surface is None:
-            return _photos_only(session, records, intrinsics, tracks, priors, timings, started)
+        axes = kinematics = None
         if mode == "rig":
             names = list(rig.axis_names())
             axes = np.array([[r["axes_deg"][a] for a in names] for r in records], dtype=float)
             kinematics = RigKinematics.from_config(rig.rig.kind, rig.kinematics)
-            model = PoseModel("rig", kinematics, axes)
-            params0 = model.initial(world_from_rig, None)
-            params_start = params0
-        else:
-            model = PoseModel("free")
-            start = world_from_rig @ priors
-            params_start = model.initial(None, start)
-        # The object's outline against a dark background (rig mode). By default only
-        # where the features leave a turn of the camera set weakly pinned (the
-        # turntable's torus): on the gantry's blob, where they pin everything, the
-        # outlines' own small biases cost more than they bring (see README, "cameras").
-        outlines = None
-        summary_contours = {"used": False}
-        wanted = mode == "rig" and contours is not False
-        if wanted:
-            options = ContourOptions(background_level=background_level)
-            fraction = background_fraction(grey, options.background_level)
-            summary_contours["background_fraction"] = round(fraction, 4)
-            wanted = bool(contours) or fraction >= options.min_background
-
-        def refine(tracks_, start, **extra):
-            return refine_poses(
-                tracks_,
-                intrinsics,
-                model,
-                start,
-                num_photos=n,
-                surface=surface,
-                progress=progress,
-                **extra,
-            )
-
-        # The final refinement's figures are the ones written; the first one's decide
-        # whether the outlines are needed (and are written when it is the only one).
-        result = refine(
-            tracks,
-            params_start,
-            uncertainty=(wanted and contours is None) or (not remeasure and not wanted),
-        )
-        if wanted and contours is None:
-            weak_features = _weak_turns(result.uncertainty)
-            summary_contours["weak_with_features_only"] = weak_features
-            wanted = bool(weak_features)
-        if wanted:
-            outlines = Contours.build(grey, surface.vertices, surface.faces, options)
-            summary_contours["used"] = True
-            if not remeasure:  # the outlines join the only refinement
-                result = refine(tracks, result.params, contours=outlines)
-        remeasured = None
-        if remeasure:
-            # Keypoints are biased on curved surfaces; re-measure against the mesh at the
-            # refined poses, then refine again (see remeasure_on_mesh).
-            cam_from_world = _inv(result.world_from_cams)
-            tracks_mesh, remeasured = remeasure_on_mesh(
-                tracks,
-                grey,
-                cam_from_world,
-                intrinsics,
-                surface,
-                result.points,
-                result.on_mesh,
-            )
-            remeasured["platform"] = None
-            if mode == "rig":
-                # The platform's tracks the same way, through its plane (rig z = 0).
-                free = ~result.on_mesh & np.isfinite(result.points).all(axis=1)
-                found = platform_tracks(result.points, free, result.params_world_from_rig(model))
-                if found is not None:
-                    plane, on_plane = found
-                    # The most frontal reference here: the platform is not the object
-                    # (on the simulated gantry, seed 12, the darkest kept fewer of its
-                    # observations, 3,979 against 4,525, at the same turn).
-                    tracks_mesh, remeasured["platform"] = remeasure_on_mesh(
-                        tracks_mesh,
-                        grey,
-                        cam_from_world,
-                        intrinsics,
-                        plane,
-                        result.points,
-                        on_plane,
-                        reference="frontal",
-                    )
-            result = refine(tracks_mesh, result.params, contours=outlines)
-        timings["refine_s"] = round(time.perf_counter() - t0, 1)
+        solved = solve_cameras(
+            grey, features, priors, intrinsics, config, mode=mode, surface=surface, axes=axes,
+            kinematics=kinematics, has_axes=has_axes, progress=progress,
+            where=str(session.path(SHOTS)),
+        )  # fmt: skip
+        timings.update(solved.timings)
+        if solved.mode == "photos-only":
+            return _photos_only_output(session, records, intrinsics, solved, timings, started)
+        result, model, tracks = solved.result, solved.model, solved.tracks
         document = {
             "schema": 1,
             "mode": mode,
@@ -791,7 +653,7 @@ def run_cameras(
                 "axes_world": np.round(u.turn_axes_world, 4).tolist(),
                 "noise_px": round(u.noise_px, 4),
             }
-            weak = _weak_turns(u)
+            weak = weak_turns(u)
             document["weakly_pinned"] = weak
         atomic_write_json(session.path(CAMERAS), document)
         ok = [k for k in range(n) if result.status[k] == "ok"]
@@ -802,9 +664,11 @@ def run_cameras(
             "mode": document["mode"],
             "tracks": int(tracks.num_tracks),
             "tracks_on_mesh": int(result.on_mesh.sum()),
-            "placement_fitness": None if placement_fitness is None else round(placement_fitness, 3),
-            "remeasured": remeasured,
-            "contours": summary_contours,
+            "placement_fitness": None
+            if solved.placement_fitness is None
+            else round(solved.placement_fitness, 3),
+            "remeasured": solved.remeasured,
+            "contours": solved.contours,
             "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
             "median_rotation_sigma_deg": _median_sigma(result, ok),
             "weakly_pinned": weak,
@@ -813,4 +677,4 @@ def run_cameras(
         }
         return StageOutput(outputs=[CAMERAS], summary=summary)
 
-    return run_stage(session, "cameras", config, inputs, body, force=force, code_version=_code())
+    return run_stage(session, "cameras", settings, inputs, body, force=force, code_version=_code())

@@ -17,7 +17,7 @@ from capture import fibonacci_zone
 from reconstruct._features import SIFT_OFFSET_PX, Tracks, extract_features
 from reconstruct._poses import OutlineCheck, PoseModel, coarse_placement
 from reconstruct._refine import RefineOptions, refine_poses
-from reconstruct._stages import WEAK_TURN_DEG, _weak_turns
+from reconstruct._solve import WEAK_TURN_DEG, weak_turns
 from reconstruct._tracks import MeshSurface, _inv, _transform, triangulate
 from rigs import CameraIntrinsics, RigKinematics, encode_ply, load_rig, rotation_angle_deg
 from rigs.sim._shapes import make_shape
@@ -184,7 +184,7 @@ def test_rig_refinement_from_the_coarse_placement_reaches_the_truth(world, place
     assert 0.5 < rotation / np.median(u.rotation_sigma_deg) < 2.0
     assert 0.5 < 1000 * centre / np.median(u.centre_sigma_mm) < 2.0
     assert abs(u.noise_px - NOISE_PX) < 0.05
-    assert np.all(u.turn_sigma_deg < WEAK_TURN_DEG) and _weak_turns(u) == []
+    assert np.all(u.turn_sigma_deg < WEAK_TURN_DEG) and weak_turns(u) == []
 
 
 def test_a_turn_the_mesh_cannot_fix_is_reported():
@@ -200,7 +200,7 @@ def test_a_turn_the_mesh_cannot_fix_is_reported():
     # refinement ended 0.22 degrees off, within them.
     assert np.all(u.turn_sigma_deg > 0.2)
     assert rotation < 3 * np.median(u.rotation_sigma_deg)
-    messages = _weak_turns(u)
+    messages = weak_turns(u)
     assert len(messages) == 3 and all("pinned to" in m for m in messages)
     # Rows of turn_axes_world are orthonormal.
     np.testing.assert_allclose(u.turn_axes_world @ u.turn_axes_world.T, np.eye(3), atol=1e-9)

@@ -1,0 +1,250 @@
+"""The cameras stage's core: the photos' poses from their features, priors and a mesh
+(Wood et al. 2000, Sec. 3: the photos registered to the scanned geometry).
+
+:func:`solve_cameras` takes arrays (grey photos, their features, pose priors, the
+mesh) and the stage's config, and knows nothing of the session folder; the stage
+(``reconstruct._stages.run_cameras``) reads the photos and writes ``cameras.json``.
+
+Steps: matches between neighbouring photos (by prior pose) into tracks; the tracks'
+triangulated points placed on the mesh (``coarse_placement``, checked against the
+photos' outlines where the backdrop is dark); a refinement of the pose model (one
+rig pose and the per-shot axis readings, or a pose per photo) against the tracks and
+the mesh; where the features leave a turn of the camera set weakly pinned, the mesh's
+outline against the photos' backdrop (``reconstruct._contours``); the observations
+re-measured by aligning mesh-warped patches, the platform's through its plane, and a
+last refinement. Without a mesh: bundle adjustment against the priors.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._config import CamerasConfig
+from ._contours import ContourOptions, Contours, background_fraction
+from ._errors import ReconstructError
+from ._features import build_tracks, match_photos
+from ._poses import OutlineCheck, PoseModel, coarse_placement
+from ._refine import refine_poses
+from ._remeasure import platform_tracks, remeasure_on_mesh
+from ._tracks import _inv, neighbour_pairs, triangulate
+
+__all__ = ["WEAK_TURN_DEG", "CamerasSolution", "solve_cameras", "weak_turns"]
+
+# A turn of the whole camera set pinned to worse than this (1 sigma, degrees) is
+# reported as weakly pinned, and turns the outline fitting on by default.
+WEAK_TURN_DEG = 0.1
+
+
+@dataclass
+class CamerasSolution:
+    """What :func:`solve_cameras` found.
+
+    Attributes
+    ----------
+    mode : {"rig", "free", "photos-only"}
+    model : PoseModel or None
+        The pose model refined (None without a mesh).
+    result
+        The last refinement's result (``RefineResult``; ``BundleResult`` without a mesh):
+        per-photo poses, status, residuals, the tracks' points.
+    tracks : Tracks
+    placement_fitness : float or None
+        The coarse placement's fit of the triangulated points to the mesh.
+    contours : dict
+        Whether the outline fitting was used and why (the summary's ``contours``).
+    remeasured : dict or None
+        The re-measurement's figures (None when off).
+    timings : dict
+        Seconds per step (``matching_s``, ``placement_s``, ``refine_s``).
+    """
+
+    mode: str
+    model: PoseModel | None
+    result: object
+    tracks: object
+    placement_fitness: float | None
+    contours: dict
+    remeasured: dict | None
+    timings: dict
+
+
+def solve_cameras(
+    grey: np.ndarray,
+    features: list,
+    priors: np.ndarray,
+    intrinsics,
+    config: CamerasConfig,
+    *,
+    mode: str,
+    surface=None,
+    axes: np.ndarray | None = None,
+    kinematics=None,
+    has_axes: bool = False,
+    progress: Callable[[int, int, str], None] | None = None,
+    where: str = "photos",
+) -> CamerasSolution:
+    """The photos' poses.
+
+    Parameters
+    ----------
+    grey : (n, h, w) float32
+        The photos, grey levels 0-255.
+    features : list of n Features
+        Their keypoints and descriptors (``extract_features``).
+    priors : (n, 4, 4)
+        rig_from_cam pose priors (the rig's readings, or an import's calibration).
+    intrinsics : CameraIntrinsics
+    config : CamerasConfig
+    mode : {"rig", "free"}
+        The pose model (resolved by the stage from the session).
+    surface : MeshSurface, optional
+        The mesh to register to; None: bundle adjustment against the priors.
+    axes : (n, k) degrees, optional
+        Rig mode: each photo's axis readings, in ``kinematics``' order.
+    kinematics : RigKinematics, optional
+        Rig mode: the rig's kinematic model.
+    has_axes : bool
+        The photos have axis readings (the platform's top is then z = 0 in the rig
+        frame and its points are not the object's).
+    where : str
+        Names the photos in error messages (their shots file).
+    """
+    n = len(features)
+    contours, background_level = config.contours_choice, config.background_level
+    remeasure = config.remeasure
+    timings: dict[str, float] = {}
+
+    def refine(tracks_, start, **extra):
+        return refine_poses(tracks_, intrinsics, model, start, num_photos=n, surface=surface,
+                            progress=progress, **extra)  # fmt: skip
+
+    pairs = neighbour_pairs(priors, neighbours=config.neighbours)
+    t0 = time.perf_counter()
+    matches = match_photos(features, pairs, intrinsics, progress=progress)
+    tracks = build_tracks(features, matches)
+    timings["matching_s"] = round(time.perf_counter() - t0, 1)
+    if tracks.num_tracks == 0:
+        raise ReconstructError(f"{where}: no feature matched between photos")
+    world_from_rig = np.eye(4)
+    placement_fitness = None
+    t0 = time.perf_counter()
+    if surface is not None:
+        points, angle = triangulate(tracks, _inv(priors), intrinsics)
+        ok = np.isfinite(points).all(axis=1) & (angle >= 2.0)
+        if has_axes:
+            # Rig frame: the platform's top is z = 0; its points are not the object's.
+            ok &= points[:, 2] > 0.003
+        if ok.sum() < 20:
+            raise ReconstructError(
+                f"cameras: only {int(ok.sum())} triangulated points on the object; "
+                "cannot place it on the mesh"
+            )
+        check = None
+        if background_fraction(grey, background_level) >= ContourOptions().min_background:
+            check = OutlineCheck.from_photos(grey, priors, intrinsics, level=background_level)
+        world_from_rig, placement_fitness = coarse_placement(points[ok], surface, outlines=check)
+    timings["placement_s"] = round(time.perf_counter() - t0, 1)
+    t0 = time.perf_counter()
+    if surface is None:
+        from ._bundle import bundle_adjust
+
+        result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
+        timings["refine_s"] = round(time.perf_counter() - t0, 1)
+        return CamerasSolution("photos-only", None, result, tracks, None, {}, None, timings)
+    if mode == "rig":
+        model = PoseModel("rig", kinematics, axes)
+        params0 = model.initial(world_from_rig, None)
+        params_start = params0
+    else:
+        model = PoseModel("free")
+        start = world_from_rig @ priors
+        params_start = model.initial(None, start)
+    # The object's outline against a dark background (rig mode). By default only
+    # where the features leave a turn of the camera set weakly pinned (the
+    # turntable's torus): on the gantry's blob, where they pin everything, the
+    # outlines' own small biases cost more than they bring (see README, "cameras").
+    outlines = None
+    summary_contours = {"used": False}
+    wanted = mode == "rig" and contours is not False
+    if wanted:
+        options = ContourOptions(background_level=background_level)
+        fraction = background_fraction(grey, options.background_level)
+        summary_contours["background_fraction"] = round(fraction, 4)
+        wanted = bool(contours) or fraction >= options.min_background
+
+    # The final refinement's figures are the ones written; the first one's decide
+    # whether the outlines are needed (and are written when it is the only one).
+    result = refine(
+        tracks,
+        params_start,
+        uncertainty=(wanted and contours is None) or (not remeasure and not wanted),
+    )
+    if wanted and contours is None:
+        weak_features = weak_turns(result.uncertainty)
+        summary_contours["weak_with_features_only"] = weak_features
+        wanted = bool(weak_features)
+    if wanted:
+        outlines = Contours.build(grey, surface.vertices, surface.faces, options)
+        summary_contours["used"] = True
+        if not remeasure:  # the outlines join the only refinement
+            result = refine(tracks, result.params, contours=outlines)
+    remeasured = None
+    if remeasure:
+        # Keypoints are biased on curved surfaces; re-measure against the mesh at the
+        # refined poses, then refine again (see remeasure_on_mesh).
+        cam_from_world = _inv(result.world_from_cams)
+        tracks_mesh, remeasured = remeasure_on_mesh(
+            tracks,
+            grey,
+            cam_from_world,
+            intrinsics,
+            surface,
+            result.points,
+            result.on_mesh,
+        )
+        remeasured["platform"] = None
+        if mode == "rig":
+            # The platform's tracks the same way, through its plane (rig z = 0).
+            free = ~result.on_mesh & np.isfinite(result.points).all(axis=1)
+            found = platform_tracks(result.points, free, result.params_world_from_rig(model))
+            if found is not None:
+                plane, on_plane = found
+                # The most frontal reference here: the platform is not the object
+                # (on the simulated gantry, seed 12, the darkest kept fewer of its
+                # observations, 3,979 against 4,525, at the same turn).
+                tracks_mesh, remeasured["platform"] = remeasure_on_mesh(
+                    tracks_mesh,
+                    grey,
+                    cam_from_world,
+                    intrinsics,
+                    plane,
+                    result.points,
+                    on_plane,
+                    reference="frontal",
+                )
+        result = refine(tracks_mesh, result.params, contours=outlines)
+    timings["refine_s"] = round(time.perf_counter() - t0, 1)
+    return CamerasSolution(
+        mode, model, result, tracks, placement_fitness, summary_contours, remeasured, timings
+    )
+
+
+def weak_turns(u) -> list[str]:
+    """One message per axis of the camera set's common turn pinned worse than
+    ``WEAK_TURN_DEG``, the worst first."""
+    out = []
+    order = np.argsort(-u.turn_sigma_deg, kind="stable")
+    for sigma, axis in zip(u.turn_sigma_deg[order], u.turn_axes_world[order], strict=True):
+        if sigma > WEAK_TURN_DEG:
+            shown = f"{sigma:.3g}" if sigma < 180 else "more than 180"
+            out.append(
+                f"the cameras' common turn about the mesh-frame axis "
+                f"({axis[0]:+.3f}, {axis[1]:+.3f}, {axis[2]:+.3f}) is pinned to {shown} degrees "
+                f"(1 sigma; limit {WEAK_TURN_DEG}): the object's shape and texture hardly fix it "
+                "(an object symmetric about that axis, or too few features on it)"
+            )
+    return out
