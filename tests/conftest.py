@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import shutil
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,11 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 RIGS = ROOT / "rigs"
 SHARED_DATA = ROOT.parent / "shared" / "data"
+
+# A 320x240 camera (the same field of view as the shipped 640x480): sizes at which the
+# poses' accuracy is asserted.
+MEDIUM = {"width": "320", "height": "240", "fx": "700.0", "fy": "700.0", "cx": "159.5",
+          "cy": "119.5", "object_triangles": "4000"}  # fmt: skip
 
 # Keys of the shipped rigs to shrink for unit and system tests: a 160x120 camera with the
 # same field of view, fewer triangles, small range grids.
@@ -61,6 +67,38 @@ def small_rig_path(tmp_path: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
+def sim_capture(tmp_path_factory):
+    """The one simulated capture of the test suite, as a factory:
+    ``sim_capture(dest, shots=12, rig="sim.toml", size=SMALL, scans=False, **keys)``
+    returns a ``Session`` at ``dest`` holding that capture.
+
+    Each distinct capture is taken once per test run and copied for every test that
+    asks for it (the simulator is deterministic, the manifest holds no absolute paths),
+    so tests may add to or damage their copy. ``keys`` are more rig-file lines
+    (``shots_per_ring="20"``); ``shots`` sets ``num_shots`` (gantry rigs) unless None.
+    """
+    from capture import CaptureConfig, Session, run_capture
+    from rigs import load_rig
+
+    taken: dict[tuple, Path] = {}
+
+    def make(dest, *, shots=12, rig="sim.toml", size=SMALL, scans=False, **keys) -> Session:
+        values = {**size, **keys}
+        if shots is not None:
+            values["num_shots"] = str(shots)
+        key = (rig, scans, tuple(sorted(values.items())))
+        if key not in taken:
+            folder = tmp_path_factory.mktemp("sim-capture")
+            path = write_rig(folder / "rigs", rig, **values)
+            run_capture(folder / "session", load_rig(path), CaptureConfig(scans=scans))
+            taken[key] = folder / "session"
+        shutil.copytree(taken[key], dest)
+        return Session.open(dest)
+
+    return make
+
+
+@pytest.fixture(scope="session")
 def shared_data() -> Path:
     """``../shared/data``; tests that need it are skipped when it is absent."""
     if not SHARED_DATA.is_dir():
@@ -69,19 +107,14 @@ def shared_data() -> Path:
 
 
 @pytest.fixture(scope="session")
-def small_pfa_estimate(tmp_path_factory):
+def small_pfa_estimate(tmp_path_factory, sim_capture):
     """(Session, run): a small simulated gantry session (160x120, 24 photos, no scans)
     with a PFA estimate on its true geometry (200 base faces, 3 levels), made once for
     the render and viewer tests (about 10 s). Tests add runs and renders to it but never
     change this run; pass ``--slf run`` rather than relying on the newest run."""
-    from capture import CaptureConfig, Session, run_capture
     from estimate import EstimateConfig, run_estimate
-    from rigs import load_rig
 
-    folder = tmp_path_factory.mktemp("small-pfa")
-    rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="24")
-    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=False))
-    session = Session.open(folder / "session")
+    session = sim_capture(tmp_path_factory.mktemp("small-pfa") / "session", shots=24)
     result = run_estimate(session, EstimateConfig(
         method="pfa", geometry="ground-truth", base_faces=200, levels=3, spacing_px=2.0
     ))  # fmt: skip

@@ -9,13 +9,10 @@ import time
 import numpy as np
 import pytest
 
-from capture import CaptureConfig, Session, run_capture
 from estimate import EstimateConfig, EstimateError, run_estimate
 from estimate._cli import main as estimate_main
 from estimate._executor import open_executor
 from estimate._stages import _gather_chunk
-from rigs import load_rig
-from tests.conftest import SMALL, write_rig
 
 # A tiny session: 160 x 120, 12 photos (10 used), 200 base faces (32 chunks of 7).
 ESTIMATE = dict(
@@ -31,11 +28,8 @@ ESTIMATE = dict(
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("executor")
-    rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="12")
-    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=False))
-    return Session.open(folder / "session")
+def session(tmp_path_factory, sim_capture):
+    return sim_capture(tmp_path_factory.mktemp("executor") / "session", shots=12)
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from capture import CaptureConfig, Session, run_capture
+from capture import CaptureConfig, run_capture
 from estimate import EstimateConfig, _gather_cache, run_estimate
 from estimate._cli import main as estimate_main
 from rigs import load_rig
@@ -25,11 +25,8 @@ ESTIMATE = dict(
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("gather-cache")
-    rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="12")
-    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=False))
-    return Session.open(folder / "session")
+def session(tmp_path_factory, sim_capture):
+    return sim_capture(tmp_path_factory.mktemp("gather-cache") / "session", shots=12)
 
 
 def _run(session, **kw):

@@ -21,7 +21,7 @@ from reconstruct._solve import WEAK_TURN_DEG, weak_turns
 from reconstruct._tracks import MeshSurface, _inv, _transform, triangulate
 from rigs import CameraIntrinsics, RigKinematics, encode_ply, load_rig, rotation_angle_deg
 from rigs.sim._shapes import make_shape
-from tests.conftest import RIGS
+from tests.conftest import MEDIUM, RIGS
 
 NOISE_PX = 0.3
 # The synthetic world's object placement (world_from_rig): 137 degrees of yaw, 2 cm off.
@@ -207,22 +207,16 @@ def test_a_turn_the_mesh_cannot_fix_is_reported():
 
 
 @pytest.mark.heavy
-def test_cameras_stage_writes_the_poses_formal_standard_deviations(tmp_path):
+def test_cameras_stage_writes_the_poses_formal_standard_deviations(tmp_path, sim_capture):
     """The stage on a small simulated gantry (40 photos at 320 x 240, the true mesh):
     each shot's rotation and centre standard deviations, the common turn's, and a
     message for each axis pinned worse than WEAK_TURN_DEG; the figures are the size of
     the photos' real errors (measured 0.154 degrees and 1.39 mm against 0.20 and 1.75)."""
     import json
 
-    from capture import CaptureConfig, Session, run_capture
     from reconstruct._cli import main as reconstruct_main
-    from tests.conftest import write_rig
 
-    size = {"width": "320", "height": "240", "fx": "700.0", "fy": "700.0", "cx": "159.5",
-            "cy": "119.5", "object_triangles": "4000"}  # fmt: skip
-    rig = write_rig(tmp_path / "rigs", "sim.toml", **size, num_shots="40")
-    run_capture(tmp_path / "s", load_rig(rig), CaptureConfig(scans=False))
-    session = Session.open(tmp_path / "s")
+    session = sim_capture(tmp_path / "s", shots=40, size=MEDIUM)
     argv = [str(session.root), "cameras", "--mesh", "ground_truth/mesh.ply"]
     assert reconstruct_main(argv) == 0
     solved = json.loads(session.path("reconstruct/cameras.json").read_text())

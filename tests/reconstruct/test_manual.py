@@ -8,13 +8,13 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from capture import CaptureConfig, Session, run_capture
+from capture import Session
 from reconstruct import ReconstructError
 from reconstruct._cli import main as reconstruct_main
 from reconstruct._manual import read_correspondences, solve_manual
 from render._views import look_at
-from rigs import CameraIntrinsics, load_rig, read_ply, rotation_angle_deg
-from tests.conftest import write_rig
+from rigs import CameraIntrinsics, read_ply, rotation_angle_deg
+from tests.conftest import MEDIUM
 
 CAMERA = CameraIntrinsics(640, 480, 1400.0, 1400.0, 319.5, 239.5, (-0.06, 0.04, 0.0004, -0.0003, 0))
 PICK_NOISE_PX = 0.5  # a careful human's click
@@ -95,15 +95,11 @@ def test_the_file_is_checked_and_errors_name_the_entry(tmp_path):
         read_correspondences(path)
 
 
-def test_manual_mode_on_the_simulated_rig(tmp_path):
+def test_manual_mode_on_the_simulated_rig(tmp_path, sim_capture):
     """40 photos at 320 x 240, 8 picks each from the true mesh (visible vertices, 0.5 px
     click noise), three independent draws of the picks: in rig mode the photos' median
     error within 0.2 degrees of their true poses, 90 % within 0.25, all within 0.4."""
-    size = {"width": "320", "height": "240", "fx": "700.0", "fy": "700.0", "cx": "159.5",
-            "cy": "119.5", "object_triangles": "4000"}  # fmt: skip
-    rig = write_rig(tmp_path / "rigs", "sim.toml", **size, num_shots="40")
-    run_capture(tmp_path / "s", load_rig(rig), CaptureConfig(scans=False))
-    session = Session.open(tmp_path / "s")
+    session = sim_capture(tmp_path / "s", shots=40, size=MEDIUM)
     truth = json.loads(session.path("ground_truth/cameras.json").read_text())
     argv = [str(session.root), "cameras", "--correspondences", str(tmp_path / "picks.json")]
     # Rig mode (the default here): the kinematics from all picks at once. One draw of

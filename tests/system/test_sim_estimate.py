@@ -14,19 +14,13 @@ import json
 import numpy as np
 import pytest
 
-from capture import CaptureConfig, Session, run_capture
 from estimate import EstimateConfig, EstimateError, LumisphereBasis, read_slf_npz, run_estimate
 from estimate._cli import main as estimate_main
-from rigs import load_rig
-from tests.conftest import SMALL, write_rig
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("sim-estimate")
-    rig = write_rig(folder / "rigs", "sim.toml", **SMALL, num_shots="24")
-    run_capture(folder / "session", load_rig(rig), CaptureConfig(scans=False))
-    return Session.open(folder / "session")
+def session(tmp_path_factory, sim_capture):
+    return sim_capture(tmp_path_factory.mktemp("sim-estimate") / "session", shots=24)
 
 
 def _estimate(session, method, **kw):
