@@ -186,7 +186,7 @@ class _Dask(ChunkExecutor):
             from distributed import Client
         except ImportError as exc:  # pragma: no cover (a dependency of the project)
             raise EstimateError(
-                f"--scheduler {address}: dask.distributed is not installed ({exc})"
+                f"scheduler {address}: dask.distributed is not installed ({exc})"
             ) from None
         super().__init__()
         self.address = address
@@ -194,12 +194,12 @@ class _Dask(ChunkExecutor):
             self._client = Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
         except (OSError, TimeoutError, ValueError, TypeError) as exc:
             raise EstimateError(
-                f"--scheduler {address}: cannot connect to a Dask scheduler there ({exc})"
+                f"scheduler {address}: cannot connect to a Dask scheduler there ({exc})"
             ) from None
         self.workers = len(self._client.scheduler_info().get("workers", {}))
         if self.workers == 0:
             self._client.close()
-            raise EstimateError(f"--scheduler {address}: the scheduler has no workers")
+            raise EstimateError(f"scheduler {address}: the scheduler has no workers")
 
     def describe(self) -> dict:
         return {**super().describe(), "scheduler": self.address}
@@ -293,11 +293,11 @@ def open_executor(workers: int | None = None, scheduler: str | None = None) -> C
     if scheduler is not None:
         if workers is not None:
             raise EstimateError(
-                "--workers: not with --scheduler (the cluster's workers run the chunks)"
+                "workers: not with a scheduler (the cluster's workers run the chunks)"
             )
         return _Dask(str(scheduler))
     if workers is None:
         workers = os.cpu_count() or 1
     if int(workers) != workers or workers < 1:
-        raise EstimateError(f"--workers: expected an integer >= 1, found {workers!r}")
+        raise EstimateError(f"workers: expected an integer >= 1, found {workers!r}")
     return ChunkExecutor() if workers == 1 else _ProcessPool(int(workers))

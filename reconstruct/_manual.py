@@ -161,7 +161,7 @@ def solve_manual_rig(
             guesses.append(solved.world_from_cam @ np.linalg.inv(rig_from_cam_priors[k]))
     if not guesses:
         raise ReconstructError(
-            f"--correspondences: no photo has {MIN_PICKS} or more consistent picks to place "
+            f"correspondences: no photo has {MIN_PICKS} or more consistent picks to place "
             "the rig from"
         )
     u, _, vt = np.linalg.svd(sum(g[:3, :3] for g in guesses))

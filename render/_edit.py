@@ -72,7 +72,7 @@ def bias(values: np.ndarray, b: float) -> np.ndarray:
     median-removed residuals, hence the sign: darkening residuals are biased alike.
     """
     if not 0.0 < b < 1.0:
-        raise RenderError(f"--bias: expected 0 < B < 1 (0.5: no change), found {b}")
+        raise RenderError(f"bias: expected 0 < B < 1 (0.5: no change), found {b}")
     t = np.asarray(values, np.float64)
     magnitude = np.minimum(np.abs(t), 1.0)
     return np.sign(t) * magnitude ** (np.log(b) / np.log(0.5))
@@ -93,7 +93,7 @@ def environment_rotation(angles_deg) -> np.ndarray:
     """(3, 3) rotation by AX, AY, AZ degrees about the world's x, then y, then z axes."""
     angles = np.asarray(angles_deg, np.float64)
     if angles.shape != (3,) or not np.all(np.isfinite(angles)):
-        raise RenderError(f"--rotate-environment: expected AX,AY,AZ degrees, found {angles_deg}")
+        raise RenderError(f"rotate_environment_deg: expected three angles, found {angles_deg}")
     return Rotation.from_euler("xyz", angles, degrees=True).as_matrix()
 
 
@@ -264,7 +264,7 @@ def deform_points(points: np.ndarray, kind: str, degrees: float, box) -> np.ndar
         out[:, 0] = centre[0] + c * x + s * z
         out[:, 2] = lo[2] - s * x + c * z
     else:
-        raise RenderError(f"--deform: expected bend or twist, found {kind!r}")
+        raise RenderError(f"deform: expected bend or twist, found {kind!r}")
     return out
 
 

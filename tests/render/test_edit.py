@@ -21,7 +21,7 @@ def test_bias_is_perlins_and_keeps_the_sign():
         assert np.all(np.diff(bias(t, b)) >= 0)
         np.testing.assert_allclose(bias(np.array([-1.0, 0.0, 1.0]), b), [-1, 0, 1])
     assert np.all(np.abs(bias(t, 0.8)) >= np.abs(t) - 1e-12)  # stronger residuals
-    with pytest.raises(RenderError, match="--bias: expected 0 < B < 1"):
+    with pytest.raises(RenderError, match="bias: expected 0 < B < 1"):
         bias(t, 1.5)
 
 
@@ -55,7 +55,7 @@ def test_bias_changes_only_the_shared_values_of_a_compressed_field():
     assert edited.arrays["prototypes"].dtype == field.arrays["prototypes"].dtype
     assert edited.arrays["coefficients"] is field.arrays["coefficients"]
     assert not np.array_equal(edited.arrays["prototypes"], field.arrays["prototypes"])
-    with pytest.raises(RenderError, match="--rotate-environment: expected AX,AY,AZ"):
+    with pytest.raises(RenderError, match="rotate_environment_deg: expected three angles"):
         environment_rotation([1.0, 2.0])
 
 
