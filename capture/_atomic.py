@@ -31,6 +31,7 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_text",
     "plain_json",
+    "read_json",
     "read_jsonl",
     "sha256_bytes",
     "sha256_file",
@@ -268,6 +269,19 @@ def atomic_write_files(items: Sequence[tuple[StrPath, bytes]]) -> None:
 def atomic_write_text(path: StrPath, text: str) -> None:
     """Replace the file at `path` with `text` encoded as UTF-8; see `atomic_write_bytes`."""
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def read_json(path: StrPath, error: type[Exception], *, rerun: str = "") -> Any:
+    """The JSON document at ``path``; a missing, unreadable, truncated or corrupted file
+    raises ``error`` naming the file and, with ``rerun``, the command that writes it
+    again (``"slf-estimate SESSION --force"``)."""
+    hint = f"; write it again with {rerun}" if rerun else ""
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: not found{hint}") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise error(f"{path}: cannot read as JSON, damaged or cut short ({exc}){hint}") from None
 
 
 def atomic_write_json(path: StrPath, obj: Any) -> None:

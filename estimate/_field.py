@@ -3,7 +3,7 @@
 What is stored is what is evaluated: every report figure and every render reads the
 quantised arrays below, never the float fit that produced them.
 
-Storage (schema 2; the README documents every array):
+Storage (schema 2; docs/estimate.md documents every array):
 
 - medians: per grid point, 8-bit sRGB of the per-channel median (the "diffuse" map,
   Wood et al. 2000, Sec. 4.4), 3 bytes a point.
@@ -30,6 +30,8 @@ and a bit, nothing else. (Schema 1 kept a row for every point.)
 from __future__ import annotations
 
 import io
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -296,9 +298,18 @@ def read_slf_npz(path: str | Path) -> tuple[SurfaceLightField, dict]:
     """
     path = Path(path)
     try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise EstimateError(f"{path}: cannot read as npz ({exc})") from None
+        return _read_slf_npz(path)
+    except EstimateError:  # a named problem with an entry (EstimateError is a ValueError)
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        raise EstimateError(
+            f"{path}: cannot read as npz, damaged or cut short ({exc}); write it again with "
+            "slf-estimate SESSION --force"
+        ) from None
+
+
+def _read_slf_npz(path: Path):
+    data = np.load(path, allow_pickle=False)
     with data:
         for key in ("schema", "method", "subdivision", "normals", "medians_srgb", "diffuse"):
             if key not in data:

@@ -497,7 +497,7 @@ def base_mesh_quality(
 
 
 def encode_subdivision_npz(mesh: SubdivisionMesh) -> bytes:
-    """``reconstruct/subdiv.npz`` (schema 1; the README documents its arrays)."""
+    """``reconstruct/subdiv.npz`` (schema 1; docs/reconstruct.md documents its arrays)."""
     import io
 
     arrays = {
@@ -524,13 +524,22 @@ def read_subdivision_npz(path) -> SubdivisionMesh:
     ReconstructError
         Naming the file and what is missing or inconsistent.
     """
+    import zipfile
+    import zlib
     from pathlib import Path
 
     path = Path(path)
     try:
-        data = np.load(path)
-    except (OSError, ValueError) as exc:
-        raise ReconstructError(f"{path}: cannot read as .npz: {exc}") from None
+        return _read_subdivision(path)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        raise ReconstructError(
+            f"{path}: cannot read as .npz, damaged or cut short ({exc}); write it again with "
+            "slf-reconstruct SESSION basemesh --force"
+        ) from None
+
+
+def _read_subdivision(path):
+    data = np.load(path)
     with data:
         if "schema" not in data or int(data["schema"]) != 1:
             found = int(data["schema"]) if "schema" in data else "none"

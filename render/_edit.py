@@ -21,7 +21,6 @@ texture's highlights with the normals, so it is for uniform materials only (opt-
 from __future__ import annotations
 
 import copy
-import json
 from collections.abc import Callable
 from dataclasses import asdict
 
@@ -35,6 +34,7 @@ from capture import (
     atomic_write_bytes,
     atomic_write_json,
     code_version,
+    read_json,
     run_stage,
 )
 from estimate import PER_POINT_ARRAYS, SurfaceLightField, encode_unit, read_slf_npz
@@ -409,7 +409,7 @@ def run_edit(
         field, geometry = read_slf_npz(path)
         field, geometry, done = edit_light_field(field, geometry, config)
         source_settings = (
-            json.loads(report_path.read_text()).get("settings", {}) if report_path.is_file() else {}
+            read_json(report_path, RenderError).get("settings", {}) if report_path.is_file() else {}
         )
         rotate = config.rotate_environment_deg
         atomic_write_bytes(out_dir / "slf.npz", field.encode_npz(geometry))

@@ -7,7 +7,6 @@ Pure helpers (poses, image sizes, the comparison sheet) are separate from
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -23,6 +22,7 @@ from capture import (
     atomic_write_bytes,
     atomic_write_json,
     code_version,
+    read_json,
     run_stage,
 )
 from capture.layout import CAMERAS, GT_CAMERAS
@@ -157,13 +157,15 @@ def find_slf(session: Session, run: str | None) -> tuple[str, Path]:
 def _report_of(session: Session, slf_path: Path) -> dict:
     """The run's report.json; an edited run (``edit.json``) has its source's."""
     folder = slf_path.parent
+    rerun = f"slf-estimate {session.root} --force"
     if (folder / "report.json").is_file():
-        return json.loads((folder / "report.json").read_text())
+        return read_json(folder / "report.json", RenderError, rerun=rerun)
     if (folder / "edit.json").is_file():
-        source = json.loads((folder / "edit.json").read_text()).get("source")
+        edit = read_json(folder / "edit.json", RenderError, rerun="slf-render SESSION edit --force")
+        source = edit.get("source") if isinstance(edit, dict) else None
         path = session.path(f"estimate/{source}/report.json")
         if source and path.is_file():
-            return json.loads(path.read_text())
+            return read_json(path, RenderError, rerun=rerun)
     return {}
 
 

@@ -468,3 +468,38 @@ def test_a_corrupt_line_in_the_photo_records_stops_photo_registration(broken, be
     code, err = run(reconstruct_main, [broken, "cameras"], capsys)
     assert code == 1 and "shots.jsonl: line 4" in err, err
     assert_nothing_lost(broken, *state, damaged=("capture/shots.jsonl",))
+
+
+@pytest.mark.parametrize("keep", [0, 200, 0.5])
+def test_a_cut_short_light_field_stops_the_renderer_with_a_message(broken, before, keep, capsys):
+    # Empty, a zip header only, half the file: each was a BadZipFile traceback.
+    [run_dir] = [p.parent for p in (broken / "estimate").glob("*/slf.npz")]
+    path = run_dir / "slf.npz"
+    data = path.read_bytes()
+    path.write_bytes(data[: int(keep * len(data)) if isinstance(keep, float) else keep])
+    state = before()
+    code, err = run(render_main, [broken, "--slf", run_dir.name, "--view", "0,30"], capsys)
+    assert code == 1 and "slf.npz: cannot read as npz, damaged or cut short" in err, err
+    assert "slf-estimate SESSION --force" in err and "Traceback" not in err
+    assert_nothing_lost(broken, *state, damaged=(f"estimate/{run_dir.name}/slf.npz",))
+
+
+def test_a_cut_short_report_stops_the_renderer_with_a_message(broken, before, capsys):
+    [run_dir] = [p.parent for p in (broken / "estimate").glob("*/report.json")]
+    path = run_dir / "report.json"
+    path.write_text(path.read_text()[:300])
+    state = before()
+    code, err = run(render_main, [broken, "--slf", run_dir.name, "--view", "0,30"], capsys)
+    assert code == 1 and "report.json: cannot read as JSON, damaged or cut short" in err, err
+    assert_nothing_lost(broken, *state, damaged=(f"estimate/{run_dir.name}/report.json",))
+
+
+def test_a_cut_short_subdivision_is_named_with_the_command_that_rewrites_it(broken):
+    # The estimate reads it through this reader (this session has no photos to estimate).
+    from reconstruct import ReconstructError, read_subdivision_npz
+
+    path = broken / "reconstruct/subdiv.npz"
+    path.write_bytes(path.read_bytes()[:5000])
+    with pytest.raises(ReconstructError, match=r"subdiv\.npz: cannot read as \.npz, damaged") as e:
+        read_subdivision_npz(path)
+    assert "slf-reconstruct SESSION basemesh --force" in str(e.value)
