@@ -197,7 +197,7 @@ def console() -> None:
     Ctrl-C is ignored from the moment main returns: at its exit the interpreter puts
     back the default SIGINT action for every signal that has a Python handler, so a
     late second Ctrl-C, arriving while the interpreter shuts down, killed the process
-    with -2 instead of 130 (a loaded make test, 2026-12-21). The ignore disposition is
+    with -2 instead of 130 (seen under a loaded make test). The ignore disposition is
     the one the interpreter leaves in place.
     """
     code = main(own_process=True)

@@ -10,7 +10,7 @@ The field is interpolated linearly over each sub-triangle: :func:`grid_weights` 
 the three grid points around any parameter point and their weights in O(1). (An earlier
 layout put one grid point at each sub-triangle's centroid and held the field constant
 over it; on the small simulated session the interpolated lattice renders training views
-with a third of the error, see the README.)
+with a third of the error, see docs/estimate.md.)
 
 A grid point's position is the finest subdivision level evaluated at its parameter point:
 the finest face whose parameter triangle contains it (found by descending the 4-to-1
@@ -244,7 +244,7 @@ def grid_weights(
     its lower (upright) triangle when the fractional parts sum to at most one, else the
     upper one. The light field is interpolated linearly between grid points (the paper
     holds it constant over a texel; PAPER.md Sec. 2 allows either, and interpolation
-    measures better: see the README).
+    measures better: see docs/estimate.md).
     """
     base_face = np.asarray(base_face, np.int64)
     bary = np.asarray(bary, np.float64)

@@ -44,7 +44,7 @@ def select_lambda(lumis, predict, lambdas, *, every: int = 5) -> tuple[float, li
 
     Notes
     -----
-    Not in the paper, which fixed lambda by hand. Measured in the README: the best
+    Not in the paper, which fixed lambda by hand. Measured (docs/estimate.md): the best
     lambda depends on the method and on how densely the photos sample each lumisphere.
     """
     lumis = _check_lumis(lumis)

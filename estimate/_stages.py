@@ -70,7 +70,7 @@ Progress = Callable[[int, int, str], None]
 # The default executor (no --workers): a process pool with one worker per core from this
 # many grid points, in-process below. Spawning the workers costs 1-4 s (imports, on a
 # loaded 2-core machine); two workers save about 0.05 ms a grid point (measured on the
-# gantry, README), so the pool pays from some 60,000 points.
+# gantry, docs/estimate.md), so the pool pays from some 60,000 points.
 POOL_MIN_POINTS = 100_000
 
 

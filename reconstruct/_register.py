@@ -123,7 +123,7 @@ class RegistrationOptions:
         confidence, grazing edge ramp left out) at both ends of the pair; 0 (default):
         every trusted pair alike. On the real bunny, 2 moves the fit nearer to
         ``bun.conf``, but on the simulator, whose range noise does not grow at grazing
-        incidence, further from the truth (README, "Benchmarks: registration").
+        incidence, further from the truth (docs/benchmarks.md, registration and merge).
     normal_cells : int
         Side of the grid windows the fine fit's normals are fitted over (odd).
     edge_cells : float

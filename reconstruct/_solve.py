@@ -166,7 +166,7 @@ def solve_cameras(
     # The object's outline against a dark background (rig mode). By default only
     # where the features leave a turn of the camera set weakly pinned (the
     # turntable's torus): on the gantry's blob, where they pin everything, the
-    # outlines' own small biases cost more than they bring (see README, "cameras").
+    # outlines' own small biases cost more than they bring (docs/reconstruct.md).
     outlines = None
     summary_contours = {"used": False}
     wanted = mode == "rig" and contours is not False

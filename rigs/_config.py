@@ -2,7 +2,7 @@
 
 The schema is the set of frozen dataclasses below. Each field's metadata carries its
 range, allowed values and documentation, so one definition drives validation, defaults
-and the reference table in the README (``python -m rigs.reference``).
+and the reference table in docs/rigs.md (``python -m rigs.reference``).
 """
 
 from __future__ import annotations

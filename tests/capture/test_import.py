@@ -338,7 +338,7 @@ def test_import_scans_records(bunny_session):
 
 def test_imported_scans_overlap_and_perturbed_do_not(bunny_session, tmp_path):
     medians = _median_nn_to_others(_world_points(bunny_session))
-    assert np.all(medians < 1e-3), medians  # the README measured 0.23 to 0.29 mm
+    assert np.all(medians < 1e-3), medians  # docs/capture.md: 0.23 to 0.29 mm
     # The same check on a copy of bun.conf with all but bun000 moved must fail.
     conf = parse_stanford_conf(BUN_CONF.read_text(), source=str(BUN_CONF))
     moved = perturb_poses(

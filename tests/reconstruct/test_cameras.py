@@ -179,7 +179,7 @@ def test_rig_refinement_from_the_coarse_placement_reaches_the_truth(world, place
     assert all(s == "ok" for s in result.status)
     # The formal standard deviations say how far off the poses are: measured 0.0114
     # degrees and 0.096 mm against errors of 0.0103 and 0.093 (other noise draws:
-    # README, "cameras"); the noise (0.3 px) read back from the residuals as 0.301.
+    # docs/reconstruct.md); the noise (0.3 px) read back from the residuals as 0.301.
     u = result.uncertainty
     assert 0.5 < rotation / np.median(u.rotation_sigma_deg) < 2.0
     assert 0.5 < 1000 * centre / np.median(u.centre_sigma_mm) < 2.0

@@ -165,8 +165,8 @@ def test_the_commands_handler_stays_until_the_process_exits():
 
 def test_the_command_ignores_ctrl_c_once_main_has_returned(monkeypatch):
     """Python restores the default SIGINT action at interpreter exit for signals with a
-    Python handler, so a Ctrl-C during the shutdown killed slf-capture with -2 (make
-    test, 2026-12-21, the sigint-twice case above). ``console`` ignores SIGINT before
+    Python handler, so a Ctrl-C during the shutdown killed slf-capture with -2 (seen in
+    make test, the sigint-twice case above). ``console`` ignores SIGINT before
     it exits, the one disposition the interpreter keeps."""
     import capture._cli as cli
 

@@ -1,10 +1,10 @@
 """slf-estimate on a small simulated session with its true geometry and cameras.
 
 Measured against the simulated world's exact radiance and against held-out photos.
-The PSNR floors are what this small session (160x120, 24 photos, 3 held out) reaches
-today, a few tenths of a dB below (FQ's gain over the median alone: 0.8 dB below), so
+The PSNR floors are what this small session (160x120, 24 photos, 3 held out)
+reaches, a few tenths of a dB below (FQ's gain over the median alone: 0.8 dB below), so
 that a regression fails; they are far from what the paper's 600-photo sessions reach
-(see the README).
+(see docs/estimate.md).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@ capture (30 photos at 320 x 240 and ten range scans), register, merge, base mesh
 photos' poses, and a PFA estimate on that geometry, against the same estimate on the
 simulator's true mesh and cameras.
 
-Measured on 2026-12-22 (75 s): 25 of 30 photos registered, 0.10 degrees and 0.87 mm
+Measured (75 s): 25 of 30 photos registered, 0.10 degrees and 0.87 mm
 from the true poses in the merged mesh's frame; held out shots 1, 10, 17 and 26: 25.41
 dB on the reconstructed geometry against 26.61 on the true one (1.2 dB; with shots 1,
 10, 18 and 26 held out 0.86 dB). The bound, 2 dB, catches a broken stage, not a small
