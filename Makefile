@@ -76,7 +76,8 @@ demo: setup
 	$(VENV)/bin/slf-reconstruct demo-session cameras
 	$(VENV)/bin/slf-estimate demo-session
 	$(VENV)/bin/slf-render demo-session --heldout --orbit 72 --lod --video demo-session/render/orbit.mp4
-	@echo "demo: photos in demo-session/capture/images/, contact sheet demo-session/capture/contact-sheet.png, meshes in demo-session/reconstruct/, the 3D photograph demo-session/estimate/*/photograph.slf (view it: .venv/bin/slf-view demo-session) and its report.json, renders and photo|render|difference sheets in demo-session/render/*/, video demo-session/render/orbit.mp4, manifest demo-session/session.json"
+	$(VENV)/bin/slf-render demo-session report
+	@echo "demo: the session report demo-session/report.html (open it in a browser); photos in demo-session/capture/images/, contact sheet demo-session/capture/contact-sheet.png, meshes in demo-session/reconstruct/, the 3D photograph demo-session/estimate/*/photograph.slf (view it: .venv/bin/slf-view demo-session) and its report.json, renders and photo|render|difference sheets in demo-session/render/*/, video demo-session/render/orbit.mp4, manifest demo-session/session.json"
 
 clean:
 	rm -rf $(VENV) demo-session bench-results .pytest_cache

@@ -23,7 +23,7 @@ __all__ = ["main", "parser"]
 PROG = "slf-render"
 
 
-STAGES = ("render", "edit")
+STAGES = ("render", "edit", "report")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -37,7 +37,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("session", help="session folder")
     p.add_argument(
         "stage", nargs="?", choices=STAGES, default="render",
-        help="render (default) or edit",
+        help="render (default), edit, or report: write SESSION/report.html, the session's "
+        "verdict per stage with its pictures, for a browser",
     )  # fmt: skip
     add_flags(p, RenderConfig, only=["slf"])  # both stages': the run they read
     add_flags(p.add_argument_group("render stage"), RenderConfig, prefix="render: ")
@@ -53,15 +54,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = command.parse(parser(), argv)
     command.limit_blas_threads()
     # A flag of the stage not run would be silently ignored: refuse it.
-    other = EditConfig if args.stage == "render" else RenderConfig
-    mine = RenderConfig if args.stage == "render" else EditConfig
-    stray = [f for f in changed(other, args) if f not in changed(mine, args)]
+    mine = {"render": RenderConfig, "edit": EditConfig}.get(args.stage)
+    others = [cls for cls in (RenderConfig, EditConfig) if cls is not mine]
+    own = changed(mine, args) if mine else []
+    stray = [f for cls in others for f in changed(cls, args) if f not in own and f != "--slf"]
     if stray:
-        owner = "edit" if other is EditConfig else "render"
+        owner = "edit" if stray[0] in changed(EditConfig, args) else "render"
         return command.usage(PROG, f"{stray[0]}: a flag of the {owner} stage, not of {args.stage}")
+    if args.stage == "report":
+        return command.run(PROG, lambda: _report(args))
     if args.stage == "edit":
         return command.run(PROG, lambda: _edit(args))
     return command.run(PROG, lambda: _render(args))
+
+
+def _report(args: argparse.Namespace) -> int:
+    from ._report import session_verdicts, write_report
+
+    session = Session.open(args.session)
+    path = write_report(session)
+    for verdict in session_verdicts(session):  # what is worth a look, on the console too
+        if verdict.level != "ok":
+            for line in verdict.lines[:4]:
+                print(f"report: {verdict.stage}: {line}")
+    print(f"report: wrote {path} (open it in a browser)")
+    return 0
 
 
 def _edit(args: argparse.Namespace) -> int:

@@ -77,3 +77,31 @@ def test_the_command_table_names_every_installed_command():
     text = README.read_text()
     for name in SECTIONS:
         assert f"`{name} SESSION" in text, name
+
+
+def _readme_commands() -> list[str]:
+    """Every ``slf-*`` line of the README's shell blocks, without its comment."""
+    blocks = re.findall(r"```sh\n(.*?)```", README.read_text(), flags=re.S)
+    lines = [line.split("  #")[0].strip() for block in blocks for line in block.splitlines()]
+    return [line for line in lines if line.startswith("slf-")]
+
+
+def test_every_command_in_the_readme_parses_with_its_commands_own_parser():
+    """The README's commands are the commands' own: each line is parsed by the parser
+    the command builds (a renamed or removed flag fails here)."""
+    import shlex
+
+    from render.commands_doc import command_parsers
+
+    parsers = command_parsers()
+    lines = _readme_commands()
+    assert len(lines) >= 12
+    for line in lines:
+        name, *argv = shlex.split(line)
+        parser = parsers[name]
+        # slf-capture has subcommands, which argparse parses only in order (as it does).
+        parse = parser.parse_args if name == "slf-capture" else parser.parse_intermixed_args
+        try:
+            parse(argv)
+        except SystemExit:
+            pytest.fail(f"README: {line!r} does not parse as {name}'s command line")

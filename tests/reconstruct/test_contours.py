@@ -19,7 +19,7 @@ from reconstruct._contours import (
 )
 from reconstruct._poses import PoseModel
 from reconstruct._refine import RefineOptions, refine_poses
-from reconstruct._stages import WEAK_TURN_DEG
+from reconstruct._solve import WEAK_TURN_DEG
 from reconstruct._tracks import MeshSurface, _inv
 from rigs import CameraIntrinsics, unique_edges
 from rigs.sim._shapes import make_shape
