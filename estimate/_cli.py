@@ -8,6 +8,7 @@ the defaults and ``docs/commands.md`` come from that one definition.
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Sequence
 
 from capture import ProgressPrinter, Session, command
@@ -51,7 +52,23 @@ def _estimate(args: argparse.Namespace) -> int:
         print(f"estimate: skipped, {result.reason}")
     else:
         print("estimate: " + ", ".join(f"{k} {v}" for k, v in result.summary.items()))
+    for line in warnings(result.summary):
+        print(f"estimate: warning: {line}", file=sys.stderr)
     return 0
+
+
+def warnings(summary: dict) -> list[str]:
+    """What in the estimate's summary is worth a look, in words."""
+    out = []
+    coverage = summary.get("coverage_pct")
+    if coverage is not None and coverage < 98:
+        out.append(f"the render covers only {coverage} % of the object in the held-out photos: "
+                   "the mesh lacks part of the object")  # fmt: skip
+    unseen, points = summary.get("unseen_points"), summary.get("grid_points")
+    if unseen and points and unseen / points > 0.25:
+        out.append(f"{100 * unseen / points:.0f} % of the surface no photo saw (filled from "
+                   "its neighbours unless --no-fill-holes)")  # fmt: skip
+    return out
 
 
 if __name__ == "__main__":

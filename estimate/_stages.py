@@ -897,6 +897,7 @@ def _estimate_run(
         "bytes_color": report["bytes_color"],
         "compression_ratio": report["compression_ratio"],
         "diffuse_points": report["points"]["diffuse_median_only"],
+        "unseen_points": report["points"]["unseen"],
         "gather_cache": cache_state,
         "seconds": report["seconds"]["total_s"],
     }

@@ -81,7 +81,29 @@ def _reconstruct(args: argparse.Namespace) -> int:
         else:
             shown = {k: v for k, v in result.summary.items() if not isinstance(v, dict)}
             print(f"{stage}: " + ", ".join(f"{k} {v}" for k, v in shown.items()))
+        for line in warnings(stage, result.summary):
+            print(f"{stage}: warning: {line}", file=sys.stderr)
     return 0
+
+
+def warnings(stage: str, summary: dict) -> list[str]:
+    """What in a stage's summary is worth a look, in words (also for a skipped stage:
+    its recorded summary)."""
+    out = []
+    if stage == "register" and summary.get("failed"):
+        out.append(f"{len(summary['failed'])} scans not placed, left out of the merge: "
+                   f"{', '.join(summary['failed'])}")  # fmt: skip
+    if stage == "merge" and (summary.get("filled_area_pct") or 0) > 10:
+        out.append(f"{summary['filled_area_pct']} % of the surface no scan saw, closed by "
+                   "diffusion (a smooth guess there)")  # fmt: skip
+    if stage == "cameras":
+        failed, photos = summary.get("failed") or [], summary.get("photos")
+        if failed:
+            out.append(f"{len(failed)} of {photos} photos not placed, left out of the estimate "
+                       "(reasons in reconstruct/cameras.json; slf-render SESSION report marks "
+                       "them)")  # fmt: skip
+        out += [f"weakly pinned: {w}" for w in summary.get("weakly_pinned") or []]
+    return out
 
 
 if __name__ == "__main__":

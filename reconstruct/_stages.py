@@ -555,6 +555,13 @@ def run_cameras(
         raise ReconstructError(str(exc)) from None
     if correspondences is not None:
         return _run_manual(session, records, inputs, intrinsics, correspondences, mode, force)
+    # A session of photos only (no scans, no merged mesh, none named): bundle adjustment
+    # against the priors, as --photos-only asks, instead of stopping for want of a mesh.
+    auto_photos_only = (
+        not no_mesh and mesh is None and config.mode != "rig"
+        and not session.path(MERGED).exists() and not session.path(SCANS).exists()
+    )  # fmt: skip
+    no_mesh = no_mesh or auto_photos_only
     has_axes = all(r.get("axes_deg") for r in records)
     rig = load_rig(session.path("rig.toml")) if session.path("rig.toml").exists() else None
     if mode is None:
@@ -631,7 +638,10 @@ def run_cameras(
         )  # fmt: skip
         timings.update(solved.timings)
         if solved.mode == "photos-only":
-            return _photos_only_output(session, records, intrinsics, solved, timings, started)
+            output = _photos_only_output(session, records, intrinsics, solved, timings, started)
+            if auto_photos_only:
+                output.summary["photos_only"] = "the session has no scans or mesh"
+            return output
         result, model, tracks = solved.result, solved.model, solved.tracks
         document = {
             "schema": 1,

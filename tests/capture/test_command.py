@@ -49,7 +49,7 @@ def test_render_help_names_the_edit_stage_and_its_flags(capsys):
     with pytest.raises(SystemExit):
         render_main(["--help"])
     text = capsys.readouterr().out
-    assert "{render,edit}" in text and "edit stage:" in text
+    assert "{render,edit,report}" in text and "edit stage:" in text
     assert "--rotate-environment-deg AX,AY,AZ" in text
 
 

@@ -10,6 +10,8 @@ held on tangent planes (the earlier one-reference-ray lifting stalled at 0.21 de
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -266,7 +268,7 @@ def test_cameras_stage_names_what_is_missing(tmp_path, small_rig_path):
     run_capture(tmp_path / "s", rig, CaptureConfig(scans=False))
     session = Session.open(tmp_path / "s")
     with pytest.raises(ReconstructError, match=r"merged.ply: no mesh .*--photos-only"):
-        run_cameras(session)
+        run_cameras(session, CamerasConfig(mode="rig"))  # rig mode needs the mesh
     with pytest.raises(ReconstructError, match="photos_only: expected free mode"):
         CamerasConfig(mode="rig", photos_only=True)
     with pytest.raises(ReconstructError, match="background_level: .* 0 to 254, found 300"):
@@ -490,3 +492,20 @@ def test_platform_tracks_finds_the_platform_plane():
     np.testing.assert_allclose(corners[:, 2], -0.0005, atol=5e-5)
     assert plane.size_m > 0.3
     assert platform_tracks(points[270:], free[270:], world_from_rig) is None  # 30 on it
+
+
+def test_a_session_of_photos_only_is_bundle_adjusted_without_being_asked(tmp_path, sim_capture):
+    """No scans and no mesh: the stage says photos only and does it, instead of stopping
+    with "no mesh" until --photos-only is given."""
+    from reconstruct import run_cameras
+
+    session = sim_capture(tmp_path / "s", shots=40, size=MEDIUM)
+    result = run_cameras(session)
+    assert result.summary["mode"] == "photos-only"
+    assert result.summary["photos_only"] == "the session has no scans or mesh"
+    document = json.loads(session.path("reconstruct/cameras.json").read_text())
+    assert document["mode"] == "photos-only" and len(document["shots"]) == 40
+    # Measured: 18 of the 40 small photos placed (the rest named with their reason; the
+    # accuracy of photos-only poses is bench_photos_only's). The floor catches a bundle
+    # adjustment that places none.
+    assert result.summary["registered"] >= 10
