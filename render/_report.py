@@ -116,7 +116,7 @@ def _merge(session: Session) -> Verdict | None:
     if filled:
         lines.append(
             f"{filled} % of the surface no scan saw, closed by volumetric diffusion: the "
-            "shape there is a smooth guess (under the object, in deep concavities)"
+            "shape there is a smooth guess (often under the object and in concavities)"
         )
         level = "warn" if filled > 10 else "ok"
     basemesh = session.stage_record("basemesh")
