@@ -24,6 +24,7 @@ import hashlib
 import importlib.metadata
 import importlib.util
 import json
+import logging
 import os
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -56,6 +57,8 @@ __all__ = [
     "run_stage",
     "stage_status",
 ]
+
+_log = logging.getLogger("slf")
 
 SESSION_SCHEMA = 1
 MANIFEST_NAME = "session.json"
@@ -820,6 +823,14 @@ def run_stage(
         else:
             record = session.stage_record(name)
             current, reason = _current(session, record, plain, config_sha, inputs_sha, code_version)
+            if reason.startswith(("output modified", "output missing")):
+                # Changed or removed behind the manifest's back: say so before replacing it.
+                _log.warning(
+                    "%s: %s since the stage wrote it (its hash differs from the manifest's); "
+                    "the stage runs again and replaces it",
+                    name, reason.replace("output modified", "modified").replace(
+                        "output missing", "missing"),
+                )  # fmt: skip
             if current and record is not None:
                 return StageResult(
                     name=name,

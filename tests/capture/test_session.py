@@ -477,12 +477,15 @@ def test_deleted_output_reruns(stage: Stage) -> None:
     assert stage.session.path("reconstruct/out.txt").exists()
 
 
-def test_modified_output_reruns(stage: Stage) -> None:
+def test_modified_output_reruns(stage: Stage, caplog) -> None:
     stage.run()
     stage.session.path("reconstruct/out.txt").write_bytes(b"tampered")
-    result = stage.run()
+    with caplog.at_level("WARNING", logger="slf"):
+        result = stage.run()
     assert result.status == "ran"
     assert result.reason == "output modified: reconstruct/out.txt"
+    # The user is told before the file is replaced (the commands print warnings).
+    assert "modified: reconstruct/out.txt since the stage wrote it" in caplog.text
     assert stage.session.path("reconstruct/out.txt").read_bytes() == b"HELLO"
 
 
