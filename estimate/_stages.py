@@ -399,6 +399,7 @@ def _fit_chunks(
     executor: ChunkExecutor | None = None,
     ctx_ref=None,
     timings: dict | None = None,
+    step: Callable[[int, int, str], None] | None = None,
 ) -> tuple[dict, float, list[dict] | None]:
     """The method on the fitted points of every chunk in ``spill`` (``sizes[c]`` points
     in chunk c): codebooks and prototypes from a random training set drawn over all
@@ -413,6 +414,7 @@ def _fit_chunks(
     """
     executor = ChunkExecutor() if executor is None else executor
     timings = {} if timings is None else timings
+    step = step or (lambda k, n, text: None)
     if ctx_ref is None:  # in-process: the spill folder is all the tasks read
         ctx_ref = _ChunkContext(spill.folder, None, None, None, None, None, None, basis)
     total = int(sum(sizes))
@@ -452,10 +454,13 @@ def _fit_chunks(
         t0 = time.perf_counter()
         values = spill.scratch_array("values", (total, nv, 3), np.float16)
         tasks = [(c, (ctx_ref, c, lam)) for c in chunks]
-        for c, part in zip(chunks, executor.map(_fair_chunk, tasks, label="fairing"), strict=True):
+        results = executor.map(_fair_chunk, tasks, label="fairing")
+        for k, (c, part) in enumerate(zip(chunks, results, strict=True)):
             values[bounds[c] : bounds[c + 1]] = part
+            step(k + 1, len(chunks), f"fairing, chunk {k + 1}/{len(chunks)}")
         timings["project_s"] = round(time.perf_counter() - t0, 1)
         return {"values": values}, lam, curve
+    step(0, len(chunks), f"fitting ({method}): training on {train.num_points} points")
     arrays, _, model = _fit_model(method, train, basis, codewords, dim, lam, mu)
     del train
     timings["train_s"] = round(time.perf_counter() - t0, 1)
@@ -466,7 +471,14 @@ def _fit_chunks(
         path.write_bytes(pickle.dumps(model_ref, protocol=pickle.HIGHEST_PROTOCOL))
         model_ref = str(path)
     tasks = [(c, (ctx_ref, c, model_ref)) for c in chunks]
-    parts = list(executor.map(_project_chunk, tasks, label="projection"))
+    parts = []
+    for part in executor.map(_project_chunk, tasks, label="projection"):
+        parts.append(part)
+        step(
+            len(parts),
+            len(chunks),
+            f"fitting ({method}): projection, chunk {len(parts)}/{len(chunks)}",
+        )
     for name in parts[0]:
         arrays[name] = np.concatenate([p[name] for p in parts])
     timings["project_s"] = round(time.perf_counter() - t0, 1)
@@ -813,6 +825,7 @@ def _estimate_run(
             executor=executor,
             ctx_ref=ctx_ref,
             timings=fit_timings,
+            step=step,
         )
         del ctx_ref
         executor_info = executor.describe()
