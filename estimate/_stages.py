@@ -690,6 +690,23 @@ def _gather_data(
     )  # fmt: skip
 
 
+def _missing_hint(session: Session, rel: str) -> str:
+    """The one step that makes the missing input ``rel``, from what the session has."""
+    from capture.layout import SCANS, SHOTS
+
+    if rel.startswith("ground_truth/"):
+        return "a simulated session's ground_truth/ is written by slf-capture"
+    if not session.path(SHOTS).exists():
+        return "the session has no photos: capture them with slf-capture SESSION --rig FILE"
+    if rel == SUBDIV and not session.path(SCANS).exists():
+        return (
+            "the light field needs the object's mesh, made from range scans: import them with "
+            "slf-capture SESSION import-scans (geometry from photos alone is not built yet)"
+        )
+    stage = "cameras" if rel == CAMERAS else "register, merge and basemesh"
+    return f"run slf-reconstruct SESSION, whose {stage} stage writes it"
+
+
 def recorded_settings(config: EstimateConfig) -> dict:
     """The settings a run records (manifest, ``report.json``, the field's file) and is
     named by (:func:`run_name`): the method's resolved defaults, and the optional ones
@@ -956,13 +973,7 @@ def run_estimate(
         cameras_rel = CAMERAS
     for rel in inputs:
         if not session.path(rel).exists():
-            hint = (
-                "(a simulated session's ground_truth/ is written by slf-capture)"
-                if geometry == "ground-truth"
-                else "(run slf-reconstruct SESSION first, or --geometry ground-truth on a "
-                "simulated session)"
-            )
-            raise EstimateError(f"{session.path(rel)}: not found {hint}")
+            raise EstimateError(f"{session.path(rel)}: not found ({_missing_hint(session, rel)})")
     cameras, images, shot_indices, _ = read_cameras(session, cameras_rel)
     inputs += sorted(set(images))
     name = run_name(config.method, settings)

@@ -10,10 +10,12 @@ that a regression fails; they are far from what the paper's 600-photo sessions r
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 
+from capture import Session
 from estimate import EstimateConfig, EstimateError, LumisphereBasis, read_slf_npz, run_estimate
 from estimate._cli import main as estimate_main
 
@@ -149,8 +151,28 @@ def test_fq_with_lambda_chosen_by_set_aside_photos_beats_the_median_alone(sessio
 def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path, capsys):
     with pytest.raises(EstimateError, match="method: expected one of"):
         EstimateConfig(method="svd")
-    with pytest.raises(EstimateError, match=r"reconstruct/cameras.json: not found"):
+    with pytest.raises(
+        EstimateError,
+        match=r"reconstruct/cameras.json: not found \(run "
+        r"slf-reconstruct SESSION, whose cameras stage writes it\)",
+    ):
         run_estimate(session, EstimateConfig(method="pfa"))
+    # Photos only (this session has no scans): the hint is the scans, not another round
+    # of slf-reconstruct, which cannot make a mesh from photos.
+    copy = Session.open(tmp_path / "photos-only", create=True)
+    for rel in ("capture", "rig.toml", "session.json"):
+        src = session.path(rel)
+        (shutil.copytree if src.is_dir() else shutil.copyfile)(src, copy.path(rel))
+    copy.path("reconstruct").mkdir()
+    shutil.copyfile(
+        session.path("ground_truth/cameras.json"), copy.path("reconstruct/cameras.json")
+    )
+    with pytest.raises(
+        EstimateError,
+        match=r"subdiv.npz: not found \(the light field needs "
+        r"the object's mesh, made from range scans: import them with",
+    ):
+        run_estimate(copy, EstimateConfig(method="pfa"))
     assert estimate_main([str(session.root), "--spacing-px", "0"]) == 2
     assert estimate_main([str(session.root), "--method", "pfa"]) == 1
     with pytest.raises(SystemExit) as usage:
