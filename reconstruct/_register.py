@@ -530,7 +530,16 @@ def _fpfh(cloud: o3d.geometry.PointCloud, voxel: float):
 def _global(source, target_down, target_feature, voxel, seed):
     source_down, source_feature = _fpfh(source, voxel)
     o3d.utility.random.seed(seed)
-    result = _reg.registration_ransac_based_on_feature_matching(
+    # Open3D prints "too few correspondences after mutual filter, fall back" in colour on
+    # stdout for small overlaps; the fallback is what we want, so the notice stays off the
+    # user's terminal (errors still show).
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        result = _ransac(source_down, target_down, source_feature, target_feature, voxel)
+    return np.array(result.transformation)
+
+
+def _ransac(source_down, target_down, source_feature, target_feature, voxel):
+    return _reg.registration_ransac_based_on_feature_matching(
         source_down,
         target_down,
         source_feature,
@@ -545,7 +554,6 @@ def _global(source, target_down, target_feature, voxel, seed):
         ],
         _reg.RANSACConvergenceCriteria(400000, 0.9995),
     )
-    return np.array(result.transformation)
 
 
 def _union(clouds: Sequence[o3d.geometry.PointCloud], poses: Sequence[np.ndarray]):
