@@ -499,6 +499,17 @@ class _Handler(BaseHTTPRequestHandler):
         self._send(HTTPStatus.FORBIDDEN, b"expected Host 127.0.0.1:PORT\n", "text/plain")
         return False
 
+    def _origin_ok(self) -> bool:
+        """A POST from the viewer's own page, or from no page (a script): a page of
+        another site posting to 127.0.0.1 sends its own Origin and is refused."""
+        origin = (self.headers.get("Origin") or "").strip().lower()
+        port = self.server.server_address[1]
+        if not origin or origin in (f"http://127.0.0.1:{port}", f"http://localhost:{port}"):
+            return True
+        self._send(HTTPStatus.FORBIDDEN, b"expected Origin http://127.0.0.1:PORT\n",
+                   "text/plain")  # fmt: skip
+        return False
+
     def do_GET(self):  # noqa: N802 - http.server's name
         if not self._host_ok():
             return
@@ -518,7 +529,7 @@ class _Handler(BaseHTTPRequestHandler):
             self._send(HTTPStatus.NOT_FOUND, f"{path}: not found\n".encode(), "text/plain")
 
     def do_POST(self):  # noqa: N802
-        if not self._host_ok():
+        if not self._host_ok() or not self._origin_ok():
             return
         parts = urlsplit(self.path)
         try:

@@ -96,6 +96,7 @@ class _StaticServer(ThreadingHTTPServer):
     def __init__(self, folder: Path):
         handler = type("Handler", (SimpleHTTPRequestHandler,), {
             "do_POST": _Handler.do_POST, "_send": _Handler._send, "_host_ok": _Handler._host_ok,
+            "_origin_ok": _Handler._origin_ok,
             "log_message": lambda *a: None})  # fmt: skip
         super().__init__(("127.0.0.1", 0), functools.partial(handler, directory=str(folder)))
         self.logs, self.frames, self.frame_event, self.on_log = [], [], threading.Event(), None

@@ -437,6 +437,14 @@ def test_the_command_serves_the_page_until_stopped(small_pfa_estimate):
         with pytest.raises(urllib.error.HTTPError) as refused:
             urllib.request.urlopen(request, timeout=10)
         assert refused.value.code == 403
+        # A page of another site posting to the viewer carries its Origin: refused.
+        request = urllib.request.Request(
+            url + "log", data=b'{"level": "error", "message": "x"}', method="POST",
+            headers={"Origin": "http://evil.example"},
+        )  # fmt: skip
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            urllib.request.urlopen(request, timeout=10)
+        assert refused.value.code == 403
         # A Content-Length that is not a number: a 400, not a server traceback.
         host, port = url.split("//")[1].rstrip("/").split(":")
         with socket.create_connection((host, int(port)), timeout=10) as raw:
