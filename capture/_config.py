@@ -3,12 +3,11 @@ imports and the two calibrations. ``slf-capture``'s flags are built from them.""
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar
 
-from rigs.config import check, setting
+from rigs.config import check, is_int, setting
 
 from ._errors import CaptureError
 
@@ -38,12 +37,12 @@ class CaptureConfig:
     real_time: bool = setting(False, "simulated rigs: move on the wall clock, not a virtual one")
     should_stop: Callable[[], bool] | None = setting(
         None, "polled between shots: True ends the run cleanly after the current shot",
-        cli=False, recorded=False,
+        cli=False,
     )  # fmt: skip
 
     def __post_init__(self) -> None:
         n = self.num_shots
-        check(self, n is None or (isinstance(n, numbers.Integral) and n >= 1), "num_shots",
+        check(self, is_int(n, 1, none=True), "num_shots",
               "a positive integer")  # fmt: skip
 
 

@@ -6,11 +6,12 @@ simulated worlds (``tests/bench/bench_front.py``); ``docs/estimate.md`` gives th
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass
 from typing import ClassVar
 
 from rigs.config import check, setting
+from rigs.config import is_int as _is_int
+from rigs.config import is_real as _is_number
 
 from ._field import METHODS
 from ._lumisphere import EstimateError
@@ -128,17 +129,14 @@ class EstimateConfig:
         True, "keep the grid points and data lumispheres in SESSION/estimate/.gather/ and "
         "start from them when another run has the same geometry, photos, cameras, spacing "
         "and diffuse threshold (the field is the same to the bit either way)",
-        recorded=False,
     )  # fmt: skip
     workers: int | None = setting(
         None, "local worker processes for the per-chunk work (default: one per core from "
         "100,000 grid points, in-process below; 1: in-process)", metavar="N",
-        recorded=False,
     )  # fmt: skip
     scheduler: str | None = setting(
         None, "run the per-chunk work on a Dask distributed cluster (tcp://host:8786); its "
         "workers must see the session folder at the same path", metavar="ADDRESS",
-        recorded=False,
     )  # fmt: skip
 
     def __post_init__(self) -> None:
@@ -188,16 +186,6 @@ class EstimateConfig:
         if self.lam is None:
             return DEFAULT_LAMBDA[self.method]
         return self.lam if self.lam == "auto" else float(self.lam)
-
-
-def _is_int(value, low: int, *, none: bool = False) -> bool:
-    if value is None:
-        return none
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= low
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and value == value
 
 
 # Named settings (in the way of hloc's ``confs``): the default, and the paper's PFA

@@ -568,34 +568,23 @@ def _residual_rms(lumis: DataLumispheres) -> np.ndarray:
     return np.sqrt(sq / np.maximum(3 * counts, 1))
 
 
-@dataclass
-class _Gathered:
-    """The grid points and data lumispheres of a run, gathered or reused: per point the
-    median, sample count and median-only flag; the fitted points' residual samples are
-    in the spill folder, chunk by chunk (``fitted_parts``: their indices)."""
-
-    grid: object
-    tolerance: float
-    medians: np.ndarray
-    counts: np.ndarray
-    diffuse: np.ndarray
-    fitted_parts: list
-    totals: dict | None
-    executor: ChunkExecutor
-    ctx_ref: object
-    cache_state: str
-    started: float
-
-
 def _gather_data(
     mesh, occluders, used_cameras, photo_paths, basis, spill, key, spacing_px, diffuse_rms,
     executor_for, run_stack, pending, step, timings,
-) -> _Gathered:  # fmt: skip
+) -> tuple[_gather_cache.Gathered, ChunkExecutor, object, str, float]:  # fmt: skip
     """Grid points and data lumispheres (Wood et al. 2000, Sec. 4.1), or another run's
     from the gather cache (``key``; same geometry, photos, cameras, spacing and
     threshold). The executor it opens is entered on ``run_stack``; a gather to keep for
     later runs is added to ``pending`` (it goes into place once the run's outputs are
-    written)."""
+    written).
+
+    Returns
+    -------
+    (Gathered, ChunkExecutor, context, str, float)
+        The gather; the executor; the chunk tasks' context; the cache's state
+        ("reused", "stored" or "off"); the ``perf_counter`` time the gather's timing
+        starts from.
+    """
     estimate_dir = spill.parent
     finest = (mesh.vertices[-1], mesh.faces[-1])
     t0 = time.perf_counter()
@@ -676,18 +665,15 @@ def _gather_data(
         if isinstance(ctx_ref, _ChunkContext):  # the photos are no longer needed
             ctx_ref = _ChunkContext(spill.folder, *[None] * 6, basis)
         cache_state = "off"
+        cached = _gather_cache.Gathered(  # this run's, kept for later runs when keyed
+            grid, tolerance, medians, counts, diffuse, fitted_parts, totals
+        )
         if key is not None:
-            gathered = _gather_cache.Gathered(
-                grid, tolerance, medians, counts, diffuse, fitted_parts, totals
-            )
-            tmp = _gather_cache.prepare(estimate_dir, key, spill.folder, gathered)
+            tmp = _gather_cache.prepare(estimate_dir, key, spill.folder, cached)
             if tmp is not None:
                 pending.append(tmp)
                 cache_state = "stored"
-    return _Gathered(
-        grid, tolerance, medians, counts, diffuse, fitted_parts, totals, executor, ctx_ref,
-        cache_state, t0,
-    )  # fmt: skip
+    return cached, executor, ctx_ref, cache_state, t0
 
 
 def _missing_hint(session: Session, rel: str) -> str:
@@ -816,13 +802,12 @@ def _estimate_run(
     # The executor closes first (on an error too): no task writes to a removed spill.
     with contextlib.ExitStack() as run_stack:
         spill = run_stack.enter_context(_Spill(estimate_dir))
-        g = _gather_data(
+        g, executor, ctx_ref, cache_state, t0 = _gather_data(
             mesh, occluders, used_cameras, photo_paths, basis, spill, key, spacing_px,
             diffuse_rms, executor_for, run_stack, pending, step, timings,
         )  # fmt: skip
         grid, tolerance, medians, counts = g.grid, g.tolerance, g.medians, g.counts
         diffuse, fitted_parts, totals = g.diffuse, g.fitted_parts, g.totals
-        executor, ctx_ref, cache_state, t0 = g.executor, g.ctx_ref, g.cache_state, g.started
         fitted = np.concatenate(fitted_parts)
         timings["gather_s"] = round(time.perf_counter() - t0, 1)
 

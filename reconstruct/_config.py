@@ -7,21 +7,15 @@ tell (a named scan that is not there, a rig mode without axis readings).
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass
 from typing import ClassVar
 
-from rigs.config import check, setting
+from rigs.config import check, is_int, is_real, setting
 
 from ._errors import ReconstructError
 from ._scans import DEFAULT_SMOOTH_CELLS
 
 __all__ = ["BasemeshConfig", "CamerasConfig", "MergeConfig", "RegisterConfig"]
-
-
-def _int(value, low: int, high: int | None = None) -> bool:
-    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= low
-    return ok and (high is None or value <= high)
 
 
 @dataclass(frozen=True)
@@ -52,9 +46,9 @@ class MergeConfig:
 
     def __post_init__(self) -> None:
         v = self.voxel_mm
-        check(self, v is None or (isinstance(v, numbers.Real) and v > 0), "voxel_mm",
+        check(self, v is None or (is_real(v) and v > 0), "voxel_mm",
               "a size > 0 in millimetres")  # fmt: skip
-        check(self, _int(self.smooth_cells, 0), "smooth_cells", "an integer >= 0")
+        check(self, is_int(self.smooth_cells, 0), "smooth_cells", "an integer >= 0")
 
     @property
     def voxel_m(self) -> float | None:
@@ -72,8 +66,8 @@ class BasemeshConfig:
     levels: int = setting(4, "subdivision levels r snapped onto the merged surface")
 
     def __post_init__(self) -> None:
-        check(self, _int(self.base_faces, 4), "base_faces", "an integer >= 4")
-        check(self, _int(self.levels, 0, 8), "levels", "an integer from 0 to 8")
+        check(self, is_int(self.base_faces, 4), "base_faces", "an integer >= 4")
+        check(self, is_int(self.levels, 0, 8), "levels", "an integer from 0 to 8")
 
 
 CONTOURS = ("auto", "on", "off")
@@ -120,10 +114,10 @@ class CamerasConfig:
 
     def __post_init__(self) -> None:
         check(self, self.mode in (None, "rig", "free"), "mode", "'rig', 'free' or None")
-        check(self, _int(self.max_features, 1), "max_features", "an integer >= 1")
-        check(self, _int(self.neighbours, 1), "neighbours", "an integer >= 1")
+        check(self, is_int(self.max_features, 1), "max_features", "an integer >= 1")
+        check(self, is_int(self.neighbours, 1), "neighbours", "an integer >= 1")
         check(self, self.contours in CONTOURS, "contours", "one of auto, on, off")
-        check(self, _int(self.background_level, 0, 254), "background_level",
+        check(self, is_int(self.background_level, 0, 254), "background_level",
               "a grey level from 0 to 254")  # fmt: skip
         check(self, not (self.mode == "rig" and self.photos_only), "photos_only",
               "free mode (no rig pose without a mesh)", "with mode 'rig'")  # fmt: skip

@@ -4,11 +4,10 @@ edit a light field into a new run."""
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 from typing import ClassVar
 
-from rigs.config import check, setting
+from rigs.config import check, is_int, is_real, setting
 
 from ._scene import RenderError
 
@@ -40,10 +39,6 @@ def _size(text: str) -> tuple[int, int]:
     except ValueError:
         raise ValueError(f"expected WxH, found {text!r}") from None
     return width, height
-
-
-def _real(value) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and value == value
 
 
 @dataclass(frozen=True)
@@ -97,13 +92,13 @@ class RenderConfig:
             object.__setattr__(self, "heldout", True)
         check(self, all(len(v) in (2, 3) for v in self.views), "views",
               "(azimuth, elevation[, distance]) per view")  # fmt: skip
-        check(self, isinstance(self.orbit, numbers.Integral) and self.orbit >= 0, "orbit",
+        check(self, is_int(self.orbit, 0), "orbit",
               "a frame count >= 0")  # fmt: skip
         size = self.size
         check(self, size is None or (len(size) == 2 and all(8 <= s <= 8192 for s in size)),
               "size", "8 to 8192 pixels a side")  # fmt: skip
-        check(self, _real(self.fps) and self.fps > 0, "fps", "a frame rate > 0")
-        check(self, _real(self.lod_tolerance_px) and self.lod_tolerance_px > 0,
+        check(self, is_real(self.fps) and self.fps > 0, "fps", "a frame rate > 0")
+        check(self, is_real(self.lod_tolerance_px) and self.lod_tolerance_px > 0,
               "lod_tolerance_px", "a tolerance > 0 pixels")  # fmt: skip
         check(self, self.video is None or self.orbit > 0, "video",
               "an orbit of N > 0 frames (the video's frames)")  # fmt: skip
@@ -137,7 +132,7 @@ class ViewerConfig:
 
     def __post_init__(self) -> None:
         port = self.port
-        check(self, isinstance(port, numbers.Integral) and 0 <= port <= 65535, "port",
+        check(self, is_int(port, 0, 65535), "port",
               "a port from 0 to 65535")  # fmt: skip
 
 
@@ -177,9 +172,9 @@ class EditConfig:
 
     def __post_init__(self) -> None:
         b = self.bias
-        check(self, b is None or (_real(b) and 0 < b < 1), "bias", "0 < B < 1")
+        check(self, b is None or (is_real(b) and 0 < b < 1), "bias", "0 < B < 1")
         r = self.rotate_environment_deg
-        check(self, r is None or (len(r) == 3 and all(_real(a) for a in r)),
+        check(self, r is None or (len(r) == 3 and all(is_real(a) for a in r)),
               "rotate_environment_deg", "three angles (degrees)")  # fmt: skip
         if r is not None:
             object.__setattr__(self, "rotate_environment_deg", tuple(float(a) for a in r))

@@ -8,8 +8,6 @@ one place,
   ``voxel_mm``, ``exclude_within_deg``, ``spacing_px``);
 - its command-line flag (``--`` and the field's name with dashes, unless named), its
   choices and old aliases;
-- whether it changes the result (``recorded``): a worker count or a cache switch does
-  not, so it is not part of what the manifest compares.
 
 From that one definition, :func:`add_flags` builds a command's flags (booleans in one
 style, ``--x`` / ``--no-x``), :func:`from_args` builds the config from parsed flags,
@@ -26,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import numbers
 import typing
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
@@ -36,7 +35,8 @@ __all__ = [
     "check",
     "flag_of",
     "from_args",
-    "recorded",
+    "is_int",
+    "is_real",
     "setting",
 ]
 
@@ -50,7 +50,6 @@ def setting(
     choices: Sequence[Any] | None = None,
     metavar: str | None = None,
     parse: Callable[[str], Any] | None = None,
-    recorded: bool = True,
     cli: bool = True,
     repeat: bool = False,
 ) -> Any:
@@ -75,8 +74,6 @@ def setting(
     parse : callable(str) -> value, optional
         Converts the flag's text (default: the field's type; raise ``ValueError`` with
         what was expected).
-    recorded : bool
-        False for settings that do not change the result (workers, caches).
     cli : bool
         False for settings only a program can pass (a callback, an array).
     repeat : bool
@@ -84,9 +81,22 @@ def setting(
     """
     meta = {
         "help": help, "flag": flag, "aliases": tuple(aliases), "choices": choices,
-        "metavar": metavar, "parse": parse, "recorded": recorded, "cli": cli, "repeat": repeat,
+        "metavar": metavar, "parse": parse, "cli": cli, "repeat": repeat,
     }  # fmt: skip
     return dataclasses.field(default=default, metadata=meta)
+
+
+def is_int(value: Any, low: int, high: int | None = None, *, none: bool = False) -> bool:
+    """``value`` is an integer (not a bool) in [low, high]; None passes when ``none``."""
+    if value is None:
+        return none
+    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool) and value >= low
+    return ok and (high is None or value <= high)
+
+
+def is_real(value: Any) -> bool:
+    """``value`` is a real number (not a bool, not NaN)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and value == value
 
 
 def check(config: Any, ok: bool, name: str, expected: str, found: Any = None) -> None:
@@ -232,12 +242,3 @@ def changed(cls: type, args: argparse.Namespace) -> list[str]:
         if hasattr(args, f.name) and value != f.default:
             out.append(flag_of(cls, f.name))
     return out
-
-
-def recorded(config: Any) -> dict[str, Any]:
-    """The fields of ``config`` that change its stage's result, by name."""
-    return {
-        f.name: getattr(config, f.name)
-        for f in dataclasses.fields(config)
-        if f.metadata.get("recorded", True)
-    }
