@@ -61,6 +61,7 @@ from ._session import (
     StageOutput,
     StageResult,
     code_version,
+    read_records,
     run_stage,
     stage_status,
 )
@@ -120,6 +121,7 @@ __all__ = [
     "read_jsonl",
     "rig_from_arm",
     "run_capture",
+    "read_records",
     "run_stage",
     "sha256_bytes",
     "sha256_file",

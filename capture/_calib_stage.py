@@ -15,9 +15,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rigs import CameraIntrinsics, RigKinematics, load_rig
+from rigs import CameraIntrinsics, ImageError, RigKinematics, load_rig, read_image
 
-from ._atomic import atomic_write_json, read_jsonl, sha256_file
+from ._atomic import atomic_write_json, sha256_file
 from ._calib import (
     board_pose,
     calibrate_hand_eye,
@@ -27,8 +27,8 @@ from ._calib import (
 )
 from ._config import HandEyeConfig, IntrinsicsConfig
 from ._errors import CaptureError
-from ._session import Session, StageOutput, StageResult, code_version, run_stage
-from .layout import HAND_EYE, INTRINSICS
+from ._session import Session, StageOutput, StageResult, code_version, read_records, run_stage
+from .layout import HAND_EYE, INTRINSICS, SHOTS
 
 __all__ = ["BoardSpec", "run_calibrate_hand_eye", "run_calibrate_intrinsics"]
 
@@ -76,9 +76,10 @@ class BoardSpec:
 
 
 def _read_rgb(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise CaptureError(f"{path}: not a readable image")
+    try:
+        image = read_image(path, cv2.IMREAD_COLOR)
+    except ImageError as exc:
+        raise CaptureError(str(exc)) from None
     return image[:, :, ::-1]
 
 
@@ -141,7 +142,7 @@ def run_calibrate_hand_eye(
     board, method = BoardSpec.parse(config.board), config.method
     session = Session.open(session_root)
     rig = load_rig(session.path("rig.toml"))
-    shots_path = session.path("capture/shots.jsonl")
+    shots_path = session.path(SHOTS)
     if not shots_path.exists():
         raise CaptureError(f"{shots_path}: no shots; capture photos of the board first")
     if not session.path(INTRINSICS).exists():
@@ -159,7 +160,7 @@ def run_calibrate_hand_eye(
         except ValueError as exc:
             raise CaptureError(str(exc)) from None
         kinematics = RigKinematics.from_config(rig.rig.kind, rig.kinematics)
-        records, _ = read_jsonl(shots_path)
+        records = read_records(session, SHOTS, CaptureError)
         names = rig.axis_names()
         arms, boards, used, missed = [], [], [], []
         for record in records:

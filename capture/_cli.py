@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import logging
 import signal
 import sys
 import threading
@@ -24,6 +23,7 @@ from ._config import (
 )
 from ._import_middlebury import run_import_photos
 from ._import_stanford import run_import_scans
+from ._log import session_log
 from ._progress import ProgressPrinter
 from ._run import CapturePaused, plan_only, run_capture
 
@@ -137,10 +137,8 @@ def main(argv: Sequence[str] | None = None, *, own_process: bool = False) -> int
     fault, 130 interrupted). ``own_process``: called by :func:`console`, which exits
     right after (the Ctrl-C handler is then left installed)."""
     args = parser().parse_args(argv)
-    # Drivers log retried packets and other recoverable faults as warnings.
-    logging.basicConfig(level=logging.WARNING, format="slf-capture: %(name)s: %(message)s")
     if args.action is not None:
-        return command.run("slf-capture", lambda: _action(args))
+        return command.run("slf-capture", lambda: _action(args), session=args.session, argv=argv)
     try:
         from_args(CaptureConfig, args)  # a bad value is a usage error before the rig opens
     except SlfError as exc:
@@ -149,12 +147,16 @@ def main(argv: Sequence[str] | None = None, *, own_process: bool = False) -> int
         return command.usage("slf-capture", "--rig: required for a capture run")
     stop = _StopOnInterrupt(restore=not own_process)
     # The handler stays installed while the outcome is reported, so a late second
-    # Ctrl-C cannot kill the process between the stop and its message.
-    with stop:
-        return _run_capture(args, stop)
+    # Ctrl-C cannot kill the process between the stop and its message. Drivers log
+    # retried packets and other recoverable faults as warnings: terminal and log.
+    argv = sys.argv[1:] if argv is None else argv
+    with stop, session_log("slf-capture", args.session, argv) as note:
+        code = _run_capture(args, stop, note)
+        note("info", f"exit {code}")
+        return code
 
 
-def _run_capture(args: argparse.Namespace, stop: _StopOnInterrupt) -> int:
+def _run_capture(args: argparse.Namespace, stop: _StopOnInterrupt, note) -> int:
     try:
         rig = load_rig(args.rig)
         if args.plan_only:
@@ -167,9 +169,11 @@ def _run_capture(args: argparse.Namespace, stop: _StopOnInterrupt) -> int:
         finally:
             stop.finished = True
     except CapturePaused as exc:
+        note("warning", str(exc))
         print(f"slf-capture: {exc}", file=sys.stderr)
         return 3
     except SlfError as exc:
+        note("error", str(exc))
         print(f"slf-capture: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:

@@ -39,7 +39,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rigs import CameraIntrinsics, invert_transform
+from rigs import CameraIntrinsics, ImageError, decode_image, invert_transform
 
 from ._atomic import atomic_write_json, plain_json, sha256_bytes, sha256_file
 from ._config import ImportPhotosConfig
@@ -445,9 +445,10 @@ def _read_photo(path: Path, *, par_path: Path, view: MiddleburyView) -> _Photo:
         raw = path.read_bytes()
     except OSError as exc:
         raise CaptureError(f"{where}: cannot read {path}: {exc.strerror}") from None
-    image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise CaptureError(f"{where}: expected an image file at {path}, found undecodable data")
+    try:
+        image = decode_image(raw, cv2.IMREAD_UNCHANGED, source=str(path))
+    except ImageError as exc:
+        raise CaptureError(f"{where}: {exc}") from None
     if image.dtype != np.uint8:
         raise CaptureError(f"{where}: expected 8-bit pixels in {path}, found {image.dtype}")
     return _Photo(raw, image, sha256_bytes(raw))

@@ -8,7 +8,6 @@ worst an unrecorded image, which ``--resume`` removes and retakes.
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 import time
@@ -25,6 +24,7 @@ from ._atomic import (
     append_jsonl,
     atomic_write_bytes,
     atomic_write_json,
+    read_json,
     read_jsonl,
     sha256_bytes,
     sha256_file,
@@ -428,7 +428,13 @@ def run_capture(
         plan_json = plan.to_json()
         plan_path = session.path(PLAN)
         if plan_path.exists():
-            old = json.loads(plan_path.read_text())
+            try:
+                old = read_json(plan_path, CaptureError)
+            except CaptureError as exc:
+                raise CaptureError(
+                    f"{exc}; restore it from a backup, or start over with --force (the partial "
+                    "capture is moved to superseded/, not deleted)"
+                ) from None
             if old.get("shots") != plan_json["shots"]:
                 raise CaptureError(
                     f"{plan_path}: the capture being resumed was planned differently "

@@ -38,6 +38,7 @@ from ._atomic import (
     StrPath,
     atomic_write_json,
     plain_json,
+    read_jsonl,
     sha256_file,
     sha256_json,
     write_new_bytes,
@@ -54,6 +55,7 @@ __all__ = [
     "StageResult",
     "code_version",
     "package_version",
+    "read_records",
     "run_stage",
     "stage_status",
 ]
@@ -69,6 +71,32 @@ _UNKNOWN_VERSION = "0.0.0+unknown"
 _HINT = "run slf-capture first to create a session"
 _SHORT = 40  # longest value shown in a reason or an error before it is cut
 _MAX_LISTED = 4  # most keys or files named in one reason
+
+
+def read_records(session: Session, rel: str, error: type[Exception]) -> list[dict[str, Any]]:
+    """The records of one of the session's JSON Lines files (shots, scans), for a stage
+    that reads them.
+
+    While a capture runs, a torn last line is a crash's leftover and is ignored. Once the
+    stage that wrote the file has finished, a torn last line means the file was cut short
+    afterwards, and the records after the cut would be silently missing: that is an
+    ``error`` naming the file, as is a damaged line with records after it.
+    """
+    path = session.path(rel)
+    try:
+        records, torn = read_jsonl(path)
+    except FileNotFoundError:
+        raise error(f"{path}: not found") from None
+    except ValueError as exc:  # a damaged line with records after it (names the line)
+        raise error(f"{exc}; restore the file from a backup") from None
+    writer = session.writer_of(rel) if torn else None
+    if writer is not None:
+        raise error(
+            f"{path}: its last line is cut short, though {writer} finished writing the file: "
+            f"records after the cut are missing ({len(records)} complete); restore the file "
+            "from a backup"
+        )
+    return records
 
 
 class SessionError(CaptureError):
@@ -397,6 +425,13 @@ class Session:
     def stage_record(self, name: str) -> dict[str, Any] | None:
         """Latest record of stage `name` (whatever its status), or None if it never ran."""
         return self.manifest()["stages"].get(name)
+
+    def writer_of(self, rel: str) -> str | None:
+        """The finished stage whose recorded outputs include ``rel``, or None."""
+        for name, record in self.manifest()["stages"].items():
+            if record.get("status") == "ok" and rel in (record.get("outputs") or {}):
+                return name
+        return None
 
     def set_rig(self, name: str, sha256: str) -> None:
         """Record the rig (its name and the hash of the frozen ``rig.toml``) in the manifest."""
@@ -832,6 +867,7 @@ def run_stage(
                         "output missing", "missing"),
                 )  # fmt: skip
             if current and record is not None:
+                _log.info("%s: skipped, up to date", name)
                 return StageResult(
                     name=name,
                     status="skipped",
@@ -850,6 +886,7 @@ def run_stage(
         }
         started = _utc_now()
         t_start = time.perf_counter()
+        _log.info("%s: runs (%s)", name, reason)
         try:
             outputs_sha, summary = _hash_outputs(session, name, body())
         except BaseException as exc:
@@ -863,12 +900,14 @@ def run_stage(
                 **common,
             )
             failed["error"] = f"{type(exc).__name__}: {exc}"
+            _log.info("%s: %s: %s", name, status, failed["error"])
             try:
                 session._record_stage(failed)
             except Exception as record_exc:  # never let bookkeeping hide the real error
                 exc.add_note(f"also failed to record this in {session.manifest_path}: {record_exc}")
             raise
         seconds = time.perf_counter() - t_start
+        _log.info("%s: done in %.1f s: %s", name, seconds, json.dumps(plain_json(summary)))
         session._record_stage(
             _stage_record(
                 status="ok",

@@ -140,19 +140,37 @@ def refused(prog: str, exc: Exception) -> int:
     return EXIT_ERROR
 
 
-def run(prog: str, body: Callable[[], int | None]) -> int:
+def run(
+    prog: str,
+    body: Callable[[], int | None],
+    *,
+    session: str | os.PathLike | None = None,
+    argv: Sequence[str] | None = None,
+) -> int:
     """Call ``body`` and map its outcome to an exit code: its own return value (None
-    counts as 0), 1 with the message for an ``SlfError``, 130 on Ctrl-C."""
+    counts as 0), 1 with the message for an ``SlfError``, 130 on Ctrl-C.
+
+    With ``session``, the run is written to the session's log (``SESSION/log.txt``):
+    the command line (``argv``, default ``sys.argv[1:]``), the stages' records, the
+    libraries' warnings, and the outcome. Our own warnings go to the terminal too.
+    """
     from rigs import SlfError
 
-    try:
-        code = body()
-    except SlfError as exc:
-        return refused(prog, exc)
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    return EXIT_OK if code is None else int(code)
+    from ._log import session_log
+
+    argv = sys.argv[1:] if argv is None else argv
+    with session_log(prog, session, argv) as note:
+        try:
+            code = body()
+        except SlfError as exc:
+            note("error", str(exc))
+            code = refused(prog, exc)
+        except KeyboardInterrupt:
+            print(f"{prog}: interrupted", file=sys.stderr)
+            code = EXIT_INTERRUPTED
+        code = EXIT_OK if code is None else int(code)
+        note("info", f"exit {code}")
+    return code
 
 
 def parser_markdown(parser: argparse.ArgumentParser, *, title: str | None = None) -> str:

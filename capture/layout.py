@@ -10,6 +10,7 @@ other stage goes through that reader rather than parsing the file itself.
 
     rig.toml                      the rig file the session was captured with (capture)
     session.json                  the manifest: stages, settings, inputs, outputs
+    log.txt                       every command run on the session, and what it said
     capture/shots.jsonl           one record per photo (capture, import-photos)
     capture/scans.jsonl           one record per range scan (capture, import-scans)
     capture/images/NNNN.png       the photos
@@ -35,13 +36,14 @@ from __future__ import annotations
 __all__ = [
     "BASE", "CAMERAS", "CONTACT_SHEET", "ESTIMATE_DIR", "GT_CAMERAS", "GT_MESH",
     "GT_PLATFORM", "GT_SCANS", "GT_WORLD", "HAND_EYE", "IMAGES_DIR", "IMPORT_PHOTOS",
-    "IMPORT_SCANS", "INTRINSICS", "MANIFEST", "MERGED", "PLAN", "REGISTRATION",
+    "IMPORT_SCANS", "INTRINSICS", "LOG", "MANIFEST", "MERGED", "PLAN", "REGISTRATION",
     "RENDER_DIR", "RIG", "SCANS", "SCANS_DIR", "SHOTS", "SUBDIV", "estimate_run",
-    "render_run", "scan_file", "shot_image",
+    "missing_hint", "render_run", "scan_file", "shot_image",
 ]  # fmt: skip
 
 RIG = "rig.toml"
 MANIFEST = "session.json"
+LOG = "log.txt"
 
 SHOTS = "capture/shots.jsonl"
 SCANS = "capture/scans.jsonl"
@@ -88,3 +90,39 @@ def estimate_run(name: str) -> str:
 def render_run(name: str) -> str:
     """The folder of one render run (``render/<run>``)."""
     return f"{RENDER_DIR}/{name}"
+
+
+# What writes each artefact a later stage reads, and what that step needs in turn.
+_MAKES = {
+    SHOTS: ("capture the photos with slf-capture SESSION --rig FILE, or import them with "
+            "slf-capture SESSION import-photos", ()),
+    SCANS: ("the session has no range scans, which the mesh is made from: import them with "
+            "slf-capture SESSION import-scans; geometry from photos alone is not built yet", ()),
+    REGISTRATION: ("run slf-reconstruct SESSION, whose register stage writes it", (SCANS,)),
+    MERGED: ("run slf-reconstruct SESSION, whose merge stage writes it", (REGISTRATION,)),
+    BASE: ("run slf-reconstruct SESSION, whose basemesh stage writes it", (MERGED,)),
+    SUBDIV: ("run slf-reconstruct SESSION, whose basemesh stage writes it", (MERGED,)),
+    CAMERAS: ("run slf-reconstruct SESSION, whose cameras stage writes it", (SHOTS,)),
+}  # fmt: skip
+
+
+def missing_hint(exists, rel: str) -> str:
+    """The one step to take when ``rel`` is missing: the step that writes the first
+    missing link of the chain behind it (a merge without scans is told to import the
+    scans, not to register them first).
+
+    Parameters
+    ----------
+    exists : callable(rel) -> bool
+        Whether the session holds ``rel`` (``lambda rel: session.path(rel).exists()``).
+    rel : str
+        The missing artefact, session-relative.
+    """
+    if rel.startswith("ground_truth/"):
+        return "a simulated session's ground_truth/ is written by slf-capture"
+    while True:
+        step, needs = _MAKES.get(rel, (f"no stage writes {rel}", ()))
+        missing = [n for n in needs if not exists(n)]
+        if not missing:
+            return step
+        rel = missing[0]

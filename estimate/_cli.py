@@ -40,7 +40,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (``capture.command``: 0 ok, 1 error, 2 usage)."""
     args = command.parse(parser(), argv, presets=PRESETS)
     command.limit_blas_threads()
-    return command.run(PROG, lambda: _estimate(args))
+    return command.run(PROG, lambda: _estimate(args), session=args.session, argv=argv)
 
 
 def _estimate(args: argparse.Namespace) -> int:

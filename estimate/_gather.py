@@ -27,7 +27,7 @@ import numba
 import numpy as np
 import open3d as o3d
 
-from rigs import CameraIntrinsics, srgb_to_linear
+from rigs import CameraIntrinsics, ImageError, read_image, srgb_to_linear
 
 from ._data import DataLumispheres
 from ._grid import GridPoints, _project, to_camera
@@ -119,12 +119,10 @@ def load_photo(path: str | Path, intrinsics: CameraIntrinsics | None = None) -> 
     path = Path(path)
     if not path.is_file():
         raise PhotoError(f"{path}: photo missing")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise PhotoError(
-            f"{path}: cannot read as an image: expected a decodable PNG or JPEG, found "
-            f"{path.stat().st_size} bytes that do not decode (truncated or corrupted?)"
-        )
+    try:
+        image = read_image(path, cv2.IMREAD_UNCHANGED)
+    except ImageError as exc:
+        raise PhotoError(str(exc)) from None
     if image.ndim != 3 or image.shape[2] not in (3, 4):
         raise PhotoError(f"{path}: expected an RGB photo, found shape {image.shape}")
     if intrinsics is not None and image.shape[:2] != (intrinsics.height, intrinsics.width):

@@ -186,6 +186,40 @@ class HeldoutScore:
     pooled: dict
 
 
+def noise_sigma8(photo: np.ndarray, mask: np.ndarray) -> float | None:
+    """The photo's own noise, standard deviation in 8-bit levels, inside ``mask``.
+
+    Immerkaer's estimator ("Fast noise variance estimation", 1996): the image filtered
+    with the difference of two Laplacians, which cancels every ramp and most smooth
+    shading, then ``sigma = sqrt(pi / 2) * mean(|filtered|) / 6``. Texture the filter
+    does not cancel counts as noise, so on a textured object this is an upper bound
+    (2.8 levels on the simulated gold paint at 160 x 120, whose noise is 1 level): the
+    ceiling it implies for the PSNR is then low, never flattering.
+
+    Parameters
+    ----------
+    photo : (h, w, 3) uint8
+    mask : (h, w) bool
+        Where to measure (the object's interior, off its outline).
+
+    Returns
+    -------
+    float or None
+        None when fewer than 100 pixels are left after keeping off the mask's edge.
+    """
+    import cv2
+
+    kernel = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    inner[[0, -1], :] = inner[:, [0, -1]] = False
+    if inner.sum() < 100:
+        return None
+    grey = photo.astype(np.float32).mean(axis=2)
+    response = np.abs(cv2.filter2D(grey, -1, kernel, borderType=cv2.BORDER_REFLECT))
+    # The three channels' noise is independent: the mean's sigma is sigma / sqrt(3).
+    return float(np.sqrt(np.pi / 2.0) * response[inner].mean() / 6.0 * np.sqrt(3.0))
+
+
 def score_heldout(
     render: Callable,
     views: Sequence[tuple[int, str, CameraIntrinsics, np.ndarray]],
@@ -217,6 +251,9 @@ def score_heldout(
         psnr, rms8 = psnr_db(rendered8, photo, mask)
         entry = {"shot": shot, "image": image, "pixels": int(mask.sum()),
                  "psnr_db": round(psnr, 3), "rms": round(rms8, 3)}  # fmt: skip
+        sigma = noise_sigma8(photo, mask)
+        if sigma is not None:
+            entry["noise_sigma8"] = round(sigma, 3)
         sq_photo += rms8**2 * mask.sum()
         entry.update(
             outline.add("photo", view, rendered8, photo, _photo_object(photo, view, footprint))
@@ -236,7 +273,12 @@ def score_heldout(
     def psnr_of(mse):
         return None if not num_px else round(10 * np.log10(255.0**2 / max(mse, 1e-12)), 3)
 
+    sigmas = [e["noise_sigma8"] for e in per_view if "noise_sigma8" in e]
+    sigma = float(np.median(sigmas)) if sigmas else None
     pooled = {
+        # A perfect render scores this against photos with that noise: the ceiling.
+        "noise_sigma8": None if sigma is None else round(sigma, 3),
+        "psnr_noise_ceiling_db": None if not sigma else psnr_of(sigma**2),
         "psnr_heldout_db": psnr_of(sq_photo / num_px) if num_px else None,
         "rms_heldout": round(float(np.sqrt(sq_photo / num_px)), 3) if num_px else None,
         "psnr_truth_db": psnr_of(sq_truth / num_px_truth) if num_px_truth else None,

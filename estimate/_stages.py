@@ -678,19 +678,9 @@ def _gather_data(
 
 def _missing_hint(session: Session, rel: str) -> str:
     """The one step that makes the missing input ``rel``, from what the session has."""
-    from capture.layout import SCANS, SHOTS
+    from capture.layout import missing_hint
 
-    if rel.startswith("ground_truth/"):
-        return "a simulated session's ground_truth/ is written by slf-capture"
-    if not session.path(SHOTS).exists():
-        return "the session has no photos: capture them with slf-capture SESSION --rig FILE"
-    if rel == SUBDIV and not session.path(SCANS).exists():
-        return (
-            "the light field needs the object's mesh, made from range scans: import them with "
-            "slf-capture SESSION import-scans (geometry from photos alone is not built yet)"
-        )
-    stage = "cameras" if rel == CAMERAS else "register, merge and basemesh"
-    return f"run slf-reconstruct SESSION, whose {stage} stage writes it"
+    return missing_hint(lambda r: session.path(r).exists(), rel)
 
 
 def recorded_settings(config: EstimateConfig) -> dict:

@@ -55,7 +55,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code (``capture.command``: 0 ok, 1 error, 2 usage)."""
     args = command.parse(parser(), argv)
     command.limit_blas_threads()
-    return command.run(PROG, lambda: _reconstruct(args))
+    return command.run(PROG, lambda: _reconstruct(args), session=args.session, argv=argv)
 
 
 def _reconstruct(args: argparse.Namespace) -> int:

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from capture import Session, read_jsonl, sha256_file
+from capture import Session, read_records, sha256_file
 from rigs import read_ply
 
 from ._errors import ReconstructError
@@ -260,10 +260,7 @@ def load_scans(session: Session, *, records_file: str = "capture/scans.jsonl") -
             f"{path}: no range scans in this session (expected {records_file}; run "
             "slf-capture, or import scans with slf-capture SESSION import-scans)"
         )
-    try:
-        records, _ = read_jsonl(path)
-    except ValueError as exc:
-        raise ReconstructError(str(exc)) from None
+    records = read_records(session, records_file, ReconstructError)
     scans = []
     for number, record in enumerate(records, 1):
         where = f"{path}: record {number}"

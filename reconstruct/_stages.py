@@ -15,12 +15,22 @@ from capture import (
     atomic_write_bytes,
     atomic_write_files,
     atomic_write_json,
-    read_jsonl,
+    read_records,
     run_stage,
 )
 from capture import code_version as _code_version
-from capture.layout import BASE, CAMERAS, INTRINSICS, MERGED, REGISTRATION, SCANS, SHOTS, SUBDIV
-from rigs import encode_ply
+from capture.layout import (
+    BASE,
+    CAMERAS,
+    INTRINSICS,
+    MERGED,
+    REGISTRATION,
+    SCANS,
+    SHOTS,
+    SUBDIV,
+    missing_hint,
+)
+from rigs import ImageError, encode_ply, read_image
 
 from ._config import BasemeshConfig, CamerasConfig, MergeConfig, RegisterConfig
 from ._errors import ReconstructError
@@ -32,8 +42,15 @@ from ._solve import solve_cameras, weak_turns
 
 __all__ = ["BASE", "MERGED", "REGISTRATION", "SUBDIV", "run_basemesh", "run_merge", "run_register"]
 
+# A photo is captured data: it is restored, never rewritten by a stage.
+_RESTORE = "restore it from a backup (the shot's sha256 is in capture/shots.jsonl)"
+
 
 Progress = Callable[[int, int, str], None]
+
+
+def _hint(session: Session, rel: str) -> str:
+    return missing_hint(lambda r: session.path(r).exists(), rel)
 
 
 def _code() -> str:
@@ -42,14 +59,8 @@ def _code() -> str:
 
 def _scan_inputs(session: Session) -> list[str]:
     if not session.path(SCANS).exists():
-        raise ReconstructError(
-            f"{session.path(SCANS)}: no range scans (run slf-capture, or import them with "
-            "slf-capture SESSION import-scans)"
-        )
-    try:
-        records, _ = read_jsonl(session.path(SCANS))
-    except ValueError as exc:  # a damaged line with records after it
-        raise ReconstructError(str(exc)) from None
+        raise ReconstructError(f"{session.path(SCANS)}: no range scans ({_hint(session, SCANS)})")
+    records = read_records(session, SCANS, ReconstructError)
     return [SCANS] + [r["file"] for r in records]
 
 
@@ -139,8 +150,7 @@ def run_merge(
     voxel_m, smooth_cells, fill_holes = config.voxel_m, config.smooth_cells, config.fill_holes
     if not session.path(REGISTRATION).exists():
         raise ReconstructError(
-            f"{session.path(REGISTRATION)}: not registered yet (run slf-reconstruct SESSION "
-            "register)"
+            f"{session.path(REGISTRATION)}: not registered yet ({_hint(session, REGISTRATION)})"
         )
     inputs = _scan_inputs(session) + [REGISTRATION]
     config = {"voxel_m": voxel_m, "smooth_cells": int(smooth_cells), "fill_holes": bool(fill_holes)}
@@ -260,7 +270,7 @@ def run_basemesh(
 
     if not session.path(MERGED).exists():
         raise ReconstructError(
-            f"{session.path(MERGED)}: no merged mesh yet (run slf-reconstruct SESSION merge)"
+            f"{session.path(MERGED)}: no merged mesh yet ({_hint(session, MERGED)})"
         )
     config = {"base_faces": int(base_faces), "levels": int(levels)}
 
@@ -315,10 +325,7 @@ def _photo_inputs(session: Session) -> tuple[list[dict], list[str]]:
             f"{session.path(SHOTS)}: no photos (run slf-capture, or import them with "
             "slf-capture SESSION import-photos)"
         )
-    try:
-        records, _ = read_jsonl(session.path(SHOTS))
-    except ValueError as exc:  # a damaged line with records after it (names the line)
-        raise ReconstructError(str(exc)) from None
+    records = read_records(session, SHOTS, ReconstructError)
     if not records:
         raise ReconstructError(f"{session.path(SHOTS)}: no photo records")
     for k, record in enumerate(records):
@@ -612,9 +619,10 @@ def run_cameras(
         features = []
         grey = np.zeros((n, intrinsics.height, intrinsics.width), np.float32)
         for k, record in enumerate(records):
-            image = cv2.imread(str(session.path(record["image"])), cv2.IMREAD_GRAYSCALE)
-            if image is None:
-                raise ReconstructError(f"{session.path(record['image'])}: cannot read as an image")
+            try:
+                image = read_image(session.path(record["image"]), cv2.IMREAD_GRAYSCALE)
+            except ImageError as exc:
+                raise ReconstructError(f"{exc}; {_RESTORE}") from None
             if image.shape != (intrinsics.height, intrinsics.width):
                 raise ReconstructError(
                     f"{session.path(record['image'])}: expected {intrinsics.width}x"

@@ -62,10 +62,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         owner = "edit" if stray[0] in changed(EditConfig, args) else "render"
         return command.usage(PROG, f"{stray[0]}: a flag of the {owner} stage, not of {args.stage}")
     if args.stage == "report":
-        return command.run(PROG, lambda: _report(args))
+        return command.run(PROG, lambda: _report(args), session=args.session, argv=argv)
     if args.stage == "edit":
-        return command.run(PROG, lambda: _edit(args))
-    return command.run(PROG, lambda: _render(args))
+        return command.run(PROG, lambda: _edit(args), session=args.session, argv=argv)
+    return command.run(PROG, lambda: _render(args), session=args.session, argv=argv)
 
 
 def _report(args: argparse.Namespace) -> int:

@@ -22,6 +22,7 @@ import numpy as np
 
 from capture import Session, atomic_write_bytes, atomic_write_text, contact_sheet
 from capture.layout import CAMERAS, REGISTRATION, SCANS, SHOTS
+from rigs import ImageError, read_image
 
 from ._scene import RenderError
 
@@ -207,11 +208,7 @@ def _estimate(name: str, r: dict) -> Verdict:
             )
     else:
         lines.append("no held-out photo scored (heldout_every 0)")
-    if r.get("psnr_truth_db") is not None:
-        lines.append(
-            f"against the simulator's exact, noise-free image: {r['psnr_truth_db']} dB (the "
-            "photos' own noise lowers the PSNR against them)"
-        )
+    lines += _noise_floor(r)
     if unseen:
         pct = 100.0 * unseen / n
         filled = int(points.get("filled", 0))
@@ -229,6 +226,33 @@ def _estimate(name: str, r: dict) -> Verdict:
     return Verdict(f"estimate {name}", level, lines)
 
 
+def _noise_floor(r: dict) -> list[str]:
+    """What the held-out PSNR means against the photos' own noise."""
+    lines = []
+    ceiling, sigma, held = (
+        r.get("psnr_noise_ceiling_db"),
+        r.get("noise_sigma8"),
+        r.get("psnr_heldout_db"),
+    )
+    if ceiling is not None and held is not None:
+        # The estimate counts texture as noise: an upper bound on the noise, so a lower
+        # bound on what a perfect render would score.
+        gap = ceiling - held
+        lines.append(
+            f"the photos' own noise is at most about {sigma:.1f} grey levels: a perfect render "
+            f"would score at least {ceiling:.1f} dB against them"
+            + (
+                f"; this field is {gap:.1f} dB below that, the model's error (geometry, "
+                "poses, the fit), not the photos'"
+                if gap > 1.0
+                else "; this field is at that floor"
+            )
+        )
+    if r.get("psnr_truth_db") is not None:
+        lines.append(f"against the simulator's exact, noise-free image: {r['psnr_truth_db']} dB")
+    return lines
+
+
 def _failed_shots(session: Session) -> set[int]:
     doc = _load(session.path(CAMERAS)) or {}
     return {int(s["index"]) for s in doc.get("shots", []) if s.get("status") != "ok"}
@@ -244,9 +268,10 @@ def _marked_contact_sheet(session: Session, out: Path) -> str | None:
     failed = _failed_shots(session)
     thumbs, labels = [], []
     for r in shots:
-        image = cv2.imread(str(session.path(r["image"])), cv2.IMREAD_COLOR)
-        if image is None:
-            continue
+        try:
+            image = read_image(session.path(r["image"]), cv2.IMREAD_COLOR)
+        except ImageError:
+            continue  # the photos' own stages name a damaged one; the sheet goes on
         image = image[:, :, ::-1].copy()
         if int(r["index"]) in failed:
             t = max(2, image.shape[1] // 40)

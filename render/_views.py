@@ -149,9 +149,19 @@ def find_slf(session: Session, run: str | None) -> tuple[str, Path]:
     found = sorted(session.path("estimate").glob("*/slf.npz"), key=lambda p: p.stat().st_mtime)
     if not found:
         raise RenderError(
-            f"{session.path('estimate')}: no estimate/<run>/slf.npz (run slf-estimate first)"
+            f"{session.path('estimate')}: no estimate/<run>/slf.npz ({_estimate_hint(session)})"
         )
     return found[-1].parent.name, found[-1]
+
+
+def _estimate_hint(session: Session) -> str:
+    """Run the estimate, or first the step that makes what the estimate needs."""
+    from capture.layout import CAMERAS, SUBDIV, missing_hint
+
+    for rel in (SUBDIV, CAMERAS):
+        if not session.path(rel).exists():
+            return missing_hint(lambda r: session.path(r).exists(), rel)
+    return "run slf-estimate SESSION first"
 
 
 def _report_of(session: Session, slf_path: Path) -> dict:

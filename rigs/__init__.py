@@ -22,6 +22,7 @@ from ._config import (
     rig_reference_markdown,
 )
 from ._errors import RigError, SlfError
+from ._image import ImageError, decode_image, read_image
 from ._kinematics import RigKinematics
 from ._transforms import (
     invert_transform,
@@ -55,9 +56,11 @@ __all__ = [
     "PlyError",
     "RigDevices",
     "RigKinematics",
+    "decode_image",
     "encode_ply",
     "linear_to_srgb",
     "open_rig",
+    "read_image",
     "read_mesh",
     "read_ply",
     "srgb_to_linear",
@@ -66,6 +69,7 @@ __all__ = [
     "AxisConfig",
     "CameraConfig",
     "CameraIntrinsics",
+    "ImageError",
     "KinematicsConfig",
     "LightConfig",
     "MaterialConfig",

@@ -653,3 +653,18 @@ def test_code_version_rejects_non_packages() -> None:
         code_version("json.decoder")
     with pytest.raises(ValueError):
         code_version()
+
+
+def test_a_missing_input_is_hinted_by_the_first_missing_link_of_its_chain():
+    from capture.layout import CAMERAS, MERGED, REGISTRATION, SCANS, SHOTS, SUBDIV, missing_hint
+
+    def holding(*rels):
+        return lambda rel: rel in rels
+
+    # A photos-only session: a merge or a mesh is told to import scans, not to register.
+    for rel in (MERGED, REGISTRATION, SUBDIV):
+        assert "import-scans" in missing_hint(holding(SHOTS), rel), rel
+    assert "whose register stage" in missing_hint(holding(SHOTS, SCANS), SUBDIV)
+    assert "whose merge stage" in missing_hint(holding(SCANS, REGISTRATION), SUBDIV)
+    assert "whose cameras stage" in missing_hint(holding(SHOTS), CAMERAS)
+    assert "slf-capture SESSION --rig" in missing_hint(holding(), CAMERAS)

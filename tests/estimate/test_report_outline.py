@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import open3d as o3d
+import pytest
 
 from estimate._heldout import _OutlineScore, _photo_object
 from estimate._views import View
@@ -113,3 +114,19 @@ def test_platform_seen_through_an_opening_or_under_an_overhang_stays_platform():
                        [0.135, 0.0, 0.0],  # under the outer overhang
                        [0.2, 0.0, 0.0]])  # fmt: skip
     assert footprint.under(points).tolist() == [False, True, True, False, False]
+
+
+@pytest.mark.parametrize("sigma", [1.0, 2.0, 4.0])
+def test_the_noise_estimate_finds_the_photos_noise_under_smooth_shading(sigma):
+    from estimate._heldout import noise_sigma8
+
+    rng = np.random.default_rng(int(sigma))
+    y, x = np.mgrid[0:200, 0:300]
+    shading = 60 + 80 * np.sin(x / 40.0) + y / 4.0  # ramps and curvature, as on a surface
+    clean = np.repeat(shading[:, :, None], 3, axis=2)
+    photo = np.clip(np.rint(clean + rng.normal(0, sigma, clean.shape)), 0, 255).astype(np.uint8)
+    mask = np.zeros((200, 300), bool)
+    mask[20:180, 30:270] = True
+    # Quantisation adds 1/12 level^2; within 10 % of the noise put in.
+    assert noise_sigma8(photo, mask) == pytest.approx(np.hypot(sigma, 12**-0.5), rel=0.1)
+    assert noise_sigma8(photo, np.zeros_like(mask)) is None

@@ -71,10 +71,14 @@ def broken(finished_session, tmp_path) -> Path:
     return root
 
 
-def snapshot(root: Path) -> dict[str, str]:
-    """Session-relative path -> sha256 of every file under ``root``."""
+LOG = "log.txt"  # append-only: it may only grow
+
+
+def snapshot(root: Path) -> dict[str, str | bytes]:
+    """Session-relative path -> sha256 of every file under ``root`` (the session log's
+    content itself, to check that a run only appended to it)."""
     return {
-        p.relative_to(root).as_posix(): sha256_file(p)
+        p.relative_to(root).as_posix(): p.read_bytes() if p.name == LOG else sha256_file(p)
         for p in sorted(root.rglob("*"))
         if p.is_file()
     }
@@ -86,10 +90,15 @@ def assert_nothing_lost(
     """Every file as it was (but the ones the test damaged itself, and session.json,
     which may only gain a failed run's record); no file added or removed."""
     after = snapshot(root)
+    if LOG in before:
+        assert after[LOG].startswith(before[LOG]), "the session log was rewritten, not appended to"
+    else:
+        after.pop(LOG, None)  # the first command run on the session starts it
     assert sorted(after) == sorted(before), (
         f"added {sorted(set(after) - set(before))}, removed {sorted(set(before) - set(after))}"
     )
-    changed = [k for k in before if before[k] != after[k] and k not in ("session.json", *damaged)]
+    skip = ("session.json", LOG, *damaged)
+    changed = [k for k in before if before[k] != after[k] and k not in skip]
     assert not changed, f"overwritten: {changed}"
     manifest = json.loads((root / "session.json").read_text())
     old_history = manifest_before["history"]

@@ -126,7 +126,8 @@ def test_a_truncated_photo_stops_the_middlebury_import(tmp_path, capsys):
         [session, "import-photos", "--middlebury", par, "--image-turns", "0"],
         capsys,
     )
-    assert code == 1 and "view1.png" in err and "undecodable" in err, err
+    assert code == 1 and "view1.png" in err and "cannot read as an image" in err, err
+    assert len(err.strip().splitlines()) == 1 and "libpng" not in err, err  # ours, one line
     assert not (session / "capture" / "images").exists() or not any(
         (session / "capture" / "images").iterdir()
     )

@@ -58,6 +58,12 @@ def test_the_verdicts_name_failed_photos_unseen_surface_and_held_out_quality(ses
     unseen = 100.0 * report["points"]["unseen"] / report["num_grid_points"]
     assert report["points"]["unseen"] > 0 and f"{unseen:.1f} % of the surface no photo saw" in text
     assert verdicts["capture"].lines == ["24 photos and 0 range scans captured"]
+    # The simulated photos have noise 1 grey level (the rig file's noise_sigma). The
+    # estimate counts texture as noise too (about 2.8 here, at 160 x 120): an upper bound,
+    # never below the truth, and the verdict says so.
+    assert 0.95 <= report["noise_sigma8"] <= 4.0, report["noise_sigma8"]
+    ceiling = report["psnr_noise_ceiling_db"]
+    assert f"a perfect render would score at least {ceiling:.1f} dB" in text
 
 
 def test_the_page_draws_in_chromium_with_every_image_and_no_console_error(session, tmp_path,

@@ -354,7 +354,8 @@ def test_bad_input_is_named(small_pfa_estimate, tmp_path, capsys):
     empty = tmp_path / "empty"
     Session.open(empty, create=True)
     assert main([str(empty), "--no-open-browser"]) == 1
-    assert "no estimate/<run>/slf.npz (run slf-estimate first)" in capsys.readouterr().err
+    # An empty session: the first missing link of the chain, not "run slf-estimate".
+    assert "no estimate/<run>/slf.npz (the session has no range scans" in capsys.readouterr().err
     assert main([str(session.root), "--slf", "no-such-run", "--no-open-browser"]) == 1
     assert "no-such-run/slf.npz: not found (runs in this session: [" in capsys.readouterr().err
     # A session of its own for broken files: the shared one's newest run must stay good.

@@ -169,8 +169,8 @@ def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path, capsys)
     )
     with pytest.raises(
         EstimateError,
-        match=r"subdiv.npz: not found \(the light field needs "
-        r"the object's mesh, made from range scans: import them with",
+        match=r"subdiv.npz: not found \(the session has no range scans, which the mesh is "
+        r"made from: import them with",
     ):
         run_estimate(copy, EstimateConfig(method="pfa"))
     assert estimate_main([str(session.root), "--spacing-px", "0"]) == 2
