@@ -13,6 +13,7 @@ cancelled.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import signal
@@ -159,14 +160,16 @@ class _ProcessPool(ChunkExecutor):
 
     def warm_up(self, module):
         # One task per worker: each submit to a busy pool spawns the next process.
-        for _ in range(self.workers):
-            self._pool.submit(_import, module)
+        with _children_ignore_sigint():
+            for _ in range(self.workers):
+                self._pool.submit(_import, module)
 
     def map(self, fn, tasks, *, label):
         return self._map_pool(fn, tasks, label)
 
     def _submit(self, fn, args, key):
-        return self._pool.submit(fn, *args)
+        with _children_ignore_sigint():  # a submit may spawn a worker
+            return self._pool.submit(fn, *args)
 
     def _result(self, future):
         return future.result()
@@ -231,6 +234,27 @@ class _Dask(ChunkExecutor):
 
     def _cancel(self, futures):
         self._client.cancel(list(futures))
+
+
+@contextlib.contextmanager
+def _children_ignore_sigint():
+    """SIGINT ignored while pool workers are spawned, so that they start ignoring it.
+
+    The initializer (:func:`_exit_with_parent`) runs only after a spawned worker has
+    imported the estimate's modules, some seconds; a Ctrl-C in that window reached the
+    worker (a terminal signals the whole process group) and each printed a traceback of
+    its import. An ignored signal stays ignored across the spawn's exec, and Python
+    installs its KeyboardInterrupt handler only where SIGINT is at its default. A Ctrl-C
+    during the spawn itself (milliseconds) is lost: pressing again stops the run.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _exit_with_parent(parent: int) -> None:
