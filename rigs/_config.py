@@ -23,6 +23,7 @@ from ._errors import RigError
 __all__ = [
     "AxisConfig",
     "CameraConfig",
+    "GPhoto2Config",
     "KinematicsConfig",
     "LightConfig",
     "MaterialConfig",
@@ -201,11 +202,55 @@ class KinematicsConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class GPhoto2Config:
+    port: str | None = _spec(
+        None,
+        doc="The camera's port as `gphoto2 --auto-detect` lists it (`usb:001,004`); default "
+        "the first camera found.",
+    )
+    model: str | None = _spec(
+        None, doc="Expected model (`Nikon Z 6`); checked against the camera found."
+    )
+    shutter: str | None = _spec(
+        None,
+        doc="Shutter speed as the camera offers it (`1/60`, `0.5`, `30`); default the "
+        "camera's present value, refused when automatic.",
+    )
+    aperture: str | None = _spec(
+        None, doc="Aperture f-number (`8`, or `f/8` as Nikon offers it); default as shutter."
+    )
+    iso: str | None = _spec(None, doc="ISO speed (`200`); default as shutter.")
+    white_balance: str | None = _spec(
+        None, doc="White balance preset as the camera names it (`Daylight`); default as shutter."
+    )
+    focus_mode: str | None = _spec(
+        None,
+        doc="Focus mode as the camera names it (`Manual`, Nikon `MF (fixed)`); default the "
+        "camera's present value.",
+    )
+    image_format: str | None = _spec(
+        None,
+        doc="The camera's own image format value (Canon `imageformat`, Nikon and Sony "
+        "`imagequality`: `RAW`, `NEF (Raw)`); default the camera's present value.",
+    )
+    format: str = _spec(
+        "raw",
+        doc="`raw`: the camera delivers RAW files, decoded to 16-bit linear through libraw; "
+        "`jpeg`: the camera delivers JPEG files (8-bit sRGB).",
+        choices=("raw", "jpeg"),
+    )
+    keep_on_card: bool = _spec(
+        False, doc="Leave each photo on the camera's card after download (default: delete it)."
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
 class CameraConfig:
     driver: str = _spec(
         "sim",
-        doc="`sim`: the simulated camera; `v4l2`: an OpenCV VideoCapture (UVC) camera.",
-        choices=("sim", "v4l2"),
+        doc="`sim`: the simulated camera; `v4l2`: an OpenCV VideoCapture (UVC) camera; "
+        "`gphoto2`: a tethered DSLR or mirrorless camera through libgphoto2.",
+        choices=("sim", "v4l2", "gphoto2"),
     )
     device: str = _spec("", doc="v4l2: device path (`/dev/video0`) or index (`0`).")
     gain: float | None = _spec(
@@ -241,6 +286,9 @@ class CameraConfig:
         min=0.0,
         min_exclusive=True,
         max=1e6,
+    )
+    gphoto2: GPhoto2Config | None = _spec(
+        None, doc="gphoto2: the camera and the settings locked for the session."
     )
 
 

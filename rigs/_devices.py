@@ -335,6 +335,10 @@ def _open_rest(rig: RigConfig, axis_sets: list, clock) -> RigDevices:
         from ._v4l2 import V4L2Camera
 
         camera = V4L2Camera.from_config(rig.camera)
+    elif rig.camera.driver == "gphoto2":
+        from ._gphoto2 import GPhoto2Camera
+
+        camera = GPhoto2Camera.from_config(rig.camera)
     else:  # pragma: no cover - the schema allows no other value
         raise RigError(f"{rig.source}: key 'camera.driver': unsupported {rig.camera.driver!r}")
     if rig.scanner is not None:
