@@ -200,12 +200,61 @@ class KinematicsConfig:
     )
 
 
+# Pixel formats the genicam driver turns into linear RGB (rigs/_genicam.py).
+GENICAM_PIXEL_FORMATS = (
+    "Mono8", "Mono10", "Mono12", "Mono16",
+    "BayerRG8", "BayerBG8", "BayerGR8", "BayerGB8",
+    "BayerRG10", "BayerBG10", "BayerGR10", "BayerGB10",
+    "BayerRG12", "BayerBG12", "BayerGR12", "BayerGB12",
+    "BayerRG16", "BayerBG16", "BayerGR16", "BayerGB16",
+    "RGB8",
+)  # fmt: skip
+
+
+@dataclass(frozen=True, kw_only=True)
+class GenICamConfig:
+    cti: str = _spec(
+        doc="genicam: the GenTL producer (.cti file) of the camera's vendor or transport, "
+        "relative to the rig file or absolute; checked when the camera is opened."
+    )
+    serial_number: str = _spec(
+        "", doc="genicam: the camera's serial number (default: the one at `device_index`)."
+    )
+    device_index: int = _spec(
+        0,
+        doc="genicam: index among the producer's cameras, when no serial number is given.",
+        min=0,
+        max=1000,
+    )
+    exposure_time_us: float = _spec(
+        doc="genicam: ExposureTime to lock.", min=0.0, min_exclusive=True, max=1e8, unit="us"
+    )
+    gain_db: float = _spec(0.0, doc="genicam: Gain to lock.", min=-100.0, max=100.0, unit="dB")
+    pixel_format: str = _spec(
+        "BayerRG12",
+        doc="genicam: PixelFormat (mono and Bayer formats become linear 16-bit RGB).",
+        choices=GENICAM_PIXEL_FORMATS,
+    )
+    white_balance_ratios: tuple[float, ...] | None = _spec(
+        None,
+        doc="genicam: BalanceRatio of red, green, blue to lock (default: the camera's "
+        "BalanceWhiteAuto run once, then locked).",
+        length=3,
+        min=0.0,
+        max=100.0,
+    )
+    timeout_s: float = _spec(
+        2.0, doc="genicam: wait for a frame after the trigger.", min=0.001, max=600.0, unit="s"
+    )
+
+
 @dataclass(frozen=True, kw_only=True)
 class CameraConfig:
     driver: str = _spec(
         "sim",
-        doc="`sim`: the simulated camera; `v4l2`: an OpenCV VideoCapture (UVC) camera.",
-        choices=("sim", "v4l2"),
+        doc="`sim`: the simulated camera; `v4l2`: an OpenCV VideoCapture (UVC) camera; "
+        "`genicam`: a GigE Vision / USB3 Vision camera through harvesters (`[camera.genicam]`).",
+        choices=("sim", "v4l2", "genicam"),
     )
     device: str = _spec("", doc="v4l2: device path (`/dev/video0`) or index (`0`).")
     gain: float | None = _spec(
@@ -241,6 +290,9 @@ class CameraConfig:
         min=0.0,
         min_exclusive=True,
         max=1e6,
+    )
+    genicam: GenICamConfig | None = _spec(
+        None, doc='The genicam driver\'s settings (`driver = "genicam"` only).'
     )
 
 
@@ -634,6 +686,10 @@ def _cross_check(config: RigConfig) -> None:
             safety.max_voltage_v,
         )
     cam = config.camera
+    if cam.driver == "genicam" and cam.genicam is None:
+        raise _fail(
+            source, "camera.genicam", "a table [camera.genicam] (driver = 'genicam')", _NOTHING
+        )
     if not 0 <= cam.cx < cam.width:
         raise _fail(source, "camera.cx", f"a value in [0, {cam.width})", cam.cx)
     if not 0 <= cam.cy < cam.height:

@@ -335,6 +335,10 @@ def _open_rest(rig: RigConfig, axis_sets: list, clock) -> RigDevices:
         from ._v4l2 import V4L2Camera
 
         camera = V4L2Camera.from_config(rig.camera)
+    elif rig.camera.driver == "genicam":
+        from ._genicam import GenICamCamera
+
+        camera = GenICamCamera.from_rig(rig)
     else:  # pragma: no cover - the schema allows no other value
         raise RigError(f"{rig.source}: key 'camera.driver': unsupported {rig.camera.driver!r}")
     if rig.scanner is not None:
