@@ -35,6 +35,11 @@ class CaptureConfig:
         False, "retake a finished capture (the old one is moved to superseded/, not deleted)"
     )
     real_time: bool = setting(False, "simulated rigs: move on the wall clock, not a virtual one")
+    accept_checks: bool = setting(
+        False, "with --resume, after a pause by a [checks] check: keep the retake of a "
+        "shot found blurred whatever its sharpness, and make this resume's revisit of the "
+        "first pose the reference of later revisits",
+    )  # fmt: skip
     should_stop: Callable[[], bool] | None = setting(
         None, "polled between shots: True ends the run cleanly after the current shot",
         cli=False,

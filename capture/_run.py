@@ -8,6 +8,7 @@ worst an unrecorded image, which ``--resume`` removes and retakes.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import shutil
@@ -30,6 +31,7 @@ from ._atomic import (
     sha256_file,
     write_new_bytes,
 )
+from ._checks import ShotChecks, checks_summary
 from ._config import CaptureConfig
 from ._contact import contact_sheet
 from ._errors import CaptureError
@@ -158,13 +160,22 @@ def _take_shots(
     nominal = devices.kinematics
     records = dict(done)
     total = len(plan.shots)
+    checks = None  # [checks]: sharpness and repeated pose (capture/_checks.py)
+    if rig.checks is not None:
+        settle = functools.partial(_wait_settled, devices, timeout_s=rig.safety.settle_timeout_s)
+        checks = ShotChecks(
+            session, rig, devices, plan, records, settle, accept=options.accept_checks
+        )
     for shot in plan.shots:
         if shot.index in records:
             continue
         if options.should_stop is not None and options.should_stop():
             raise CaptureStopped(f"stopped after {len(records)} of {total} shots")
+        if checks is not None:
+            checks.before_shot(records)
         try:
             _check_health(devices, rig.safety)
+            devices.begin_shot(shot.index, records)
             devices.move_together({n: math.radians(shot.axes_deg[n]) for n in names})
             _wait_settled(devices, names, rig.safety.settle_timeout_s)
             read_deg = {n: math.degrees(devices.axes[n].position()) for n in names}
@@ -177,6 +188,7 @@ def _take_shots(
             ) from exc
         rel = f"capture/images/{shot.index:04d}.png"
         data = _encode_png(image)
+        checked = {} if checks is None else checks.check_shot(shot, image, metadata, data, records)
         write_new_bytes(session.path(rel), data)
         record = {
             "index": shot.index,
@@ -187,9 +199,12 @@ def _take_shots(
             "camera": metadata,
             "time_utc": _utc(),
             "rig_time_s": round(devices.clock.now() - rig_started, 3),
+            **checked,
         }
         append_jsonl(session.path(SHOTS), record)
         records[shot.index] = record
+        if checks is not None:
+            checks.after_shot(records)
         if progress is not None:
             progress(len(records), total, f"shot {shot.index}")
     return records
@@ -261,7 +276,9 @@ def _write_ground_truth(
                 "index": i,
                 "image": shots[i]["image"],
                 "world_from_cam": _matrix(
-                    gt.world_from_cam(*[shots[i]["axes_deg"][n] for n in names])
+                    gt.world_from_cam(
+                        *[shots[i]["axes_deg"][n] for n in names], slip_deg=gt.slip_deg(i)
+                    )
                 ),
             }
             for i in sorted(shots)
@@ -484,6 +501,8 @@ def run_capture(
             "seconds": round(time.perf_counter() - started, 2),
             "superseded": superseded,
         }
+        if rig.checks is not None:
+            summary.update(checks_summary(session))
         return StageOutput(outputs=outputs, summary=summary)
 
     try:

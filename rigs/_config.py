@@ -23,6 +23,7 @@ from ._errors import RigError
 __all__ = [
     "AxisConfig",
     "CameraConfig",
+    "ChecksConfig",
     "KinematicsConfig",
     "LightConfig",
     "MaterialConfig",
@@ -370,6 +371,84 @@ class SimFaultsConfig:
         min=0.0,
         max=0.5,
     )
+    # Scripted faults of the simulated camera and world, to exercise the per-shot checks.
+    defocus_shots: tuple[int, ...] = _spec(
+        (),
+        doc="Simulated camera: shot indices photographed out of focus (every photo of "
+        "those shots, retakes too: a fault that stays until the operator acts).",
+        min=0,
+    )
+    defocus_px: float = _spec(
+        2.0,
+        doc="Simulated camera: standard deviation of the Gaussian blur of `defocus_shots`.",
+        min=0.0,
+        min_exclusive=True,
+        max=50.0,
+        unit="px",
+    )
+    slip_after_shot: int | None = _spec(
+        None,
+        doc="Simulated world: after this shot is recorded the object turns on the platform "
+        "by `slip_deg` about the rig's vertical axis (a slipped object, or a turntable's "
+        "missed steps), for every later photo and in the ground truth.",
+        min=0,
+    )
+    slip_deg: float = _spec(
+        3.0, doc="Simulated world: the turn of `slip_after_shot`.", min=-180.0, max=180.0
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class ChecksConfig:
+    blur_ratio: float = _spec(
+        0.5,
+        doc="Pause the run when a shot's sharpness is below this fraction of the median of "
+        "the session's shots so far (0: never).",
+        min=0.0,
+        max=1.0,
+    )
+    blur_min_shots: int = _spec(
+        5, doc="Shots recorded before the sharpness median is trusted.", min=1, max=10000
+    )
+    background_level: int = _spec(
+        0,
+        doc="Pixels whose every channel is at or below this 8-bit level are background, "
+        "left out of the sharpness and the revisit comparison (0: exactly black, as the "
+        "simulator's and a black backdrop's; raise it for a backdrop that is not black).",
+        min=0,
+        max=254,
+    )
+    roi: tuple[float, ...] = _spec(
+        (0.0, 0.0, 1.0, 1.0),
+        doc="Region the checks look at, [left, top, right, bottom] as fractions of the "
+        "image: frame the object so that the turntable and the room are left out.",
+        length=4,
+        min=0.0,
+        max=1.0,
+    )
+    revisit_every: int = _spec(
+        0,
+        doc="Return to the first shot's pose and compare after every this many shots (0: "
+        "only when a capture is resumed).",
+        min=0,
+        max=100000,
+    )
+    revisit_max_shift_px: float = _spec(
+        1.0,
+        doc="Pause when a revisit's photo is shifted from the first shot's by more than this.",
+        min=0.0,
+        min_exclusive=True,
+        max=1000.0,
+        unit="px",
+    )
+    revisit_max_difference: float = _spec(
+        0.1,
+        doc="Pause when a revisit's photo differs from the first shot's by more than this "
+        "(RMS difference over the object, relative to the first photo's RMS level).",
+        min=0.0,
+        min_exclusive=True,
+        max=10.0,
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -424,6 +503,9 @@ class RigConfig:
     scanner: ScannerConfig | None = _spec(None, doc="Range scanner (optional).")
     plan: PlanConfig = _spec(PlanConfig(), doc="Pose planning.")
     safety: SafetyConfig = _spec(SafetyConfig(), doc="Limits that pause a run.")
+    checks: ChecksConfig | None = _spec(
+        None, doc="Per-shot checks: sharpness and repeated pose (on when the table is present)."
+    )
     sim: SimConfig | None = _spec(None, doc="The simulated world (simulated rigs only).")
     # Not part of the file: where it came from, for error messages and relative paths.
     source: str = field(default="<string>", compare=False, metadata={"internal": True})
@@ -556,6 +638,12 @@ def _convert(annotation: Any, value: Any, meta: dict, source: str, key: str) -> 
         if not isinstance(value, list) or not value:
             raise _fail(source, key, "a non-empty list of lists", value)
         return tuple(_check_vector(v, meta, source, f"{key}[{i}]") for i, v in enumerate(value))
+    if origin is tuple and args == (int, ...):
+        if not isinstance(value, list):
+            raise _fail(source, key, "a list of integers" + _range_text(meta), value)
+        return tuple(
+            _check_number(v, int, meta, source, f"{key}[{i}]") for i, v in enumerate(value)
+        )
     if origin is tuple:
         return _check_vector(value, meta, source, key)
     if annotation is bool:
@@ -647,6 +735,13 @@ def _cross_check(config: RigConfig) -> None:
                 f"a value >= dropout_start_deg ({scanner.dropout_start_deg})",
                 scanner.dropout_end_deg,
             )
+    if config.checks is not None:
+        left, top, right, bottom = config.checks.roi
+        if right <= left or bottom <= top:
+            raise _fail(
+                source, "checks.roi", "[left, top, right, bottom] with left < right and "
+                "top < bottom (fractions of the image)", list(config.checks.roi),
+            )  # fmt: skip
     if config.is_simulated and config.sim is None:
         raise _fail(source, "sim", "a [sim] table (this rig has simulated devices)", _NOTHING)
     if config.sim is not None:
@@ -744,6 +839,8 @@ def _describe_type(annotation: Any, meta: dict) -> str:
         return " or ".join(parts) + (" (optional)" if type(None) in args else "")
     if origin is tuple and args and typing.get_origin(args[0]) is tuple:
         return f"list of [{meta.get('length')} numbers]"
+    if origin is tuple and args == (int, ...):
+        return "[n integers]"
     if origin is tuple:
         return f"[{meta.get('length') or 'n'} numbers]"
     if meta.get("choices") and annotation is str:

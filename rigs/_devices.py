@@ -8,10 +8,12 @@ pipeline only ever sees the nominal ones.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from ._camera import CameraIntrinsics
@@ -40,14 +42,41 @@ class SimGroundTruth:
     world, truth : rigs.sim.World, rigs.sim.SimTruth
     """
 
-    def __init__(self, world, truth):
+    def __init__(self, world, truth, faults=None):
         self.world = world
         self.truth = truth
+        # [sim.faults] keyed by shot index, and the shot the capture is taking now.
+        self.faults = faults
+        self.shot_index: int | None = None
+        self.slipped = False
 
-    def world_from_cam(self, horizontal_deg: float, elevation_deg: float) -> np.ndarray:
-        """True camera pose for axis readings, (4, 4)."""
-        rig_from_cam = self.truth.kinematics.rig_from_cam(horizontal_deg, elevation_deg)
+    def world_from_cam(
+        self, horizontal_deg: float, elevation_deg: float, *, slip_deg: float = 0.0
+    ) -> np.ndarray:
+        """True camera pose for axis readings, (4, 4); ``slip_deg`` is how far the object
+        has turned on the platform (``sim.faults.slip_deg``, see :meth:`slip_deg`)."""
+        rig_from_cam = self.truth.kinematics.rig_from_cam(horizontal_deg + slip_deg, elevation_deg)
         return self.truth.world_from_rig @ rig_from_cam
+
+    def begin_shot(self, index: int | None, recorded) -> None:
+        """The capture is about to photograph shot ``index`` (None: a revisit), with the
+        shot indices ``recorded`` already in the session; arms the scripted faults."""
+        self.shot_index = index
+        after = None if self.faults is None else self.faults.slip_after_shot
+        self.slipped = after is not None and after in recorded
+
+    def slip_deg(self, shot_index: int | None = None) -> float:
+        """The object's slip (deg) in the photo of ``shot_index`` (default: the next one)."""
+        after = None if self.faults is None else self.faults.slip_after_shot
+        if after is None:
+            return 0.0
+        slipped = self.slipped if shot_index is None else shot_index > after
+        return self.faults.slip_deg if slipped else 0.0
+
+    def defocus_px(self) -> float:
+        """Blur (px) of the next photo: ``sim.faults.defocus_px`` for ``defocus_shots``."""
+        f = self.faults
+        return f.defocus_px if f is not None and self.shot_index in f.defocus_shots else 0.0
 
 
 class SimRigCamera:
@@ -72,11 +101,29 @@ class SimRigCamera:
 
     def capture(self) -> tuple[np.ndarray, dict[str, Any]]:
         readings = [math.degrees(self._axes[n].position()) for n in self._names]
-        world_from_cam = self._truth.world_from_cam(*readings)
+        world_from_cam = self._truth.world_from_cam(*readings, slip_deg=self._truth.slip_deg())
         # Noise seeded by the pose, so a retaken shot (after a resume) is identical.
         tag = int(sum(round(r * 1e4) * 1_000_003**i for i, r in enumerate(readings)) % 2**31)
+        blur_px = self._truth.defocus_px()
+        if blur_px > 0:
+            return self._defocused(world_from_cam, tag, blur_px), dict(self.settings)
         image = self._camera.photograph(world_from_cam, shot_index=tag)
         return image, dict(self.settings)
+
+    def _defocused(self, world_from_cam: np.ndarray, tag: int, blur_px: float) -> np.ndarray:
+        """``photograph`` with the lens out of focus: the linear image (and its coverage,
+        so that blurred light reaches the background) blurred before noise and encoding."""
+        from .sim import RenderResult, encode_photo
+
+        cam = self._camera
+        render = cam.render_linear(world_from_cam)
+        blur = functools.partial(cv2.GaussianBlur, ksize=(0, 0), sigmaX=blur_px)
+        render = RenderResult(
+            radiance=blur(render.radiance), coverage=blur(render.coverage),
+            object_coverage=blur(render.object_coverage),
+        )  # fmt: skip
+        rng = np.random.default_rng([cam.seed, 5, tag])  # as photograph's
+        return encode_photo(render, exposure=cam.exposure, noise_sigma=cam.noise_sigma, rng=rng)
 
     def close(self) -> None:
         pass
@@ -173,6 +220,13 @@ class RigDevices:
                     DeviceHealth(device="axis", error=item) if isinstance(item, str) else item
                 )
         return readings
+
+    def begin_shot(self, index: int | None, recorded) -> None:
+        """Say which shot is photographed next (None: a revisit of the first pose) and
+        which are recorded; only a simulated world listens (its ``[sim.faults]`` are
+        keyed by shot index)."""
+        if self.ground_truth is not None:
+            self.ground_truth.begin_shot(index, set(recorded))
 
     def comm_retries(self) -> int:
         """Packets or lines the drivers had to repeat so far (communication faults)."""
@@ -315,7 +369,7 @@ def _open_rest(rig: RigConfig, axis_sets: list, clock) -> RigDevices:
         from .sim import SimCamera, SimRangeScanner, build_world
 
         world, truth = build_world(rig)
-        ground_truth = SimGroundTruth(world, truth)
+        ground_truth = SimGroundTruth(world, truth, None if rig.sim is None else rig.sim.faults)
     if rig.camera.driver == "sim":
         sim = rig.sim
         camera = SimRigCamera(
