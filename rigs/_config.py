@@ -442,7 +442,7 @@ class ChecksConfig:
         unit="px",
     )
     revisit_max_difference: float = _spec(
-        0.1,
+        0.05,
         doc="Pause when a revisit's photo differs from the first shot's by more than this "
         "(RMS difference over the object, relative to the first photo's RMS level).",
         min=0.0,

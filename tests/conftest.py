@@ -30,6 +30,22 @@ SMALL = {
 }
 
 
+def pytest_addoption(parser):
+    parser.addoption(
+        "--rig", default=None, metavar="FILE",
+        help="rig file of the hardware tier: pytest -m hardware --rig FILE (docs/capture.md)",
+    )  # fmt: skip
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--rig"):
+        return
+    skip = pytest.mark.skip(reason="hardware tier: needs a rig file, pytest -m hardware --rig FILE")
+    for item in items:
+        if "hardware" in item.keywords:
+            item.add_marker(skip)
+
+
 def rig_text(base: str = "sim.toml", **overrides: str) -> str:
     """The text of a shipped rig file with ``key = value`` lines replaced.
 

@@ -142,7 +142,7 @@ def test_slip_is_caught_at_the_resume_revisit_with_the_shift_named(tmp_path):
     assert revisit["reason"] == "resume" and not revisit["ok"]
     assert f"shifted by {revisit['shift_norm_px']:.2f} px" in message
     assert f"differs by {revisit['difference']:.3f}" in message
-    assert revisit["difference"] > 0.1  # the threshold; the first pose unslipped gives 0
+    assert revisit["difference"] > 0.1  # threshold 0.05; the unslipped first pose gives 0
     assert sha256_file(session / revisit["image"]) == revisit["sha256"]
     assert sorted(_shots(session)) == list(range(5))  # nothing taken after the failed revisit
 
