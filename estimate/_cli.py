@@ -8,6 +8,7 @@ the defaults and ``docs/commands.md`` come from that one definition.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from collections.abc import Sequence
 
@@ -54,6 +55,7 @@ def _estimate(args: argparse.Namespace) -> int:
         print("estimate: " + ", ".join(f"{k} {v}" for k, v in result.summary.items()))
     for line in warnings(result.summary):
         print(f"estimate: warning: {line}", file=sys.stderr)
+        logging.getLogger("slf").info("estimate: warning: %s", line)  # the session log
     return 0
 
 

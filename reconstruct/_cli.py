@@ -10,6 +10,7 @@ with the stage it belongs to.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 from collections.abc import Sequence
 
@@ -83,6 +84,7 @@ def _reconstruct(args: argparse.Namespace) -> int:
             print(f"{stage}: " + ", ".join(f"{k} {v}" for k, v in shown.items()))
         for line in warnings(stage, result.summary):
             print(f"{stage}: warning: {line}", file=sys.stderr)
+            logging.getLogger("slf").info("%s: warning: %s", stage, line)  # the session log
     return 0
 
 
