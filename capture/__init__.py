@@ -32,9 +32,19 @@ from ._config import (
     ImportPhotosConfig,
     ImportScansConfig,
     IntrinsicsConfig,
+    ResponseConfig,
 )
 from ._contact import contact_sheet
 from ._errors import CaptureError
+from ._hdr import (
+    Response,
+    encode_linear_png,
+    linear_images,
+    merge_exposures,
+    read_linear_png,
+    read_photo8,
+    read_response,
+)
 from ._import_common import perturb_poses
 from ._import_middlebury import (
     MiddleburyView,
@@ -53,6 +63,7 @@ from ._import_stanford import (
 )
 from ._plan import CapturePlan, PlannedShot, fibonacci_zone, order_poses, plan_capture
 from ._progress import ProgressPrinter
+from ._response import calibrate_response, run_calibrate_response
 from ._run import CapturePaused, CaptureStopped, plan_only, run_capture
 from ._session import (
     SESSION_SCHEMA,
@@ -71,6 +82,16 @@ __all__ = [
     "ImportPhotosConfig",
     "ImportScansConfig",
     "IntrinsicsConfig",
+    "Response",
+    "ResponseConfig",
+    "calibrate_response",
+    "encode_linear_png",
+    "linear_images",
+    "merge_exposures",
+    "read_linear_png",
+    "read_photo8",
+    "read_response",
+    "run_calibrate_response",
     "run_calibrate_hand_eye",
     "run_calibrate_intrinsics",
     "run_import_photos",

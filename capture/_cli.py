@@ -21,10 +21,12 @@ from ._config import (
     ImportPhotosConfig,
     ImportScansConfig,
     IntrinsicsConfig,
+    ResponseConfig,
 )
 from ._import_middlebury import run_import_photos
 from ._import_stanford import run_import_scans
 from ._progress import ProgressPrinter
+from ._response import run_calibrate_response
 from ._run import CapturePaused, plan_only, run_capture
 
 __all__ = ["main"]
@@ -43,6 +45,9 @@ ACTIONS = {
     "calibrate-hand-eye": (HandEyeConfig, run_calibrate_hand_eye,
                            "hand-eye calibration from this session's photos of a board on "
                            "the platform -> capture/calib/hand_eye.json"),
+    "calibrate-response": (ResponseConfig, run_calibrate_response,
+                           "the camera's response from this session's bracketed photos "
+                           "-> capture/response.json"),
 }  # fmt: skip
 REQUIRED = {"import-scans": "stanford_conf", "import-photos": "middlebury",
             "calibrate-intrinsics": "images"}  # fmt: skip

@@ -7,13 +7,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar
 
-from rigs.config import check, is_int, setting
+from rigs.config import check, is_int, is_real, setting
 
 from ._errors import CaptureError
 
 __all__ = [
     "CaptureConfig", "HandEyeConfig", "ImportPhotosConfig", "ImportScansConfig",
-    "IntrinsicsConfig",
+    "IntrinsicsConfig", "ResponseConfig",
 ]  # fmt: skip
 
 DEFAULT_BOARD = "10x7:0.02:0.015:DICT_5X5_100"
@@ -130,6 +130,34 @@ class HandEyeConfig:
         check(self, self.method in ("tsai", "park", "daniilidis"), "method",
               "tsai, park or daniilidis")  # fmt: skip
         _check_board(self)
+
+
+@dataclass(frozen=True)
+class ResponseConfig:
+    """The camera's response from this session's bracketed photos of a static scene."""
+
+    error: ClassVar[type] = CaptureError
+
+    method: str = setting(
+        "wls", "wls: our weighted least squares (Debevec-Malik); opencv-debevec, "
+        "opencv-robertson: OpenCV's calibrators", choices=("wls", "opencv-debevec",
+                                                            "opencv-robertson"),
+    )  # fmt: skip
+    smoothness: float = setting(
+        300.0, "weight of the curve's second differences (wls, opencv-debevec)",
+        metavar="LAMBDA",
+    )  # fmt: skip
+    samples: int = setting(
+        20000, "pixels sampled, spread over the levels (wls, opencv-debevec)", metavar="N"
+    )
+
+    def __post_init__(self) -> None:
+        check(self, self.method in ("wls", "opencv-debevec", "opencv-robertson"), "method",
+              "wls, opencv-debevec or opencv-robertson")  # fmt: skip
+        check(
+            self, is_real(self.smoothness) and self.smoothness >= 0, "smoothness", "a number >= 0"
+        )
+        check(self, is_int(self.samples, 10), "samples", "an integer >= 10")
 
 
 def _check_board(config) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 
 from rigs import PlyError, RigConfig, RigDevices, RigError, encode_ply, open_rig
 
+from . import _hdr
 from ._atomic import (
     append_jsonl,
     atomic_write_bytes,
@@ -158,6 +159,8 @@ def _take_shots(
     nominal = devices.kinematics
     records = dict(done)
     total = len(plan.shots)
+    bracket = rig.camera.bracket
+    _hdr.rig_response(rig)  # a bad response file fails before anything moves
     for shot in plan.shots:
         if shot.index in records:
             continue
@@ -168,7 +171,11 @@ def _take_shots(
             devices.move_together({n: math.radians(shot.axes_deg[n]) for n in names})
             _wait_settled(devices, names, rig.safety.settle_timeout_s)
             read_deg = {n: math.degrees(devices.axes[n].position()) for n in names}
-            image, metadata = devices.camera.capture()
+            if bracket is None:
+                image, metadata = devices.camera.capture()
+            else:  # every exposure of the bracket; the locked one is the shot's image
+                exposures = _hdr.take_bracket(devices.camera, bracket)
+                image, metadata = exposures.locked
         except RigError as exc:
             raise CapturePaused(
                 f"capture paused at shot {shot.index} ({len(records)} of {total} shots "
@@ -176,7 +183,7 @@ def _take_shots(
                 f"with: slf-capture {session.root} --rig {rig.source} --resume"
             ) from exc
         rel = f"capture/images/{shot.index:04d}.png"
-        data = _encode_png(image)
+        data = _hdr.encode_shot_png(image, metadata)  # 8-bit as before; linear16 tagged
         write_new_bytes(session.path(rel), data)
         record = {
             "index": shot.index,
@@ -188,6 +195,8 @@ def _take_shots(
             "time_utc": _utc(),
             "rig_time_s": round(devices.clock.now() - rig_started, 3),
         }
+        if bracket is not None:  # the other exposures and the merge, before the record
+            record.update(_hdr.write_bracket(session, shot.index, exposures, rig, rel))
         append_jsonl(session.path(SHOTS), record)
         records[shot.index] = record
         if progress is not None:
@@ -446,9 +455,10 @@ def run_capture(
         rig_started = devices.clock.now()
         try:
             done = _verified_records(session, SHOTS, "image")
-            _remove_unrecorded(
-                session.path("capture/images"), {r["image"] for r in done.values()}, session
-            )
+            for record in done.values():
+                _hdr.verify_bracket(session, record, session.path(SHOTS))
+            kept = {f for r in done.values() for f in [r["image"], *_hdr.bracket_files(r)]}
+            _remove_unrecorded(session.path("capture/images"), kept, session)
             devices.camera.configure()
             shots = _take_shots(session, rig, devices, plan, done, options, rig_started, progress)
             scans: dict[int, dict] = {}
@@ -461,13 +471,15 @@ def run_capture(
         finally:
             devices.close()
         outputs = [PLAN, INTRINSICS, SHOTS]
-        outputs += [shots[i]["image"] for i in sorted(shots)]
+        outputs += [
+            f for i in sorted(shots) for f in [shots[i]["image"], *_hdr.bracket_files(shots[i])]
+        ]
         if scans:
             outputs += [SCANS] + [scans[i]["file"] for i in sorted(scans)]
         if devices.ground_truth is not None:
             outputs += _write_ground_truth(session, rig, devices, shots, scans)
         photos = [
-            cv2.imread(str(session.path(shots[i]["image"])))[:, :, ::-1] for i in sorted(shots)
+            _hdr.read_photo8(session.path(shots[i]["image"]))[:, :, ::-1] for i in sorted(shots)
         ]
         atomic_write_bytes(
             session.path(CONTACT_SHEET),

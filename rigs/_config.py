@@ -22,6 +22,7 @@ from ._errors import RigError
 
 __all__ = [
     "AxisConfig",
+    "BracketConfig",
     "CameraConfig",
     "KinematicsConfig",
     "LightConfig",
@@ -34,6 +35,7 @@ __all__ = [
     "SimConfig",
     "SimErrorsConfig",
     "SimFaultsConfig",
+    "SimSensorConfig",
     "load_rig",
     "parse_rig",
     "rig_reference_markdown",
@@ -201,6 +203,29 @@ class KinematicsConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class BracketConfig:
+    """Exposure bracketing: ``count`` exposures per pose, ``stops`` apart, centred on the
+    locked exposure (capture/_hdr.py)."""
+
+    count: int = _spec(
+        3,
+        doc="Exposures per pose, an odd number centred on the locked one (3: -stops, 0, "
+        "+stops); 1 only linearises each photo with the response.",
+        min=1,
+        max=9,
+    )
+    stops: float = _spec(
+        2.0, doc="Exposure step between neighbouring exposures.", min=0.25, max=6.0, unit="EV"
+    )
+    response: str = _spec(
+        "",
+        doc="A camera response file (`slf-capture SESSION calibrate-response` writes one, "
+        "`capture/response.json`), relative to the rig file: each pose is then merged to "
+        "linear radiance. Empty: the exposures are stored, not merged.",
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
 class CameraConfig:
     driver: str = _spec(
         "sim",
@@ -241,6 +266,9 @@ class CameraConfig:
         min=0.0,
         min_exclusive=True,
         max=1e6,
+    )
+    bracket: BracketConfig | None = _spec(
+        None, doc="Exposure bracketing and HDR merge at every pose (optional)."
     )
 
 
@@ -373,6 +401,43 @@ class SimFaultsConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class SimSensorConfig:
+    """The simulated camera's sensor (rigs/sim/_sensor.py). Without this table the
+    photos are the plain sRGB encoding of ``noise_sigma``'s noise model."""
+
+    exposure_s: float = _spec(0.01, doc="Locked exposure time.", min=1e-6, max=60.0, unit="s")
+    full_well_e: float = _spec(
+        20000.0,
+        doc="Electrons at which a pixel saturates; at the locked exposure a linear value of "
+        "1 (the 8-bit white of `camera.exposure` times radiance) fills it.",
+        min=10.0,
+        max=1e7,
+        unit="e-",
+    )
+    read_noise_e: float = _spec(
+        5.0, doc="Read noise std. dev. (Gaussian).", min=0.0, max=1e4, unit="e-"
+    )
+    bit_depth: int = _spec(
+        12, doc="ADC bits; a raw photo's white level is 2^bit_depth - 1.", min=8, max=16
+    )
+    response_k: float = _spec(
+        30.0,
+        doc="Camera response f(x) = ln(1 + k x) / ln(1 + k), x the linear signal over the "
+        "full well: a concave tone curve, not sRGB (rigs/sim/_sensor.py).",
+        min=0.5,
+        max=1e4,
+    )
+    raw: bool = _spec(
+        False, doc="Return linear16 raw (the ADC values, no response) instead of 8-bit."
+    )
+    saturate: bool = _spec(
+        True,
+        doc="false: an ideal sensor that never saturates (a benchmark's reference; raw "
+        "only): the white level is then 1/16 of the 16-bit range, with headroom above it.",
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
 class SimConfig:
     seed: int = _spec(0, doc="Seed of every random choice of the simulated world.", min=0)
     object: str = _spec(
@@ -409,6 +474,9 @@ class SimConfig:
     )
     faults: SimFaultsConfig = _spec(
         SimFaultsConfig(), doc="Communication faults injected into the emulators."
+    )
+    sensor: SimSensorConfig | None = _spec(
+        None, doc="Sensor physics: exposure time, full well, noise, response (optional)."
     )
 
 
@@ -647,6 +715,7 @@ def _cross_check(config: RigConfig) -> None:
                 f"a value >= dropout_start_deg ({scanner.dropout_start_deg})",
                 scanner.dropout_end_deg,
             )
+    _check_hdr(config)
     if config.is_simulated and config.sim is None:
         raise _fail(source, "sim", "a [sim] table (this rig has simulated devices)", _NOTHING)
     if config.sim is not None:
@@ -686,6 +755,18 @@ def _cross_check(config: RigConfig) -> None:
                     f"[{elevation.min_deg}, {elevation.max_deg}]",
                     value,
                 )
+
+
+def _check_hdr(config: RigConfig) -> None:
+    """The bracket and sensor tables' cross-checks (an odd bracket; an ideal sensor
+    is raw)."""
+    source = config.source
+    bracket = config.camera.bracket
+    if bracket is not None and bracket.count % 2 == 0:
+        raise _fail(source, "camera.bracket.count", "an odd number (1, 3, 5, ...)", bracket.count)
+    sensor = config.sim.sensor if config.sim is not None else None
+    if sensor is not None and not sensor.saturate and not sensor.raw:
+        raise _fail(source, "sim.sensor.saturate", "true unless raw = true", False)
 
 
 def parse_rig(text: str, *, source: str = "<string>") -> RigConfig:

@@ -68,18 +68,37 @@ class SimRigCamera:
             "samples_per_pixel": self._camera.samples_per_pixel,
             "noise_sigma": self._camera.noise_sigma,
         }
+        if self._camera.sensor is not None:
+            self.settings.update(_sensor_settings(self._camera.sensor))
         return dict(self.settings)
 
-    def capture(self) -> tuple[np.ndarray, dict[str, Any]]:
+    def capture(self, *, exposure_stops: float = 0.0) -> tuple[np.ndarray, dict[str, Any]]:
         readings = [math.degrees(self._axes[n].position()) for n in self._names]
         world_from_cam = self._truth.world_from_cam(*readings)
         # Noise seeded by the pose, so a retaken shot (after a resume) is identical.
         tag = int(sum(round(r * 1e4) * 1_000_003**i for i, r in enumerate(readings)) % 2**31)
-        image = self._camera.photograph(world_from_cam, shot_index=tag)
-        return image, dict(self.settings)
+        if self._camera.sensor is None and exposure_stops == 0:
+            image = self._camera.photograph(world_from_cam, shot_index=tag)
+            return image, dict(self.settings)
+        # A sensor or a bracket (rigs/sim/_sensor.py): every exposure the camera is asked.
+        image, extra = self._camera.shoot(
+            world_from_cam, shot_index=tag, exposure_stops=exposure_stops
+        )
+        return image, {**self.settings, **extra}
 
     def close(self) -> None:
         pass
+
+
+def _sensor_settings(sensor) -> dict[str, Any]:
+    """The simulated sensor's locked settings, as a shot's metadata records them."""
+    return {
+        "encoding": "linear16" if sensor.raw else "srgb8",
+        "exposure_s": sensor.exposure_s,
+        "full_well_e": sensor.full_well_e,
+        "read_noise_e": sensor.read_noise_e,
+        "bit_depth": sensor.bit_depth,
+    }
 
 
 class SimRigScanner:
@@ -326,6 +345,7 @@ def _open_rest(rig: RigConfig, axis_sets: list, clock) -> RigDevices:
                 noise_sigma=sim.noise_sigma,
                 exposure=rig.camera.exposure,
                 seed=sim.seed,
+                sensor=sim.sensor,
             ),
             ground_truth,
             axes,

@@ -4,6 +4,10 @@ Rendering is ray casting with stratified supersampling: each pixel is split into
 k x k grid of strata with one jittered ray per stratum. Radiance is averaged in linear
 light, scaled by the exposure, encoded to sRGB, given Gaussian noise in 8-bit levels and
 quantised. The background is exactly black; a pixel that sees any surface never is.
+
+With a sensor (``[sim.sensor]``, :mod:`rigs.sim._sensor`) the encoding is replaced by
+sensor physics instead: exposure time, shot and read noise, a full well, an ADC and a
+camera response; :meth:`SimCamera.shoot` then takes any exposure of a bracket.
 """
 
 from __future__ import annotations
@@ -94,6 +98,8 @@ class SimCamera:
         Linear scale from radiance to pixel value.
     seed : int
         Seed of the sample jitter and, with the shot index, of the noise.
+    sensor : rigs.SimSensorConfig, optional
+        Sensor physics (:mod:`rigs.sim._sensor`); ``noise_sigma`` is then unused.
     """
 
     def __init__(
@@ -105,7 +111,10 @@ class SimCamera:
         noise_sigma: float = 1.0,
         exposure: float = 1.0,
         seed: int = 0,
+        sensor=None,
     ):
+        self.sensor = sensor
+        self._last_render: tuple[bytes, RenderResult] | None = None
         self.world = world
         self.intrinsics = intrinsics
         self.samples_per_pixel = samples_per_pixel
@@ -152,6 +161,40 @@ class SimCamera:
             noise_sigma=self.noise_sigma,
             rng=np.random.default_rng([self.seed, 5, shot_index]),
         )
+
+    def shoot(
+        self, world_from_cam: np.ndarray, *, shot_index: int, exposure_stops: float = 0.0
+    ) -> tuple[np.ndarray, dict]:
+        """A photo at ``exposure_stops`` from the locked exposure, and its metadata.
+
+        The render of the last pose is kept, so a bracket renders its pose once; the
+        noise is seeded by ``(seed, shot_index, exposure_stops)``, so a retaken shot is
+        identical. Without a sensor the exposure scales the sRGB encoding's input.
+
+        Returns
+        -------
+        image : (h, w, 3) uint8 or uint16 (a raw sensor)
+        metadata : dict
+            ``exposure_stops``; with a sensor also ``encoding``, ``exposure_s`` and, raw,
+            ``white_level``.
+        """
+        key = np.asarray(world_from_cam, np.float64).tobytes()
+        if self._last_render is None or self._last_render[0] != key:
+            self._last_render = (key, self.render_linear(world_from_cam))
+        render = self._last_render[1]
+        code = int(round(float(exposure_stops) * 1000)) + 100_000
+        if self.sensor is None:
+            image = encode_photo(
+                render,
+                exposure=self.exposure * 2.0**exposure_stops,
+                noise_sigma=self.noise_sigma,
+                rng=np.random.default_rng([self.seed, 5, shot_index, code]),
+            )
+            return image, {"exposure_stops": float(exposure_stops)}
+        from ._sensor import expose
+
+        rng = np.random.default_rng([self.seed, 6, shot_index, code])
+        return expose(render, self.sensor, exposure=self.exposure, stops=exposure_stops, rng=rng)
 
     def project(self, world_from_cam: np.ndarray, points_world: np.ndarray) -> np.ndarray:
         """Pixels (n, 2) of world points seen from ``world_from_cam``."""
