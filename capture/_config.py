@@ -144,7 +144,7 @@ class ResponseConfig:
                                                             "opencv-robertson"),
     )  # fmt: skip
     smoothness: float = setting(
-        300.0, "weight of the curve's second differences (wls, opencv-debevec)",
+        1000.0, "weight of the curve's second differences (wls, opencv-debevec)",
         metavar="LAMBDA",
     )  # fmt: skip
     samples: int = setting(

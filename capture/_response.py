@@ -79,7 +79,7 @@ def solve_wls(levels: np.ndarray, log_t: np.ndarray, smoothness: float) -> np.nd
     """Debevec-Malik: the log inverse response of one channel.
 
     Minimises ``sum_ij w(z_ij)^2 (g(z_ij) - ln E_i - ln t_j)^2 + smoothness^2
-    sum_z w(z)^2 g''(z)^2`` with ``g(128) = 0``. Each sample's ``ln E_i`` is eliminated in
+    sum_z w(z)^2 (g - ln)''(z)^2`` with ``g(128) = 0``. Each sample's ``ln E_i`` is eliminated in
     closed form (its weighted mean), which leaves a 256 x 256 system in g whatever the
     number of samples.
 
@@ -112,6 +112,11 @@ def solve_wls(levels: np.ndarray, log_t: np.ndarray, smoothness: float) -> np.nd
     ws = smoothness * _hat(k)
     smooth[k - 1, k - 1], smooth[k - 1, k], smooth[k - 1, k + 1] = ws, -2 * ws, ws
     normal += smooth.T @ smooth
+    # The smoothness acts on g(z) - ln z: an inverse response with a linear toe (every
+    # camera's near black, as sRGB's) has g = ln z + const there, whose curvature a
+    # plain smoothness term flattens (+4 % at level 13 with lambda 600, measured).
+    prior = np.log(np.maximum(np.arange(256), 0.5))
+    rhs += smooth.T @ (smooth @ prior)
     normal[128, 128] += 1.0  # g(128) = 0
     return np.linalg.solve(normal, rhs)
 
@@ -147,7 +152,7 @@ def calibrate_response(
     stops: list[float],
     *,
     method: str = "wls",
-    smoothness: float = 300.0,
+    smoothness: float = 1000.0,
     num_samples: int = 20000,
     seed: int = 0,
 ) -> Response:

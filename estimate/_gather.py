@@ -94,8 +94,20 @@ _LUT8 = srgb_to_linear(np.arange(256) / 255.0).astype(np.float32)
 _LUT16: np.ndarray | None = None
 
 
+def _linear_photo(path: Path) -> np.ndarray | None:
+    """A linear PNG's values (capture's ``slf-linear`` format), or None for an sRGB photo."""
+    from capture import CaptureError, read_linear_png
+
+    try:
+        return read_linear_png(path) if path.suffix.lower() == ".png" else None
+    except CaptureError as exc:
+        raise PhotoError(str(exc)) from None
+
+
 def load_photo(path: str | Path, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
-    """Read an 8- or 16-bit sRGB PNG as linear RGB.
+    """Read an 8- or 16-bit sRGB PNG as linear RGB; a linear PNG (an HDR merge or a raw
+    shot, :mod:`capture._hdr`) as it is, on the same scale (1.0 the locked exposure's
+    white, values above it kept).
 
     Parameters
     ----------
@@ -119,6 +131,14 @@ def load_photo(path: str | Path, intrinsics: CameraIntrinsics | None = None) -> 
     path = Path(path)
     if not path.is_file():
         raise PhotoError(f"{path}: photo missing")
+    linear = _linear_photo(path)
+    if linear is not None:  # a linear PNG (an HDR merge or a raw shot): no sRGB decoding
+        if intrinsics is not None and linear.shape[:2] != (intrinsics.height, intrinsics.width):
+            raise PhotoError(
+                f"{path}: expected {intrinsics.width}x{intrinsics.height} pixels (the "
+                f"camera's intrinsics), found {linear.shape[1]}x{linear.shape[0]}"
+            )
+        return linear
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise PhotoError(

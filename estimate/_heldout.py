@@ -170,6 +170,11 @@ class _OutlineScore:
         return out
 
 
+def _psnr_linear(mse: float) -> float:
+    """PSNR (dB) of a linear mean squared error, peak 1.0 (the locked exposure's white)."""
+    return float(10.0 * np.log10(1.0 / max(mse, 1e-12)))
+
+
 def interior_mask(mask: np.ndarray) -> np.ndarray:
     """Object pixels whose 8 neighbours are object pixels too: silhouette pixels of a
     photo mix object and background, a pixel-centre render cannot match them."""
@@ -192,6 +197,8 @@ def score_heldout(
     photo8: Callable[[str, CameraIntrinsics], np.ndarray],
     truth: Callable[[int, CameraIntrinsics], tuple[np.ndarray, np.ndarray]] | None = None,
     footprint: _Footprint | None = None,
+    *,
+    truth_linear: Callable[[int, CameraIntrinsics], np.ndarray] | None = None,
 ) -> HeldoutScore:
     """Score the light field at held-out poses.
 
@@ -206,8 +213,14 @@ def score_heldout(
         The exact radiance (simulated sessions).
     footprint : _Footprint, optional
         Where the object stands on the platform (the photo's object mask keeps it).
+    truth_linear : callable(shot, intrinsics) -> (h, w, 3) float, optional
+        The exact linear radiance, unclipped (1.0 the locked exposure's white): the
+        render's linear values are scored against it over the same pixels as
+        ``psnr_truth_db`` (``psnr_truth_linear_db``, peak 1.0), so that a highlight
+        brighter than white counts, which no 8-bit reference can show.
     """
     per_view, sq_photo, sq_truth, num_px, num_px_truth = [], 0.0, 0.0, 0, 0
+    sq_linear = 0.0
     outline = _OutlineScore()
     for shot, image, intrinsics, world_from_cam in views:
         view = render(intrinsics, world_from_cam)
@@ -230,6 +243,10 @@ def score_heldout(
             d = rendered8[both].astype(np.float64) - truth8[both].astype(np.float64)
             sq_truth += float(np.sum(d**2)) / 3.0
             num_px_truth += int(both.sum())
+            if truth_linear is not None:
+                e = view.linear[both].astype(np.float64) - truth_linear(shot, intrinsics)[both]
+                entry["psnr_truth_linear_db"] = round(_psnr_linear(np.mean(e**2)), 3)
+                sq_linear += float(np.sum(e**2)) / 3.0
         num_px += int(mask.sum())
         per_view.append(entry)
 
@@ -240,6 +257,11 @@ def score_heldout(
         "psnr_heldout_db": psnr_of(sq_photo / num_px) if num_px else None,
         "rms_heldout": round(float(np.sqrt(sq_photo / num_px)), 3) if num_px else None,
         "psnr_truth_db": psnr_of(sq_truth / num_px_truth) if num_px_truth else None,
+        **(
+            {"psnr_truth_linear_db": round(_psnr_linear(sq_linear / num_px_truth), 3)}
+            if truth_linear is not None and num_px_truth
+            else {}
+        ),
         # Over the photos' object (backdrop, less the platform) and, on simulated
         # sessions, the true outline: a missing part of the object counts as error.
         **outline.pooled(),

@@ -32,6 +32,7 @@ from capture import (
     StageOutput,
     StageResult,
     atomic_write_files,
+    linear_images,
     run_stage,
 )
 from capture import code_version as _code_version
@@ -848,9 +849,9 @@ def _estimate_run(
     if len(held_idx) > max_heldout_views:
         pick = np.linspace(0, len(held_idx) - 1, max_heldout_views).round().astype(int)
         held_idx = held_idx[pick]
-    world = None
+    world = world_linear = None
     if session.path("ground_truth/world.json").exists() and session.path("rig.toml").exists():
-        world = _truth_camera(session)
+        world, world_linear = _truth_camera(session)
     footprint = _Footprint(finest[0], finest[1], occluders[0]) if occluders else None
     score = score_heldout(
         lambda intrinsics, pose: renderer.render(field, basis, intrinsics, pose),
@@ -858,6 +859,7 @@ def _estimate_run(
         lambda image, intrinsics: to_srgb8(load_photo(session.path(image), intrinsics)),
         world,
         footprint,
+        truth_linear=world_linear,
     )
     per_view = score.views
     timings["report_s"] = round(time.perf_counter() - t0, 1)
@@ -960,6 +962,7 @@ def run_estimate(
         if not session.path(rel).exists():
             raise EstimateError(f"{session.path(rel)}: not found ({_missing_hint(session, rel)})")
     cameras, images, shot_indices, _ = read_cameras(session, cameras_rel)
+    images = linear_images(session, images)  # a bracketed shot's HDR merge where it has one
     inputs += sorted(set(images))
     name = run_name(config.method, settings)
 
@@ -1077,8 +1080,10 @@ def _report_bytes(report: dict) -> bytes:
 
 
 def _truth_camera(session: Session):
-    """A function shot -> (exact 8-bit sRGB image at pixel centres, object mask) for a
-    simulated session (the true pose of that shot, no noise)."""
+    """Two functions of (shot, intrinsics) for a simulated session, at the true pose of
+    that shot without noise: (exact 8-bit sRGB image at pixel centres, object mask), and
+    the exact linear image (h, w, 3), unclipped, 1.0 the locked exposure's white (one
+    render serves both)."""
     from rigs.sim import SimCamera, build_world
 
     rig = load_rig(session.path("rig.toml"))
@@ -1086,13 +1091,20 @@ def _truth_camera(session: Session):
     truth = json.loads(session.path(GT_CAMERAS).read_text())
     poses = {int(s["index"]): np.asarray(s["world_from_cam"], np.float64) for s in truth["shots"]}
     exposure = float(rig.camera.exposure)
+    last: dict = {}
+
+    def linear(shot: int, intrinsics: CameraIntrinsics):
+        if last.get("key") != (shot, intrinsics):
+            camera = SimCamera(world, intrinsics, samples_per_pixel=1, noise_sigma=0.0)
+            result = camera.render_linear(poses[shot], pixel_centres=True)
+            last.update(key=(shot, intrinsics), value=result)
+        return last["value"].radiance * exposure
 
     def render(shot: int, intrinsics: CameraIntrinsics):
-        camera = SimCamera(world, intrinsics, samples_per_pixel=1, noise_sigma=0.0)
-        result = camera.render_linear(poses[shot], pixel_centres=True)
-        return to_srgb8(result.radiance * exposure), result.object_coverage > 0.5
+        exact = linear(shot, intrinsics)
+        return to_srgb8(exact), last["value"].object_coverage > 0.5
 
-    return render
+    return render, linear
 
 
 def _geometry_arrays(mesh, grid) -> dict:

@@ -16,6 +16,7 @@ from capture import (
     atomic_write_files,
     atomic_write_json,
     read_jsonl,
+    read_photo8,
     run_stage,
 )
 from capture import code_version as _code_version
@@ -612,7 +613,8 @@ def run_cameras(
         features = []
         grey = np.zeros((n, intrinsics.height, intrinsics.width), np.float32)
         for k, record in enumerate(records):
-            image = cv2.imread(str(session.path(record["image"])), cv2.IMREAD_GRAYSCALE)
+            # A linear photo (raw shot) is tone-mapped to 8-bit sRGB grey (capture._hdr).
+            image = read_photo8(session.path(record["image"]), cv2.IMREAD_GRAYSCALE)
             if image is None:
                 raise ReconstructError(f"{session.path(record['image'])}: cannot read as an image")
             if image.shape != (intrinsics.height, intrinsics.width):

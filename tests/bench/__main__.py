@@ -50,6 +50,7 @@ BENCHMARKS = [
     "tests.bench.bench_photos_only",
     "tests.bench.bench_scaleout",
     "tests.bench.bench_paper_scale",
+    "tests.bench.bench_hdr",
 ]
 
 

@@ -163,7 +163,7 @@ def _render_errors(session, run: str, picture: Path | None) -> dict:
     scene = SlfScene.load(slf)
     scene.occluders = scene_occluders(session, "reconstruct", scene.vertices)
     cameras, images, shots, _ = read_cameras(session, CAMERAS)
-    truth = _truth_camera(session)
+    truth, _ = _truth_camera(session)
     covered = truth_px = union_px = 0
     sq = 0.0
     sheet = None
