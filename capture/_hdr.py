@@ -30,6 +30,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rigs import RigError
+
 from ._atomic import sha256_bytes, sha256_file, write_new_bytes
 from ._errors import CaptureError
 
@@ -88,7 +90,15 @@ def take_bracket(camera, config) -> Bracket:
     """
     shots = []
     for stops in bracket_stops(config):
-        image, metadata = camera.capture(exposure_stops=stops)
+        try:
+            image, metadata = camera.capture(exposure_stops=stops)
+        except TypeError as exc:  # a driver from before the bracketing contract
+            if "exposure_stops" not in str(exc):
+                raise
+            raise RigError(
+                f"camera {type(camera).__name__}: setting exposure_stops: this camera cannot "
+                "bracket; remove [camera.bracket] from the rig file"
+            ) from None
         shots.append((stops, image, metadata))
     return Bracket(shots)
 

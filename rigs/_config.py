@@ -217,11 +217,11 @@ class BracketConfig:
     stops: float = _spec(
         2.0, doc="Exposure step between neighbouring exposures.", min=0.25, max=6.0, unit="EV"
     )
-    response: str = _spec(
-        "",
+    response: str | None = _spec(
+        None,
         doc="A camera response file (`slf-capture SESSION calibrate-response` writes one, "
         "`capture/response.json`), relative to the rig file: each pose is then merged to "
-        "linear radiance. Empty: the exposures are stored, not merged.",
+        "linear radiance. None: the exposures are stored, not merged.",
     )
 
 

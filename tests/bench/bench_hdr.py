@@ -60,12 +60,16 @@ def _rig_text(size: dict, *, bracket: str = "", sensor: str = SENSOR, shots=None
 
 def capture_case(folder: Path, name: str, size: dict, response: Path | None = None) -> Path:
     """Capture one case into ``folder/name/session`` (once); the session's path."""
-    from capture import CaptureConfig, run_capture
+    from capture import CaptureConfig, run_capture, sha256_file
     from rigs import load_rig
 
     session = folder / name / "session"
-    if (session / "ground_truth" / "cameras.json").is_file():
-        return session
+    # Reused while the response it merged with is the same (the simulator is deterministic).
+    stamp = folder / name / "response.sha256"
+    merged_with = sha256_file(response) if response is not None else "none"
+    if (session / "ground_truth" / "cameras.json").is_file() and stamp.is_file():
+        if stamp.read_text() == merged_with:
+            return session
     shutil.rmtree(folder / name, ignore_errors=True)
     (folder / name).mkdir(parents=True)
     ref = f'response = "{response}"\n' if response is not None else ""
@@ -80,6 +84,7 @@ def capture_case(folder: Path, name: str, size: dict, response: Path | None = No
     rig = folder / name / "rig.toml"
     rig.write_text(text)
     run_capture(session, load_rig(rig), CaptureConfig(scans=False))
+    stamp.write_text(merged_with)
     return session
 
 

@@ -248,5 +248,18 @@ def test_opencv_solvers_run_on_the_brackets(measured):
 def test_capture_case_is_reused(measured):
     folder, _ = measured
     before = sha256_file(folder / "bracket" / "session" / "capture" / "shots.jsonl")
-    capture_case(folder, "bracket", MEASURE)
+    response = (folder / "calibration" / "session" / "capture" / "response.json").resolve()
+    capture_case(folder, "bracket", MEASURE, response)
     assert sha256_file(folder / "bracket" / "session" / "capture" / "shots.jsonl") == before
+
+
+def test_a_camera_that_cannot_bracket_is_named():
+    from capture._hdr import take_bracket
+
+    class OldCamera:
+        def capture(self):
+            return np.zeros((2, 2, 3), np.uint8), {}
+
+    rig = parse_rig(_rig_text(SMALL, bracket="count = 3\n"))
+    with pytest.raises(RigError, match="OldCamera: setting exposure_stops"):
+        take_bracket(OldCamera(), rig.camera.bracket)
