@@ -263,3 +263,20 @@ def test_a_camera_that_cannot_bracket_is_named():
     rig = parse_rig(_rig_text(SMALL, bracket="count = 3\n"))
     with pytest.raises(RigError, match="OldCamera: setting exposure_stops"):
         take_bracket(OldCamera(), rig.camera.bracket)
+
+
+def test_the_ideal_camera_never_clips(measured):
+    """The reference camera's linear photos stay below their 16-bit top (nothing
+    clipped), while holding values well above the locked white."""
+    import cv2
+
+    folder, _ = measured
+    session = folder / "ideal" / "session"
+    records, _ = read_jsonl(session / "capture" / "shots.jsonl")
+    top = 0
+    for record in records:
+        assert record["camera"]["encoding"] == "linear16"
+        stored = cv2.imread(str(session / record["image"]), cv2.IMREAD_UNCHANGED)
+        top = max(top, int(stored.max()))
+        assert read_linear_png(session / record["image"]) is not None
+    assert 4095 * 1.5 < top < 65535  # white is 4095: highlights above it, none clipped
