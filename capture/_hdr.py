@@ -53,6 +53,7 @@ __all__ = [
 
 LINEAR_KEY = b"slf-linear"
 RESPONSE_FILE = "capture/response.json"
+HDR_INDEX = "capture/hdr.json"  # calibrate-response's merges of an unmerged capture
 # The merge trusts an 8-bit level fully from RAMP levels away from 0 and 255.
 RAMP = 16.0
 
@@ -387,12 +388,63 @@ def verify_bracket(session, record: dict, jsonl: Path) -> None:
 
 
 def linear_images(session, images: list[str]) -> list[str]:
-    """The photos the estimate reads: each shot's merge (``"hdr"``) where it has one,
+    """The photos the estimate reads: each shot's merge where it has one (the capture's,
+    ``"hdr"`` in its record; else ``calibrate-response``'s, in ``capture/hdr.json``),
     else the image itself (8-bit, decoded from sRGB; or a linear PNG, read as it is)."""
     from ._atomic import read_jsonl
 
     path = session.path("capture/shots.jsonl")
     if not path.exists():
         return list(images)
-    merged = {r["image"]: r["hdr"]["image"] for r in read_jsonl(path)[0] if "hdr" in r}
+    records = read_jsonl(path)[0]
+    merged = {r["image"]: r["hdr"]["image"] for r in records if "hdr" in r}
+    index = session.path(HDR_INDEX)
+    if index.exists():
+        later = {int(e["index"]): e["image"] for e in json.loads(index.read_text())["shots"]}
+        for r in records:
+            if "hdr" not in r and int(r["index"]) in later:
+                merged[r["image"]] = later[int(r["index"])]
     return [merged.get(image, image) for image in images]
+
+
+def merge_session(session, brackets: list, stops: list[float], records: list, response,
+                  response_sha256: str) -> list[str]:  # fmt: skip
+    """Merge the bracketed shots a capture left unmerged (no response was known then)
+    into ``capture/hdr/NNNN.png``, indexed by ``capture/hdr.json``.
+
+    These are derived from the captured exposures, never captured themselves: a later
+    calibration replaces them all together (the exposures are untouched).
+
+    Parameters
+    ----------
+    brackets : list of (p, h, w, 3) uint8, one per record
+    stops : the p exposures' stops
+    records : the shot records, in the order of ``brackets``
+    response : Response
+    response_sha256 : str, the response file's hash, recorded in the index
+
+    Returns
+    -------
+    list of str, the files written (relative to the session); empty when every shot was
+    merged by the capture.
+    """
+    from ._atomic import atomic_write_files
+
+    items, entries = [], []
+    for stack, record in zip(brackets, records, strict=True):
+        if "hdr" in record:
+            continue
+        shots = [(s, im, {}) for s, im in zip(stops, stack, strict=True)]
+        linear, scale = merge_exposures(shots, response)
+        covered = np.any(stack[len(stack) // 2] > 0, axis=2)
+        data = encode_linear_png(linear, scale, keep_nonzero=covered)
+        rel = f"capture/hdr/{int(record['index']):04d}.png"
+        items.append((session.path(rel), data))
+        entries.append({"index": int(record["index"]), "image": rel,
+                        "sha256": sha256_bytes(data), "scale": scale})  # fmt: skip
+    if not items:
+        return []
+    doc = {"schema": 1, "response_sha256": response_sha256, "shots": entries}
+    items.append((session.path(HDR_INDEX), (json.dumps(doc, indent=1) + "\n").encode()))
+    atomic_write_files(items)
+    return [e["image"] for e in entries] + [HDR_INDEX]

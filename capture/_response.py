@@ -31,7 +31,7 @@ import numpy as np
 
 from ._atomic import atomic_write_json, read_jsonl, sha256_file
 from ._errors import CaptureError
-from ._hdr import RESPONSE_FILE, Response
+from ._hdr import RESPONSE_FILE, Response, merge_session
 
 __all__ = ["calibrate_response", "read_brackets", "run_calibrate_response"]
 
@@ -191,8 +191,9 @@ def calibrate_response(
     return _normalised(curve, method)
 
 
-def read_brackets(session) -> tuple[list, list[float], list[int]]:
-    """A session's bracketed shots as (brackets, stops, shot indices).
+def read_brackets(session, *, with_records: bool = False) -> tuple:
+    """A session's bracketed shots as (brackets, stops, shot indices) (and their records
+    with ``with_records``).
 
     Raises
     ------
@@ -237,11 +238,14 @@ def read_brackets(session) -> tuple[list, list[float], list[int]]:
                 )
             stack.append(image[:, :, ::-1])
         brackets.append(np.stack(stack))
-    return brackets, stops, [int(r["index"]) for r in records]
+    indices = [int(r["index"]) for r in records]
+    return (brackets, stops, indices, records) if with_records else (brackets, stops, indices)
 
 
 def run_calibrate_response(session_root: str | Path, config, *, force: bool = False):
-    """Calibrate the response from the session's brackets; write ``capture/response.json``."""
+    """Calibrate the response from the session's brackets; write ``capture/response.json``
+    and merge the brackets the capture left unmerged (``capture/hdr/``, ``capture/hdr.json``;
+    the estimate reads those merges)."""
     from ._session import Session, StageOutput, code_version, run_stage
 
     session = Session.open(session_root)
@@ -252,7 +256,7 @@ def run_calibrate_response(session_root: str | Path, config, *, force: bool = Fa
                 "samples": config.samples}  # fmt: skip
 
     def body() -> StageOutput:
-        brackets, stops, used = read_brackets(session)
+        brackets, stops, used, records = read_brackets(session, with_records=True)
         response = calibrate_response(
             brackets, stops, method=config.method, smoothness=config.smoothness,
             num_samples=config.samples,
@@ -261,10 +265,14 @@ def run_calibrate_response(session_root: str | Path, config, *, force: bool = Fa
         document.update(stops=stops, shots_used=used,
                         shots_sha256=sha256_file(shots_path))  # fmt: skip
         atomic_write_json(session.path(RESPONSE_FILE), document)
+        # The capture knew no response: its brackets are merged here (capture/hdr/).
+        merged = merge_session(session, brackets, stops, records, response,
+                               sha256_file(session.path(RESPONSE_FILE)))  # fmt: skip
         mid = response.inverse[128]
         summary = {"method": config.method, "shots": len(used), "exposures": len(stops),
+                   "merged": max(len(merged) - 1, 0),
                    "inverse_128": [round(float(v), 4) for v in mid]}  # fmt: skip
-        return StageOutput(outputs=[RESPONSE_FILE], summary=summary)
+        return StageOutput(outputs=[RESPONSE_FILE, *merged], summary=summary)
 
     return run_stage(
         session, "calibrate-response", settings, ["capture/shots.jsonl"], body, force=force,

@@ -280,3 +280,28 @@ def test_the_ideal_camera_never_clips(measured):
         top = max(top, int(stored.max()))
         assert read_linear_png(session / record["image"]) is not None
     assert 4095 * 1.5 < top < 65535  # white is 4095: highlights above it, none clipped
+
+
+def test_calibrate_response_merges_an_unmerged_capture(measured):
+    """The calibration session was captured with no response: calibrate-response merges
+    its brackets into capture/hdr/, and the estimate's photo list takes them; the merge
+    of a clipped-free pixel matches the locked exposure linearised by the response."""
+    from capture import linear_images, read_response
+
+    folder, _ = measured
+    session = Session.open(folder / "calibration" / "session")
+    records, _ = read_jsonl(session.path("capture/shots.jsonl"))
+    index = json.loads(session.path("capture/hdr.json").read_text())
+    assert [e["index"] for e in index["shots"]] == [r["index"] for r in records]
+    assert index["response_sha256"] == sha256_file(session.path("capture/response.json"))
+    images = [r["image"] for r in records]
+    assert linear_images(session, images) == [e["image"] for e in index["shots"]]
+    response = read_response(session.path("capture/response.json"))
+    import cv2
+
+    locked = cv2.imread(str(session.path(records[0]["image"])))[:, :, ::-1]
+    merged = read_linear_png(session.path(index["shots"][0]["image"]))
+    mid = (locked > 60) & (locked < 200)  # well exposed in the locked photo
+    decoded = response.inverse[locked, np.arange(3)]
+    ratio = merged[mid] / decoded[mid]
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.02)
