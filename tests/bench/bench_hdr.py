@@ -2,9 +2,12 @@
 an ideal camera, and the calibrated response against the simulated one.
 
 The world is ``rigs/sim.toml`` (the gold-paint blob: glossy gold patches) with the
-sensor model on (``[sim.sensor]``) and ``camera.exposure`` raised until the highlights
-clip at the locked exposure (the fraction of the object's pixels at 8-bit 255 in some
-channel is measured and reported). Four captures of the same poses and seed:
+sensor model on (``[sim.sensor]``), the gloss's roughness raised from 0.25 to 0.55 (at
+0.25 the highlights' peaks reach 170 times the 98th percentile of the object's radiance,
+beyond any 3-exposure bracket; at 0.55, 8 times) and ``camera.exposure`` raised until
+the highlights clip at the locked exposure (the fraction of the object's pixels at 8-bit
+255 in some channel is measured and reported, and the fraction whose exact radiance is
+beyond the bracket's reach). Four captures of the same poses and seed:
 
 - calibration: 5 exposures 1 stop apart at each of 6 poses, then ``calibrate-response``
   (each solver, against the simulated curve over the middle 90 % of the levels, after
@@ -18,8 +21,10 @@ channel is measured and reported). Four captures of the same poses and seed:
 Each is estimated on the true geometry with the same settings, and scored at the same
 held-out poses against the exact radiance in linear light, unclipped
 (``psnr_truth_linear_db``, peak 1.0 = the locked exposure's white), so that a clipped
-highlight counts as the error it is; the 8-bit ``psnr_truth_db`` (which clips the
-reference too) is reported beside it. Writes ``hdr.csv``, ``hdr_response.csv`` and
+highlight counts as the error it is, and after the tone maps sRGB(x / C), C = 4 and 16
+(:func:`hdr_scores`), which weigh errors more evenly over the range than linear light,
+where the few pixels far above white dominate; the 8-bit ``psnr_truth_db`` (which clips
+the reference too) is reported beside them. Writes ``hdr.csv``, ``hdr_response.csv`` and
 ``hdr.md``; the sessions go to ``bench-results/work/hdr/``.
 """
 
