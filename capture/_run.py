@@ -21,6 +21,7 @@ import numpy as np
 
 from rigs import PlyError, RigConfig, RigDevices, RigError, encode_ply, open_rig
 
+from . import _hdr
 from ._atomic import (
     append_jsonl,
     atomic_write_bytes,
@@ -166,6 +167,8 @@ def _take_shots(
         checks = ShotChecks(
             session, rig, devices, plan, records, settle, accept=options.accept_checks
         )
+    bracket = rig.camera.bracket
+    _hdr.rig_response(rig)  # a bad response file fails before anything moves
     for shot in plan.shots:
         if shot.index in records:
             continue
@@ -179,7 +182,11 @@ def _take_shots(
             devices.move_together({n: math.radians(shot.axes_deg[n]) for n in names})
             _wait_settled(devices, names, rig.safety.settle_timeout_s)
             read_deg = {n: math.degrees(devices.axes[n].position()) for n in names}
-            image, metadata = devices.camera.capture()
+            if bracket is None:
+                image, metadata = devices.camera.capture()
+            else:  # every exposure of the bracket; the locked one is the shot's image
+                exposures = _hdr.take_bracket(devices.camera, bracket)
+                image, metadata = exposures.locked
         except RigError as exc:
             raise CapturePaused(
                 f"capture paused at shot {shot.index} ({len(records)} of {total} shots "
@@ -187,7 +194,7 @@ def _take_shots(
                 f"with: slf-capture {session.root} --rig {rig.source} --resume"
             ) from exc
         rel = f"capture/images/{shot.index:04d}.png"
-        data = _encode_png(image)
+        data = _hdr.encode_shot_png(image, metadata)  # 8-bit as before; linear16 tagged
         checked = {} if checks is None else checks.check_shot(shot, image, metadata, data, records)
         write_new_bytes(session.path(rel), data)
         record = {
@@ -201,6 +208,8 @@ def _take_shots(
             "rig_time_s": round(devices.clock.now() - rig_started, 3),
             **checked,
         }
+        if bracket is not None:  # the other exposures and the merge, before the record
+            record.update(_hdr.write_bracket(session, shot.index, exposures, rig, rel))
         append_jsonl(session.path(SHOTS), record)
         records[shot.index] = record
         if checks is not None:
@@ -469,9 +478,10 @@ def run_capture(
         rig_started = devices.clock.now()
         try:
             done = _verified_records(session, SHOTS, "image")
-            _remove_unrecorded(
-                session.path("capture/images"), {r["image"] for r in done.values()}, session
-            )
+            for record in done.values():
+                _hdr.verify_bracket(session, record, session.path(SHOTS))
+            kept = {f for r in done.values() for f in [r["image"], *_hdr.bracket_files(r)]}
+            _remove_unrecorded(session.path("capture/images"), kept, session)
             devices.camera.configure()
             shots = _take_shots(session, rig, devices, plan, done, options, rig_started, progress)
             scans: dict[int, dict] = {}
@@ -484,13 +494,15 @@ def run_capture(
         finally:
             devices.close()
         outputs = [PLAN, INTRINSICS, SHOTS]
-        outputs += [shots[i]["image"] for i in sorted(shots)]
+        outputs += [
+            f for i in sorted(shots) for f in [shots[i]["image"], *_hdr.bracket_files(shots[i])]
+        ]
         if scans:
             outputs += [SCANS] + [scans[i]["file"] for i in sorted(scans)]
         if devices.ground_truth is not None:
             outputs += _write_ground_truth(session, rig, devices, shots, scans)
         photos = [
-            cv2.imread(str(session.path(shots[i]["image"])))[:, :, ::-1] for i in sorted(shots)
+            _hdr.read_photo8(session.path(shots[i]["image"]))[:, :, ::-1] for i in sorted(shots)
         ]
         atomic_write_bytes(
             session.path(CONTACT_SHEET),

@@ -15,6 +15,7 @@ from capture import (
     atomic_write_bytes,
     atomic_write_files,
     atomic_write_json,
+    read_photo8,
     read_records,
     run_stage,
 )
@@ -30,7 +31,7 @@ from capture.layout import (
     SUBDIV,
     missing_hint,
 )
-from rigs import ImageError, encode_ply, read_image
+from rigs import ImageError, encode_ply
 
 from ._config import BasemeshConfig, CamerasConfig, MergeConfig, RegisterConfig
 from ._errors import ReconstructError
@@ -619,8 +620,9 @@ def run_cameras(
         features = []
         grey = np.zeros((n, intrinsics.height, intrinsics.width), np.float32)
         for k, record in enumerate(records):
+            # A linear photo (raw shot) is tone-mapped to 8-bit sRGB grey (capture._hdr).
             try:
-                image = read_image(session.path(record["image"]), cv2.IMREAD_GRAYSCALE)
+                image = read_photo8(session.path(record["image"]), cv2.IMREAD_GRAYSCALE)
             except ImageError as exc:
                 raise ReconstructError(f"{exc}; {_RESTORE}") from None
             if image.shape != (intrinsics.height, intrinsics.width):
