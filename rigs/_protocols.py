@@ -49,8 +49,17 @@ class Camera(Protocol):
     def configure(self, **settings: Any) -> dict[str, Any]:
         """Apply and lock settings; returns the values actually in force."""
 
-    def capture(self) -> tuple[np.ndarray, dict[str, Any]]:
-        """One photo: (h, w, 3) uint8 sRGB in RGB order, and its metadata."""
+    def capture(self, *, exposure_stops: float = 0.0) -> tuple[np.ndarray, dict[str, Any]]:
+        """One photo and its metadata.
+
+        The photo is (h, w, 3) in RGB order: ``uint8`` sRGB (``metadata["encoding"]``
+        ``"srgb8"``, the default when absent) or ``uint16`` linear (``"linear16"``:
+        proportional to radiance times exposure time, black level off, the sensor's
+        white at ``metadata["white_level"]``). ``exposure_stops`` asks for the locked
+        exposure times ``2**stops`` (a bracket); the camera takes the nearest it can,
+        records it in ``exposure_s`` / ``exposure_stops``, and restores the locked one.
+        A camera that cannot bracket raises ``RigError`` naming ``exposure_stops``.
+        """
 
 
 @runtime_checkable
