@@ -163,17 +163,36 @@ class V4L2Camera:
         }
         return dict(self.settings)
 
-    def capture(self) -> tuple[np.ndarray, dict[str, Any]]:
-        """One photo with the locked settings: (h, w, 3) uint8 RGB, metadata."""
+    def capture(self, *, exposure_stops: float = 0.0) -> tuple[np.ndarray, dict[str, Any]]:
+        """One photo with the locked settings: (h, w, 3) uint8 RGB, metadata.
+
+        ``exposure_stops``: the locked exposure times ``2**stops`` for this photo (a
+        bracket), set and read back like every setting, then the locked one restored.
+        V4L2's exposure is in the driver's units (usually 100 us), linear in time.
+        """
         if self._cap is None:
             raise self._fail("capture before configure()")
-        self._drop(self.flush_frames)
-        ok, frame = self._cap.read()
+        metadata = dict(self.settings)
+        locked = float(self.settings["exposure"])
+        if exposure_stops:
+            asked = locked * 2.0**exposure_stops
+            used = self._set_verified(
+                cv2.CAP_PROP_EXPOSURE, "exposure_stops", asked, tolerance=max(1.0, 0.01 * asked)
+            )
+            metadata.update(exposure=used, exposure_stops=float(np.log2(used / locked)))
+        try:
+            self._drop(self.flush_frames)
+            ok, frame = self._cap.read()
+        finally:
+            if exposure_stops:
+                self._set_verified(
+                    cv2.CAP_PROP_EXPOSURE, "exposure", locked, tolerance=max(1.0, 0.01 * locked)
+                )
         if not ok or frame is None:
             raise self._fail("no frame (read failed)")
         if frame.shape[:2] != (self.height, self.width) or frame.ndim != 3:
             raise self._fail(f"frame of {frame.shape}, expected ({self.height}, {self.width}, 3)")
-        return np.ascontiguousarray(frame[:, :, ::-1]), dict(self.settings)
+        return np.ascontiguousarray(frame[:, :, ::-1]), metadata
 
     def close(self) -> None:
         """Release the device; never raises."""

@@ -135,3 +135,20 @@ def test_wrong_frame_size_is_an_error():
     cam.configure()
     with pytest.raises(RigError, match=r"expected \(480, 640, 3\)"):
         cam.capture()
+
+
+def test_a_bracketed_photo_sets_reads_back_and_restores_the_exposure():
+    fake = FakeCapture()
+    cam = _camera(fake, exposure=40.0, gain=4.0)
+    cam.configure()
+    locked, meta0 = cam.capture()
+    brighter, meta = cam.capture(exposure_stops=1.0)
+    assert meta["exposure"] == 80.0 and meta["exposure_stops"] == pytest.approx(1.0)
+    assert int(brighter[0, 0, 2]) == 2 * int(locked[0, 0, 2])  # RGB: the fake's blue is last
+    assert fake.props[cv2.CAP_PROP_EXPOSURE] == 40.0 and meta0["exposure"] == 40.0
+    # A camera that ignores the bracket's exposure: an error naming exposure_stops.
+    cam = _camera(FakeCapture(), exposure=40.0, gain=4.0)
+    cam.configure()
+    cam._cap.ignore.add(cv2.CAP_PROP_EXPOSURE)
+    with pytest.raises(RigError, match=r"setting exposure_stops: expected 80, found 40"):
+        cam.capture(exposure_stops=1.0)
