@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import struct
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
@@ -45,6 +45,8 @@ __all__ = [
     "merge_exposures",
     "read_linear_png",
     "read_photo8",
+    "store_original",
+    "take_original",
     "read_response",
     "take_bracket",
     "verify_bracket",
@@ -68,9 +70,11 @@ def bracket_stops(config) -> list[float]:
 
 @dataclass(frozen=True)
 class Bracket:
-    """The exposures of one pose: ``shots`` a list of (stops, image, metadata)."""
+    """The exposures of one pose: ``shots`` a list of (stops, image, metadata);
+    ``originals`` the camera's own files by stops (:func:`take_original`)."""
 
     shots: list
+    originals: dict = field(default_factory=dict)
 
     @property
     def locked(self) -> tuple[np.ndarray, dict]:
@@ -89,7 +93,7 @@ def take_bracket(camera, config) -> Bracket:
     RigError
         From the camera (one that cannot bracket names ``exposure_stops``).
     """
-    shots = []
+    shots, originals = [], {}
     for stops in bracket_stops(config):
         try:
             image, metadata = camera.capture(exposure_stops=stops)
@@ -101,7 +105,8 @@ def take_bracket(camera, config) -> Bracket:
                 "bracket; remove [camera.bracket] from the rig file"
             ) from None
         shots.append((stops, image, metadata))
-    return Bracket(shots)
+        originals[stops] = take_original(camera)
+    return Bracket(shots, originals)
 
 
 # -- the linear PNG ----------------------------------------------------------------------
@@ -330,8 +335,11 @@ def write_bracket(session, index: int, bracket: Bracket, rig, image_rel: str) ->
         if stops == 0:
             rel = image_rel
             sha = sha256_file(session.path(rel))
+            kept = {}  # the shot's own original is in the record (capture/_run.py)
         else:
-            rel = f"capture/images/{index:04d}-e{_stops_name(stops)}.png"
+            stem = f"{index:04d}-e{_stops_name(stops)}"
+            kept = store_original(session, stem, bracket.originals.get(stops))
+            rel = f"capture/images/{stem}.png"
             data = encode_shot_png(image, metadata)
             write_new_bytes(session.path(rel), data)
             sha = sha256_bytes(data)
@@ -340,6 +348,7 @@ def write_bracket(session, index: int, bracket: Bracket, rig, image_rel: str) ->
             "sha256": sha,
             "exposure_s": metadata.get("exposure_s"),
             "exposure_stops": stops,
+            **kept,
         })  # fmt: skip
     out: dict = {"bracket": entries}
     response = rig_response(rig)
@@ -370,18 +379,48 @@ def encode_shot_png(image: np.ndarray, metadata: dict) -> bytes:
 
 
 def bracket_files(record: dict) -> list[str]:
-    """The files of a shot record besides its ``"image"``: other exposures, the merge."""
-    files = [e["image"] for e in record.get("bracket", ()) if e["image"] != record["image"]]
-    if "hdr" in record:
-        files.append(record["hdr"]["image"])
-    return files
+    """The files of a shot record besides its ``"image"``: other exposures, the merge,
+    the camera's original files (``"original"``, :func:`store_original`)."""
+    return [e["image"] for e in _extra_entries(record)]
+
+
+def _extra_entries(record: dict) -> list[dict]:
+    entries = [e for e in record.get("bracket", ()) if e["image"] != record["image"]]
+    entries += [record["hdr"]] if "hdr" in record else []
+    originals = [record, *record.get("bracket", ())]
+    entries += [r["original"] for r in originals if "original" in r]
+    seen, out = set(), []
+    for entry in entries:  # the locked exposure's original is listed twice
+        if entry["image"] not in seen:
+            seen.add(entry["image"])
+            out.append(entry)
+    return out
+
+
+def take_original(camera) -> tuple[str, bytes] | None:
+    """The camera's own file of the photo just taken, where the driver keeps one
+    (``camera.take_original()``: gphoto2's RAW or JPEG as downloaded), else None."""
+    take = getattr(camera, "take_original", None)
+    return take() if take is not None else None
+
+
+def store_original(session, stem: str, original: tuple[str, bytes] | None) -> dict:
+    """Keep a photo's original file (:func:`take_original`) at
+    ``capture/originals/<stem><suffix>`` (a new file, never over one); the record's
+    ``{"original": {"image", "sha256"}}``, or {} without one. The decoded photo is what
+    the stages read; the original is the capture's archive of what the camera made."""
+    if original is None:
+        return {}
+    suffix, data = original
+    rel = f"capture/originals/{stem}{suffix}"
+    write_new_bytes(session.path(rel), data)
+    return {"original": {"image": rel, "sha256": sha256_bytes(data)}}
 
 
 def verify_bracket(session, record: dict, jsonl: Path) -> None:
-    """Every bracket file of a record present with its recorded hash (at resume)."""
-    entries = [e for e in record.get("bracket", ()) if e["image"] != record["image"]]
-    entries += [record["hdr"]] if "hdr" in record else []
-    for entry in entries:
+    """Every bracket file and original of a record present with its recorded hash (at
+    resume)."""
+    for entry in _extra_entries(record):
         file = session.path(entry["image"])
         if not file.exists() or sha256_file(file) != entry["sha256"]:
             raise CaptureError(

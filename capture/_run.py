@@ -184,15 +184,18 @@ def _take_shots(
             read_deg = {n: math.degrees(devices.axes[n].position()) for n in names}
             if bracket is None:
                 image, metadata = devices.camera.capture()
+                original = _hdr.take_original(devices.camera)
             else:  # every exposure of the bracket; the locked one is the shot's image
                 exposures = _hdr.take_bracket(devices.camera, bracket)
                 image, metadata = exposures.locked
+                original = exposures.originals.get(0.0)
         except RigError as exc:
             raise CapturePaused(
                 f"capture paused at shot {shot.index} ({len(records)} of {total} shots "
                 f"recorded): {exc}. Nothing captured is lost; fix the cause, then continue "
                 f"with: slf-capture {session.root} --rig {rig.source} --resume"
             ) from exc
+        original = _hdr.store_original(session, f"{shot.index:04d}", original)  # RAW, JPEG
         rel = f"capture/images/{shot.index:04d}.png"
         data = _hdr.encode_shot_png(image, metadata)  # 8-bit as before; linear16 tagged
         checked = {} if checks is None else checks.check_shot(shot, image, metadata, data, records)
@@ -207,6 +210,7 @@ def _take_shots(
             "time_utc": _utc(),
             "rig_time_s": round(devices.clock.now() - rig_started, 3),
             **checked,
+            **original,
         }
         if bracket is not None:  # the other exposures and the merge, before the record
             record.update(_hdr.write_bracket(session, shot.index, exposures, rig, rel))
@@ -482,6 +486,7 @@ def run_capture(
                 _hdr.verify_bracket(session, record, session.path(SHOTS))
             kept = {f for r in done.values() for f in [r["image"], *_hdr.bracket_files(r)]}
             _remove_unrecorded(session.path("capture/images"), kept, session)
+            _remove_unrecorded(session.path("capture/originals"), kept, session)
             devices.camera.configure()
             shots = _take_shots(session, rig, devices, plan, done, options, rig_started, progress)
             scans: dict[int, dict] = {}

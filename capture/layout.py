@@ -14,6 +14,7 @@ other stage goes through that reader rather than parsing the file itself.
     capture/shots.jsonl           one record per photo (capture, import-photos)
     capture/scans.jsonl           one record per range scan (capture, import-scans)
     capture/images/NNNN.png       the photos
+    capture/originals/NNNN.*      the camera's own files (RAW, JPEG), where it gives them
     capture/scans/NNN.ply         the range scans
     capture/plan.json             the planned poses and their order
     capture/contact-sheet.png     every photo, small

@@ -23,6 +23,7 @@ import math
 import re
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -400,7 +401,16 @@ class GPhoto2Camera:
         if not self.config.keep_on_card:
             self._call(f"delete {where} from the card", self._camera.file_delete, folder, name)
         facts["file"] = name
+        # The camera's own file (a RAW keeps what the decode drops: the mosaic, the
+        # maker notes): the capture stage archives it (take_original).
+        self._original = (Path(name).suffix.lower() or ".raw", data)
         return image, facts
+
+    def take_original(self) -> tuple[str, bytes] | None:
+        """The last photo's file as the camera delivered it, ``(suffix, bytes)``, once
+        (then None): the capture stage keeps it in ``capture/originals/``."""
+        original, self._original = getattr(self, "_original", None), None
+        return original
 
     def _decode(self, data: bytes, where: str) -> tuple[np.ndarray, dict[str, Any]]:
         is_jpeg = data[:3] == b"\xff\xd8\xff"

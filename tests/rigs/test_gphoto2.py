@@ -4,6 +4,8 @@ or JPEG files from a scene: scripted calls in, values out, no clock."""
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import math
 import os
@@ -15,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import rawpy
 
 import rigs
 from capture import CaptureConfig, CaptureError, CapturePaused, read_jsonl, run_capture
@@ -316,6 +319,16 @@ def test_a_disconnect_pauses_the_capture_and_resume_loses_nothing(tmp_path):
     assert twin_rig.twin.card == {} and twin_rig.twin.open_cameras == 0
     manifest = json.loads((session / "session.json").read_text())
     assert manifest["stages"]["capture"]["status"] == "ok"
+    # Deleted from the card, but kept: every shot's DNG as the camera made it, recorded
+    # with its hash and among the capture's outputs; the same bytes as the reference's.
+    for i, record in after.items():
+        original = record["original"]
+        assert original["image"] == f"capture/originals/{i:04d}.dng"
+        data = (session / original["image"]).read_bytes()
+        assert "sha256:" + hashlib.sha256(data).hexdigest() == original["sha256"]
+        assert original["sha256"] == expected[i]["original"]["sha256"]
+        assert original["image"] in manifest["stages"]["capture"]["outputs"]
+        assert rawpy.imread(io.BytesIO(data)).raw_image.shape[:2] == (120, 160)
 
 
 # -- rig files ---------------------------------------------------------------------------
