@@ -2,10 +2,11 @@
 an ideal camera, and the calibrated response against the simulated one.
 
 The world is ``rigs/sim.toml`` (the gold-paint blob: glossy gold patches) with the
-sensor model on (``[sim.sensor]``), the gloss's roughness raised from 0.25 to 0.55 (at
+sensor model on (``[sim.sensor]``), the gloss's roughness raised from 0.25 to 0.7 (at
 0.25 the highlights' peaks reach 170 times the 98th percentile of the object's radiance,
-beyond any 3-exposure bracket; at 0.55, 8 times) and ``camera.exposure`` raised until
-the highlights clip at the locked exposure (the fraction of the object's pixels at 8-bit
+beyond any 3-exposure bracket; at 0.55, 8 times, which the second world of the table
+shows; at 0.7 they stay within the bracket's 4 x white) and ``camera.exposure`` raised
+until the highlights clip at the locked exposure (the fraction of the object's pixels at 8-bit
 255 in some channel is measured and reported, and the fraction whose exact radiance is
 beyond the bracket's reach). Four captures of the same poses and seed:
 
@@ -40,8 +41,12 @@ import numpy as np
 # The benchmark's size; the test (tests/capture/test_hdr.py) runs a smaller one.
 BENCH = {"width": "320", "height": "240", "fx": "700.0", "fy": "700.0", "cx": "159.5",
          "cy": "119.5", "object_triangles": "8000", "num_shots": "40"}  # fmt: skip
-EXPOSURE = 2.6  # camera.exposure: the locked exposure's highlights clip
-ROUGHNESS = 0.55  # [sim.material]: a gloss whose highlights a 3-exposure bracket spans
+# The world: a gloss whose highlights a 3-exposure bracket 2 stops apart spans (peaks
+# under 4 x white), exposed so that over 2 % of the object's pixels clip.
+EXPOSURE = 2.3  # camera.exposure
+ROUGHNESS = 0.7  # [sim.material]
+# A sharper gloss, whose peaks (8 x the 98th percentile) go beyond the bracket's reach.
+SHARPER = {"roughness": "0.55", "exposure": "2.6"}
 CALIB_SHOTS = 6
 SENSOR = "[sim.sensor]\nexposure_s = 0.01\nfull_well_e = 20000.0\nread_noise_e = 5.0\n"
 ESTIMATE = {"method": "pfa", "geometry": "ground-truth", "base_faces": 200, "levels": 3,
@@ -56,9 +61,11 @@ def _rig_text(size: dict, *, bracket: str = "", sensor: str = SENSOR, shots=None
     values = dict(size)
     if shots is not None:
         values["num_shots"] = str(shots)
-    text = rig_text("sim.toml", **values, roughness=f"{ROUGHNESS}")
+    roughness = values.pop("roughness", f"{ROUGHNESS}")
+    exposure = values.pop("exposure", f"{EXPOSURE}")
+    text = rig_text("sim.toml", **values, roughness=roughness)
     # camera.exposure is not in the shipped file: add it (and the bracket) to [camera].
-    camera = f"exposure = {EXPOSURE}\n" + (f"\n[camera.bracket]\n{bracket}" if bracket else "")
+    camera = f"exposure = {exposure}\n" + (f"\n[camera.bracket]\n{bracket}" if bracket else "")
     text = text.replace("\n[scanner]", f"\n{camera}\n[scanner]", 1)
     return text + "\n" + sensor
 
@@ -253,12 +260,18 @@ def _markdown(result: dict) -> str:
 
 
 def run(out: Path) -> dict:
-    result = measure(out / "work" / "hdr", BENCH)
+    worlds = {
+        f"roughness {ROUGHNESS}, exposure {EXPOSURE}": measure(out / "work" / "hdr", BENCH),
+        f"roughness {SHARPER['roughness']}, exposure {SHARPER['exposure']} (a sharper "
+        "gloss)": measure(out / "work" / "hdr-sharper", {**BENCH, **SHARPER}),
+    }
+    result = next(iter(worlds.values()))
     for name, rows in (("hdr.csv", result["rows"]), ("hdr_response.csv", result["responses"])):
         keys = list(rows[0])
         (out / name).write_text(
             "\n".join([",".join(keys)] + [",".join(str(r[k]) for k in keys) for r in rows]) + "\n"
         )
-    (out / "hdr.md").write_text(_markdown(result))
-    print(_markdown(result))
-    return {"benchmark": "hdr", **result}
+    text = "\n".join(f"### {world}\n\n{_markdown(r)}" for world, r in worlds.items())
+    (out / "hdr.md").write_text(text)
+    print(text)
+    return {"benchmark": "hdr", **result, "sharper": worlds[list(worlds)[1]]}

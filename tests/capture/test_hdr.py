@@ -42,21 +42,18 @@ def measured(tmp_path_factory):
 
 
 def test_bracket_within_half_a_db_of_the_ideal_camera(measured):
-    """Held-out PSNR against the exact radiance, after the tone maps sRGB(x / C) that keep
-    2 (C = 4) and 4 (C = 16) stops above the locked white: the bracket within 0.5 dB of
-    the camera that never clips, one exposure well below both. The plain linear score
-    (peak = white) is dominated by the few pixels above the bracket's reach: it must
-    show the single exposure far worse, the bracket near the ideal (bench_hdr reports it)."""
+    """Held-out PSNR against the exact radiance, in linear light (peak = the locked
+    white) and after the tone maps sRGB(x / C) that keep 2 (C = 4) and 4 (C = 16) stops
+    above white: the bracket within 0.5 dB of the camera that never clips, one exposure
+    well below both (bench_hdr reports the table, and a sharper gloss whose peaks go
+    beyond the bracket's reach)."""
     _, result = measured
     rows = {r["case"]: r for r in result["rows"]}
     assert result["clipped_pct"] >= 2.0  # the locked exposure clips the highlights
-    for key in ("psnr_tone4_db", "psnr_tone16_db"):
+    for key in ("psnr_truth_linear_db", "psnr_tone4_db", "psnr_tone16_db"):
         ideal = rows["ideal"][key]
         assert abs(rows["bracket"][key] - ideal) < 0.5, key
         assert rows["single"][key] < ideal - 1.0, key
-    linear = {name: rows[name]["psnr_truth_linear_db"] for name in rows}
-    assert linear["single"] < linear["ideal"] - 2.0
-    assert linear["bracket"] > linear["ideal"] - 1.0
 
 
 def test_calibrated_response_within_2_percent_of_the_simulated_curve(measured):
