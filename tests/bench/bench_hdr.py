@@ -76,14 +76,6 @@ def capture_case(folder: Path, name: str, size: dict, response: Path | None = No
     from rigs import load_rig
 
     session = folder / name / "session"
-    # Reused while the response it merged with is the same (the simulator is deterministic).
-    stamp = folder / name / "response.sha256"
-    merged_with = sha256_file(response) if response is not None else "none"
-    if (session / "ground_truth" / "cameras.json").is_file() and stamp.is_file():
-        if stamp.read_text() == merged_with:
-            return session
-    shutil.rmtree(folder / name, ignore_errors=True)
-    (folder / name).mkdir(parents=True)
     ref = f'response = "{response}"\n' if response is not None else ""
     if name == "calibration":
         text = _rig_text(size, bracket="count = 5\nstops = 1.0\n", shots=CALIB_SHOTS)
@@ -93,7 +85,16 @@ def capture_case(folder: Path, name: str, size: dict, response: Path | None = No
         text = _rig_text(size, bracket="count = 3\nstops = 2.0\n" + ref)
     else:
         text = _rig_text(size, sensor=SENSOR + "raw = true\nsaturate = false\n")
+    # Reused while the rig file and the response it merged with are the same (the
+    # simulator is deterministic).
+    stamp = folder / name / "response.sha256"
+    merged_with = sha256_file(response) if response is not None else "none"
     rig = folder / name / "rig.toml"
+    if (session / "ground_truth" / "cameras.json").is_file() and stamp.is_file():
+        if stamp.read_text() == merged_with and rig.read_text() == text:
+            return session
+    shutil.rmtree(folder / name, ignore_errors=True)
+    (folder / name).mkdir(parents=True)
     rig.write_text(text)
     run_capture(session, load_rig(rig), CaptureConfig(scans=False))
     stamp.write_text(merged_with)
