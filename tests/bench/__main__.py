@@ -48,6 +48,7 @@ BENCHMARKS = [
     "tests.bench.bench_pipeline",
     "tests.bench.bench_gallery",
     "tests.bench.bench_photos_only",
+    "tests.bench.bench_pycolmap",
     "tests.bench.bench_scaleout",
     "tests.bench.bench_paper_scale",
     "tests.bench.bench_hdr",
