@@ -1,7 +1,7 @@
 """Geometry: range-scan registration, volumetric merge, base mesh, photo-to-mesh poses."""
 
 from ._camera_file import CameraSet, read_cameras
-from ._config import BasemeshConfig, CamerasConfig, MergeConfig, RegisterConfig
+from ._config import BasemeshConfig, CamerasConfig, MergeConfig, PhotoMeshConfig, RegisterConfig
 from ._errors import ReconstructError
 from ._merge import MergeResult, merge_scans, range_surface
 from ._mesh import (
@@ -30,6 +30,7 @@ from ._stages import (
     run_basemesh,
     run_cameras,
     run_merge,
+    run_photo_mesh,
     run_register,
 )
 
@@ -50,6 +51,8 @@ __all__ = [
     "read_subdivision_npz",
     "run_basemesh",
     "run_cameras",
+    "run_photo_mesh",
+    "PhotoMeshConfig",
     "MERGED",
     "REGISTRATION",
     "MergeResult",

@@ -1,7 +1,8 @@
-"""``slf-reconstruct SESSION [register|merge|basemesh|cameras] [flags]``: the geometry
-stages.
+"""``slf-reconstruct SESSION [register|merge|basemesh|cameras|photo-mesh] [flags]``: the
+geometry stages.
 
-With no stage every stage whose inputs the session has runs in order; stages whose
+With no stage every stage whose inputs the session has runs in order (a session of
+photos only: cameras, photo-mesh, basemesh); stages whose
 inputs and settings did not change since their last run are skipped (and say so). The
 flags are the stages' config fields (``reconstruct._config``), each prefixed in the help
 with the stage it belongs to.
@@ -17,8 +18,8 @@ from capture import ProgressPrinter, Session, command
 from capture.layout import SCANS, SHOTS
 from rigs.config import add_flags, from_args
 
-from ._config import BasemeshConfig, CamerasConfig, MergeConfig, RegisterConfig
-from ._stages import run_basemesh, run_cameras, run_merge, run_register
+from ._config import BasemeshConfig, CamerasConfig, MergeConfig, PhotoMeshConfig, RegisterConfig
+from ._stages import run_basemesh, run_cameras, run_merge, run_photo_mesh, run_register
 
 __all__ = ["main", "parser"]
 
@@ -30,6 +31,7 @@ STAGES = {
     "merge": (MergeConfig, run_merge),
     "basemesh": (BasemeshConfig, run_basemesh),
     "cameras": (CamerasConfig, run_cameras),
+    "photo-mesh": (PhotoMeshConfig, run_photo_mesh),
 }
 
 
@@ -38,8 +40,10 @@ def parser() -> argparse.ArgumentParser:
     p = command.make_parser(
         PROG,
         "The geometry stages: register the range scans, merge them, build the base mesh, "
-        "place the photos on it. With no stage every stage whose inputs the session has "
-        "runs in order; a stage whose inputs and settings did not change is skipped.",
+        "place the photos on it; without scans, place the photos, build the geometry from "
+        "them (photo-mesh), then the base mesh. With no stage every stage whose inputs the "
+        "session has runs in order; a stage whose inputs and settings did not change is "
+        "skipped.",
     )
     p.add_argument("session", help="session folder")
     p.add_argument(
@@ -70,6 +74,8 @@ def _reconstruct(args: argparse.Namespace) -> int:
             stages += ["register", "merge", "basemesh"]
         if session.path(SHOTS).exists():
             stages += ["cameras"]
+            if not session.path(SCANS).exists():  # photos only: geometry from the photos
+                stages += ["photo-mesh", "basemesh"]
         if not stages:
             print(f"{PROG}: {session.root}: no scans or photos", file=sys.stderr)
             return command.EXIT_ERROR
@@ -96,6 +102,9 @@ def warnings(stage: str, summary: dict) -> list[str]:
     if stage == "merge" and (summary.get("filled_area_pct") or 0) > 10:
         out.append(f"{summary['filled_area_pct']} % of the surface no scan saw, closed by "
                    "diffusion (a smooth guess there)")  # fmt: skip
+    if stage == "photo-mesh" and (summary.get("filled_area_pct") or 0) > 10:
+        out.append(f"{summary['filled_area_pct']} % of the surface no depth map saw, closed by "
+                   "diffusion inside the visual hull (a smooth guess there)")  # fmt: skip
     if stage == "cameras":
         failed, photos = summary.get("failed") or [], summary.get("photos")
         if failed:

@@ -15,7 +15,7 @@ from rigs.config import check, is_int, is_real, setting
 from ._errors import ReconstructError
 from ._scans import DEFAULT_SMOOTH_CELLS
 
-__all__ = ["BasemeshConfig", "CamerasConfig", "MergeConfig", "RegisterConfig"]
+__all__ = ["BasemeshConfig", "CamerasConfig", "MergeConfig", "PhotoMeshConfig", "RegisterConfig"]
 
 
 @dataclass(frozen=True)
@@ -126,3 +126,48 @@ class CamerasConfig:
     def contours_choice(self) -> bool | None:
         """``contours`` as the stage uses it: True (on), False (off), None (auto)."""
         return {"auto": None, "on": True, "off": False}[self.contours]
+
+
+FLOORS = ("auto", "off")
+
+
+@dataclass(frozen=True)
+class PhotoMeshConfig:
+    """Settings of the ``photo-mesh`` stage (geometry from the photos: silhouettes, a
+    visual hull, plane-sweep depth maps fused by the volumetric merge)."""
+
+    error: ClassVar[type] = ReconstructError
+
+    backdrop_level: int = setting(
+        8, "grey level (0-254) at or below which a pixel is backdrop: the silhouettes' "
+        "threshold (8 works for the simulator's black and Middlebury's near-black backdrop)",
+    )  # fmt: skip
+    photo_voxel_mm: float = setting(0.5, "finest voxel of the hull and of the fusion")
+    hull_levels: int = setting(5, "coarse-to-fine levels of the carving (the coarsest cells "
+                               "span 2^(levels-1) voxels)")  # fmt: skip
+    refine: bool = setting(
+        True, "depth maps by plane sweep fused into the hull (off: the visual hull alone)",
+        aliases=("!--hull-only",),
+    )  # fmt: skip
+    sweep_neighbours: int = setting(4, "photos each depth map is correlated with (nearest "
+                                    "viewing directions)")  # fmt: skip
+    depth_step_mm: float = setting(0.2, "step of the depth hypotheses along each ray")
+    max_depth_mm: float = setting(30.0, "longest stretch of a ray searched behind the hull")
+    min_ncc: float = setting(0.6, "depths correlating worse (best half of the neighbours) "
+                             "are dropped")  # fmt: skip
+    floor: str = setting(
+        "auto", "cut the object at the platform's top (auto: for sessions with a turntable or "
+        "gantry rig file, the rig frame's z = 0; off: no platform)", choices=FLOORS,
+    )  # fmt: skip
+
+    def __post_init__(self) -> None:
+        check(self, is_int(self.backdrop_level, 0, 254), "backdrop_level",
+              "a grey level from 0 to 254")  # fmt: skip
+        for name in ("photo_voxel_mm", "depth_step_mm", "max_depth_mm"):
+            value = getattr(self, name)
+            check(self, is_real(value) and value > 0, name, "a size > 0 in millimetres")
+        check(self, is_int(self.hull_levels, 1, 10), "hull_levels", "an integer from 1 to 10")
+        check(self, is_int(self.sweep_neighbours, 1), "sweep_neighbours", "an integer >= 1")
+        check(self, is_real(self.min_ncc) and -1 <= self.min_ncc <= 1, "min_ncc",
+              "a correlation from -1 to 1")  # fmt: skip
+        check(self, self.floor in FLOORS, "floor", "auto or off")

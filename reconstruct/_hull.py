@@ -155,7 +155,8 @@ def _look_kernel(centres, radius, cam_from_world, k, dist, distances, tolerance_
     silhouette, or the cell lies wholly off the image or behind the camera (this view
     does not carve it); ``signed_m`` (n,) float64: at the finest level, the silhouette's
     signed distance at the centre's projection in metres at its depth (``-inf`` where
-    the centre is not seen).
+    the centre is not seen); ``seen_all``, ``seen_any``: the whole cell, or some part of
+    it, projects into the image.
     """
     n = centres.shape[0]
     h, w = distances.shape
@@ -164,6 +165,8 @@ def _look_kernel(centres, radius, cam_from_world, k, dist, distances, tolerance_
     f = max(fx, fy)
     outside = np.zeros(n, np.bool_)
     inside = np.zeros(n, np.bool_)
+    seen_all = np.zeros(n, np.bool_)
+    seen_any = np.zeros(n, np.bool_)
     signed_m = np.full(n, -np.inf)
     for i in range(n):
         x = centres[i, 0]
@@ -193,8 +196,10 @@ def _look_kernel(centres, radius, cam_from_world, k, dist, distances, tolerance_
         if into <= -r_px and radius > 0:
             inside[i] = True
             continue
+        seen_any[i] = True
         if into < r_px or into < 0:
             continue
+        seen_all[i] = True
         uc = min(max(u, 0.0), w - 1.0)
         vc = min(max(v, 0.0), h - 1.0)
         u0 = min(int(uc), w - 2)
@@ -211,7 +216,7 @@ def _look_kernel(centres, radius, cam_from_world, k, dist, distances, tolerance_
             inside[i] = True
         if finest:
             signed_m[i] = sd * z / f
-    return outside, inside, signed_m
+    return outside, inside, seen_all, seen_any, signed_m
 
 
 @dataclass(frozen=True)
@@ -285,6 +290,7 @@ def carve_visual_hull(
     voxel_m: float,
     levels: int = 3,
     tolerance_px: float = 0.0,
+    min_views: int = 0,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> Hull:
     """Carve the visual hull of silhouettes inside a box, coarse to fine.
@@ -308,6 +314,10 @@ def carve_visual_hull(
         Refinement levels: the coarsest cells span ``2 ** (levels - 1)`` finest voxels.
     tolerance_px : float
         A voxel projecting this close outside a silhouette is kept (pose errors).
+    min_views : int
+        A voxel whose centre projects into fewer photos than this is carved too (what
+        no camera frames is otherwise kept; a box larger than the photos' fields of
+        view needs it).
     progress : callable(done, total, message), optional
 
     Returns
@@ -349,12 +359,21 @@ def carve_visual_hull(
         carved = np.zeros(len(cells), bool)
         whole = np.ones(len(cells), bool)
         signed = np.full(len(cells), -np.inf)
+        count_all = np.zeros(len(cells), np.int64)
+        count_any = np.zeros(len(cells), np.int64)
         for view in views:
-            outside, inside, s = view.look(centres, radius, tolerance_px)
+            outside, inside, seen_all, seen_any, s = view.look(centres, radius, tolerance_px)
             carved |= outside
             whole &= inside
+            count_all += seen_all
+            count_any += seen_any
             if finest:
                 signed = np.maximum(signed, s)
+        if min_views > 0:
+            # Seen by too few photos however the cell's parts fall: carved; perhaps too
+            # few for some part: not kept whole.
+            carved |= count_any < min_views
+            whole &= count_all >= min_views
         if finest:
             keep = ~carved
             occupied[tuple(cells[keep].T)] = True

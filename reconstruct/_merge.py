@@ -283,6 +283,7 @@ def merge_scans(
     voxel_m: float | None = None,
     truncation_voxels: float = 4.0,
     fill_holes: bool = True,
+    clip: Callable[[np.ndarray], np.ndarray] | None = None,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> MergeResult:
     """Merge registered range grids into one mesh (world frame).
@@ -299,6 +300,10 @@ def merge_scans(
         Fill what no scan saw by volumetric diffusion (:func:`fill_unobserved`): the
         surface comes out closed. Otherwise unobserved cubes are left out and the
         surface has holes there.
+    clip : callable, optional
+        ``clip(points_world (n, 3)) -> (n,)``: a lower bound on the signed distance at
+        voxel centres (metres, positive outside), applied after the fill: the surface
+        stays inside the region where it is negative (the photo geometry's visual hull).
 
     Raises
     ------
@@ -391,6 +396,8 @@ def merge_scans(
         # clean-up closes the small ones), and no surface appears between an observed
         # voxel behind the surface and an unobserved one (filled with +trunc).
         mask = cube_mask(observed)
+    if clip is not None:
+        _apply_clip(sdf, lo, voxel, clip)
     try:
         verts, faces, _, _ = marching_cubes(sdf, level=0.0, mask=mask)
     except (ValueError, RuntimeError) as exc:
@@ -418,6 +425,17 @@ def merge_scans(
     if fill_holes:
         vertices = _smooth_unseen(vertices, faces, ~seen)
     return MergeResult(vertices, faces, voxel, int(observed.sum()), filled)
+
+
+def _apply_clip(sdf: np.ndarray, lo: np.ndarray, voxel: float, clip) -> None:
+    """``sdf`` (X, Y, Z) raised in place to ``clip`` at its voxel centres, a slab of x at a
+    time (the centres of a whole grid would take 24 bytes a voxel)."""
+    _, ny, nz = sdf.shape
+    j, k = np.meshgrid(np.arange(ny), np.arange(nz), indexing="ij")
+    for i in range(sdf.shape[0]):
+        centres = lo + np.stack([np.full(j.size, i), j.ravel(), k.ravel()], 1) * voxel
+        bound = np.asarray(clip(centres), np.float64).reshape(ny, nz)
+        sdf[i] = np.maximum(sdf[i], np.minimum(bound, np.float32(3e38)))
 
 
 def _smooth_unseen(

@@ -1,4 +1,5 @@
-"""The geometry stages: ``register``, ``merge`` and ``basemesh`` (``cameras`` follows)."""
+"""The geometry stages: ``register``, ``merge`` and ``basemesh`` (``cameras`` follows;
+``photo-mesh`` is the geometry of a session without scans)."""
 
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ from capture.layout import (
 )
 from rigs import ImageError, encode_ply, read_image
 
-from ._config import BasemeshConfig, CamerasConfig, MergeConfig, RegisterConfig
+from ._config import BasemeshConfig, CamerasConfig, MergeConfig, PhotoMeshConfig, RegisterConfig
 from ._errors import ReconstructError
 from ._merge import merge_scans
 from ._mesh import base_mesh_quality, build_base_mesh, clean_mesh, encode_subdivision_npz
@@ -40,7 +41,13 @@ from ._register import RegistrationOptions, register_scans
 from ._scans import load_scans, smooth_ranges
 from ._solve import solve_cameras, weak_turns
 
-__all__ = ["BASE", "MERGED", "REGISTRATION", "SUBDIV", "run_basemesh", "run_merge", "run_register"]
+__all__ = [
+    "BASE", "HULL", "MERGED", "REGISTRATION", "SUBDIV", "run_basemesh", "run_merge",
+    "run_photo_mesh", "run_register",
+]  # fmt: skip
+
+# The photo-mesh stage's visual hull, beside the merged mesh it refines.
+HULL = "reconstruct/hull.ply"
 
 # A photo is captured data: it is restored, never rewritten by a stage.
 _RESTORE = "restore it from a backup (the shot's sha256 is in capture/shots.jsonl)"
@@ -153,6 +160,7 @@ def run_merge(
             f"{session.path(REGISTRATION)}: not registered yet ({_hint(session, REGISTRATION)})"
         )
     inputs = _scan_inputs(session) + [REGISTRATION]
+    _refuse_foreign_merged(session, "merge", force)
     config = {"voxel_m": voxel_m, "smooth_cells": int(smooth_cells), "fill_holes": bool(fill_holes)}
 
     def body() -> StageOutput:
@@ -696,3 +704,117 @@ def run_cameras(
         return StageOutput(outputs=[CAMERAS], summary=summary)
 
     return run_stage(session, "cameras", settings, inputs, body, force=force, code_version=_code())
+
+
+def _photo_mesh_floor(session: Session, floor: str) -> bool:
+    """Whether the photo-mesh cuts at a platform: ``auto`` for a rig file of a turntable
+    or gantry (its rig frame's z = 0 is the platform's top)."""
+    if floor == "off" or not session.path("rig.toml").exists():
+        return False
+    from rigs import load_rig
+
+    return load_rig(session.path("rig.toml")).rig.kind in ("turntable", "gantry")
+
+
+def _refuse_foreign_merged(session: Session, stage: str, force: bool) -> None:
+    """``merge`` and ``photo-mesh`` both write ``reconstruct/merged.ply``: neither
+    replaces the other's without ``--force``."""
+    writer = session.writer_of(MERGED)
+    if writer is not None and writer != stage and not force:
+        raise ReconstructError(
+            f"{session.path(MERGED)}: written by the {writer} stage; {stage} would replace it "
+            f"(rerun with --force to replace it, or run {writer} again to keep its geometry)"
+        )
+
+
+def run_photo_mesh(
+    session: Session,
+    config: PhotoMeshConfig | None = None,
+    *,
+    force: bool = False,
+    progress: Progress | None = None,
+) -> StageResult:
+    """Geometry from the placed photos (``reconstruct._photo_mesh``); writes
+    ``reconstruct/merged.ply`` (so basemesh, estimate and render run unchanged) and
+    ``reconstruct/hull.ply``.
+
+    Silhouettes over ``backdrop_level``, a visual hull carved coarse to fine
+    (``hull_levels``, ``photo_voxel_mm``), then unless ``refine`` is off plane-sweep
+    depth maps (``sweep_neighbours``, ``depth_step_mm``, ``max_depth_mm``, ``min_ncc``)
+    fused by the scans' volumetric merge inside the hull. ``floor``: cut at the
+    platform's top. Refuses to replace a ``merged.ply`` the ``merge`` stage wrote
+    unless ``force``.
+    """
+    import cv2
+
+    from ._camera_file import read_cameras
+    from ._photo_mesh import PhotoMeshOptions, photo_mesh
+
+    config = PhotoMeshConfig() if config is None else config
+    if not session.path(CAMERAS).exists():
+        raise ReconstructError(
+            f"{session.path(CAMERAS)}: no cameras yet (run slf-reconstruct SESSION cameras "
+            "first: photo-mesh needs the photos placed)"
+        )
+    _refuse_foreign_merged(session, "photo-mesh", force)
+    cameras, images, _, world_from_rig = read_cameras(session)
+    if len(cameras) < 3:
+        raise ReconstructError(
+            f"{session.path(CAMERAS)}: {len(cameras)} placed photos, photo-mesh needs at "
+            "least 3 (see the cameras stage's failures there)"
+        )
+    floor = _photo_mesh_floor(session, config.floor)
+    settings = {**config.__dict__, "floor_used": floor}
+    inputs = [CAMERAS] + list(images)
+
+    def body() -> StageOutput:
+        started = time.perf_counter()
+        intrinsics = cameras[0][0]
+        # The platform's top is the rig frame's z = 0: work there, and come back.
+        rig = np.eye(4) if world_from_rig is None else np.asarray(world_from_rig, float)
+        rig_from_cam = np.array([np.linalg.inv(rig) @ T for _, T in cameras])
+        grey = []
+        for rel in images:
+            try:
+                image = read_image(session.path(rel), cv2.IMREAD_GRAYSCALE)
+            except ImageError as exc:
+                raise ReconstructError(f"{exc}; {_RESTORE}") from None
+            grey.append(image)
+        options = PhotoMeshOptions(
+            background_level=config.backdrop_level, voxel_m=config.photo_voxel_mm / 1000,
+            hull_levels=config.hull_levels, floor_z=0.0 if floor else None,
+            refine=config.refine, neighbours=config.sweep_neighbours,
+            depth_step_m=config.depth_step_mm / 1000, max_depth_m=config.max_depth_mm / 1000,
+            min_ncc=config.min_ncc,
+        )  # fmt: skip
+        result = photo_mesh(np.array(grey), images, intrinsics, rig_from_cam, options, progress)
+        from rigs import transform_points
+
+        vertices = transform_points(rig, result.vertices)
+        hull_vertices = transform_points(rig, result.hull_vertices)
+        atomic_write_files([
+            (session.path(MERGED), encode_ply(
+                vertices, faces=result.faces,
+                comment="photo-mesh surface (geometry from photos), world frame, metres")),
+            (session.path(HULL), encode_ply(
+                hull_vertices, faces=result.hull_faces,
+                comment="visual hull of the photos' silhouettes, world frame, metres")),
+        ])  # fmt: skip
+        summary = {
+            "geometry_source": "photos" if config.refine else "photos (visual hull only)",
+            "photos": len(images),
+            "floor": floor,
+            "hull_voxels": result.hull.num_occupied,
+            "hull_faces": int(len(result.hull_faces)),
+            "depth_samples": result.depth_samples,
+            "filled_area_pct": round(100 * result.filled_fraction, 2),
+            "vertices": int(len(vertices)),
+            "faces": int(len(result.faces)),
+            **result.timings,
+            "seconds": round(time.perf_counter() - started, 1),
+        }
+        return StageOutput(outputs=[MERGED, HULL], summary=summary)
+
+    return run_stage(
+        session, "photo-mesh", settings, inputs, body, force=force, code_version=_code()
+    )
