@@ -348,6 +348,14 @@ def _depth_map(r, images, mask, rays, scene, intrinsics, world_from_cam, others,
     margin = coarse + 0.001
     start = t_near[pick] - margin
     stop = np.minimum(t_far[pick], t_near[pick] + options.max_depth_m) + margin
+    if options.floor_z is not None:
+        # The platform is searched too, up to its top: a pixel that sees it finds its
+        # best match there (and is dropped below), not a false one in the hull above it
+        # (a checkerboard matches itself a period off).
+        dz = rays_world[pick, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_floor = np.where(dz < 0, (options.floor_z - T[2, 3]) / dz, np.inf)
+        stop = np.where(np.isfinite(t_floor), np.maximum(stop, t_floor + margin), stop)
     # Work on the picked pixels' bounding box (the object fills a part of the frame).
     pv, pu = np.divmod(pick, w)
     half = options.window_px
