@@ -97,8 +97,9 @@ def render_run(name: str) -> str:
 _MAKES = {
     SHOTS: ("capture the photos with slf-capture SESSION --rig FILE, or import them with "
             "slf-capture SESSION import-photos", ()),
-    SCANS: ("the session has no range scans, which the mesh is made from: import them with "
-            "slf-capture SESSION import-scans; geometry from photos alone is not built yet", ()),
+    SCANS: ("the session has no range scans: import them with slf-capture SESSION "
+            "import-scans, or make the mesh from the photos with slf-reconstruct SESSION "
+            "photo-mesh", ()),
     REGISTRATION: ("run slf-reconstruct SESSION, whose register stage writes it", (SCANS,)),
     MERGED: ("run slf-reconstruct SESSION, whose merge stage writes it", (REGISTRATION,)),
     BASE: ("run slf-reconstruct SESSION, whose basemesh stage writes it", (MERGED,)),
@@ -121,8 +122,12 @@ def missing_hint(exists, rel: str) -> str:
     """
     if rel.startswith("ground_truth/"):
         return "a simulated session's ground_truth/ is written by slf-capture"
+    makes = dict(_MAKES)
+    if exists(SHOTS) and not exists(SCANS):  # photos only: the mesh from the photos
+        makes[MERGED] = ("run slf-reconstruct SESSION, whose photo-mesh stage makes the "
+                         "mesh from the photos (no range scans here)", (CAMERAS,))  # fmt: skip
     while True:
-        step, needs = _MAKES.get(rel, (f"no stage writes {rel}", ()))
+        step, needs = makes.get(rel, (f"no stage writes {rel}", ()))
         missing = [n for n in needs if not exists(n)]
         if not missing:
             return step

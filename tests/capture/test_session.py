@@ -661,9 +661,12 @@ def test_a_missing_input_is_hinted_by_the_first_missing_link_of_its_chain():
     def holding(*rels):
         return lambda rel: rel in rels
 
-    # A photos-only session: a merge or a mesh is told to import scans, not to register.
-    for rel in (MERGED, REGISTRATION, SUBDIV):
-        assert "import-scans" in missing_hint(holding(SHOTS), rel), rel
+    # A photos-only session: a mesh is made from the photos (its cameras first); a
+    # registration is told to import scans, not to register.
+    for rel in (MERGED, SUBDIV):
+        assert "whose cameras stage" in missing_hint(holding(SHOTS), rel), rel
+        assert "photo-mesh stage" in missing_hint(holding(SHOTS, CAMERAS), rel), rel
+    assert "import-scans" in missing_hint(holding(SHOTS), REGISTRATION)
     assert "whose register stage" in missing_hint(holding(SHOTS, SCANS), SUBDIV)
     assert "whose merge stage" in missing_hint(holding(SCANS, REGISTRATION), SUBDIV)
     assert "whose cameras stage" in missing_hint(holding(SHOTS), CAMERAS)

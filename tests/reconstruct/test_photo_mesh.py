@@ -1,0 +1,91 @@
+"""Geometry from the photos alone: the visual hull of a simulated turntable session
+without a scanner, against the true surface in millimetres, and the chain after it
+(basemesh, estimate) running unchanged on it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from estimate._cli import main as estimate_main
+from reconstruct._cli import main as reconstruct_main
+from rigs import read_mesh
+
+
+def _distances_mm(a, b, n=40000, seed=0) -> np.ndarray:
+    """Distances (mm) from ``n`` area samples of mesh ``a`` to mesh ``b``."""
+    legacy = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(a[0]), o3d.utility.Vector3iVector(a[1])
+    )
+    o3d.utility.random.seed(seed)
+    points = np.asarray(legacy.sample_points_uniformly(n).points, np.float32)
+    scene = o3d.t.geometry.RaycastingScene()
+    other = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(b[0]), o3d.utility.Vector3iVector(b[1])
+    )
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(other))
+    return scene.compute_distance(o3d.core.Tensor(points)).numpy() * 1000.0
+
+
+@pytest.fixture(scope="module")
+def photos_only(sim_capture, tmp_path_factory):
+    """A turntable session of 48 photos (3 rings of 16), no scans and no platform (its
+    disc, brighter than the backdrop, would stand in every outline), with the true poses
+    as its cameras: the stage is judged on its own, not on the poses."""
+    folder = tmp_path_factory.mktemp("photo-mesh")
+    session = sim_capture(folder / "s", shots=None, rig="sim-turntable.toml",
+                          platform="false", shots_per_ring="16")  # fmt: skip
+    session.path("reconstruct").mkdir(exist_ok=True)
+    shutil.copyfile(
+        session.path("ground_truth/cameras.json"), session.path("reconstruct/cameras.json")
+    )
+    return session
+
+
+def test_the_visual_hull_lies_on_the_true_surface(photos_only, capsys):
+    session = photos_only
+    assert reconstruct_main([str(session.root), "photo-mesh"]) == 0
+    out = capsys.readouterr().out
+    assert "photo-mesh: geometry_source photos (visual hull only)" in out, out
+    photo = read_mesh(session.path("reconstruct/merged.ply"))
+    truth = read_mesh(session.path("ground_truth/mesh.ply"))
+    there, back = _distances_mm(photo, truth), _distances_mm(truth, photo)
+    # Measured at 160 x 120 (a pixel is about 1.1 mm on the torus): 1.5 / 2.9 mm both
+    # ways; at 640 x 480, 0.19 / 0.74 (docs/reconstruct.md).
+    for d in (there, back):
+        assert np.median(d) < 2.0 and np.percentile(d, 90) < 4.0, (
+            np.median(d),
+            np.percentile(d, 90),
+        )
+    record = json.loads(session.path("session.json").read_text())["stages"]["photo-mesh"]
+    assert record["status"] == "ok" and "reconstruct/merged.ply" in record["outputs"]
+
+
+def test_basemesh_and_the_estimate_run_on_the_photo_geometry(photos_only, capsys):
+    session = photos_only
+    if not session.path("reconstruct/merged.ply").exists():
+        assert reconstruct_main([str(session.root), "photo-mesh"]) == 0
+    mesh = ["--base-faces", "200", "--levels", "2"]
+    assert reconstruct_main([str(session.root), "basemesh", *mesh]) == 0
+    common = ["--method", "pfa", "--spacing-px", "3", "--holdout", "6"]
+    assert estimate_main([str(session.root), *common]) == 0
+    assert estimate_main([str(session.root), *common, *mesh, "--geometry", "ground-truth"]) == 0
+    reports = {
+        path.parent.name.endswith("-gt"): json.loads(path.read_text())
+        for path in session.path("estimate").glob("pfa-*/report.json")
+    }
+    photo, truth = reports[False], reports[True]
+    # The hull covers the object's outline in the held-out photos (it is carved from them).
+    assert photo["coverage_pct"] >= 97.0, photo["coverage_pct"]
+    # Held-out union PSNR against the same field on the true geometry. Measured at
+    # 160 x 120, where the hull is 1.5 mm (1.4 px) off and the texture lands beside its
+    # place: 19.6 dB against 28.2, a gap of 8.6 dB (the issue asks 1.5 at full size).
+    gap = truth["psnr_union_db"] - photo["psnr_union_db"]
+    assert photo["psnr_union_db"] > 18.0 and gap < 10.0, (photo["psnr_union_db"], gap)
+    # A merge over the photo mesh is refused: merged.ply is the photo-mesh stage's.
+    capsys.readouterr()
+    assert reconstruct_main([str(session.root), "merge"]) == 1
