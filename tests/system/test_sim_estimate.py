@@ -157,8 +157,8 @@ def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path, capsys)
         r"slf-reconstruct SESSION, whose cameras stage writes it\)",
     ):
         run_estimate(session, EstimateConfig(method="pfa"))
-    # Photos only (this session has no scans): the hint is the scans, not another round
-    # of slf-reconstruct, which cannot make a mesh from photos.
+    # Photos only (this session has no scans): the hint is the stage that makes the mesh
+    # from the photos, not the scans' registration.
     copy = Session.open(tmp_path / "photos-only", create=True)
     for rel in ("capture", "rig.toml", "session.json"):
         src = session.path(rel)
@@ -169,8 +169,8 @@ def test_bad_arguments_and_missing_geometry_are_named(session, tmp_path, capsys)
     )
     with pytest.raises(
         EstimateError,
-        match=r"subdiv.npz: not found \(the session has no range scans, which the mesh is "
-        r"made from: import them with",
+        match=r"subdiv.npz: not found \(run slf-reconstruct SESSION, whose photo-mesh stage "
+        r"makes the mesh from the photos",
     ):
         run_estimate(copy, EstimateConfig(method="pfa"))
     assert estimate_main([str(session.root), "--spacing-px", "0"]) == 2
