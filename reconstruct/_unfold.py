@@ -225,7 +225,9 @@ def _boundary_loop(faces: list[list[int]]) -> list[int] | None:
             return None  # a pinched boundary
         following[a] = b
     loop = [edges[0][0]]
-    while following[loop[-1]] != loop[0]:
+    while following.get(loop[-1]) != loop[0]:
+        if loop[-1] not in following:
+            return None  # an open chain: faces of opposite orientations meet here
         loop.append(following[loop[-1]])
         if len(loop) > len(edges):
             return None

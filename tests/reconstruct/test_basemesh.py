@@ -198,3 +198,17 @@ def test_a_corner_of_k0_poked_through_its_neighbours_is_moved_back(sphere):
     assert report["folded_before"] >= 2 and report["folded_after"] == 0
     assert report["moves"] >= 1
     assert abs(np.linalg.norm(mended_v[0]) - RADIUS_M) < 1e-4
+
+
+def test_a_boundary_that_does_not_close_is_no_disc():
+    from reconstruct._unfold import _boundary_loop
+
+    # Faces with a repeated vertex among them (decimating the visual hull of the real
+    # templeRing left such a region): their boundary edges do not chain into a loop,
+    # which raised a KeyError before.
+    assert _boundary_loop([[4, 5, 4], [3, 4, 5], [3, 2, 4], [4, 5, 5]]) is None
+    assert _boundary_loop([[0, 1, 2], [1, 2, 3]]) is None  # opposite orientations
+    # The same pair consistently oriented is a disc: its loop 0 -> 1 -> 3 -> 2.
+    loop = _boundary_loop([[0, 1, 2], [2, 1, 3]])
+    start = loop.index(0)
+    assert loop[start:] + loop[:start] == [0, 1, 3, 2]
