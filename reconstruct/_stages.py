@@ -792,11 +792,13 @@ def run_photo_mesh(
         result = photo_mesh(np.array(grey), images, intrinsics, rig_from_cam, options, progress)
         from rigs import transform_points
 
-        vertices = transform_points(rig, result.vertices)
+        # As the scans' merge: the largest piece (carving leaves floaters where few
+        # photos frame the box: 1,800 pieces on templeRing), small holes closed.
+        vertices, faces, cleaned = clean_mesh(transform_points(rig, result.vertices), result.faces)
         hull_vertices = transform_points(rig, result.hull_vertices)
         atomic_write_files([
             (session.path(MERGED), encode_ply(
-                vertices, faces=result.faces,
+                vertices, faces=faces,
                 comment="photo-mesh surface (geometry from photos), world frame, metres")),
             (session.path(HULL), encode_ply(
                 hull_vertices, faces=result.hull_faces,
@@ -811,7 +813,8 @@ def run_photo_mesh(
             "depth_samples": result.depth_samples,
             "filled_area_pct": round(100 * result.filled_fraction, 2),
             "vertices": int(len(vertices)),
-            "faces": int(len(result.faces)),
+            "faces": int(len(faces)),
+            "pieces_dropped": cleaned.get("components_removed"),
             **result.timings,
             "seconds": round(time.perf_counter() - started, 1),
         }
