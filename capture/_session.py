@@ -426,6 +426,13 @@ class Session:
         """Latest record of stage `name` (whatever its status), or None if it never ran."""
         return self.manifest()["stages"].get(name)
 
+    def missing_hint(self, rel: str) -> str:
+        """The one step to take when ``rel`` is missing (``capture.layout.missing_hint``
+        over what this session holds)."""
+        from .layout import missing_hint
+
+        return missing_hint(lambda r: self.path(r).exists(), rel)
+
     def writer_of(self, rel: str) -> str | None:
         """The finished stage whose recorded outputs include ``rel``, or None."""
         for name, record in self.manifest()["stages"].items():

@@ -677,13 +677,6 @@ def _gather_data(
     return cached, executor, ctx_ref, cache_state, t0
 
 
-def _missing_hint(session: Session, rel: str) -> str:
-    """The one step that makes the missing input ``rel``, from what the session has."""
-    from capture.layout import missing_hint
-
-    return missing_hint(lambda r: session.path(r).exists(), rel)
-
-
 def recorded_settings(config: EstimateConfig) -> dict:
     """The settings a run records (manifest, ``report.json``, the field's file) and is
     named by (:func:`run_name`): the method's resolved defaults, and the optional ones
@@ -950,7 +943,7 @@ def run_estimate(
         cameras_rel = CAMERAS
     for rel in inputs:
         if not session.path(rel).exists():
-            raise EstimateError(f"{session.path(rel)}: not found ({_missing_hint(session, rel)})")
+            raise EstimateError(f"{session.path(rel)}: not found ({session.missing_hint(rel)})")
     cameras, images, shot_indices, _ = read_cameras(session, cameras_rel)
     images = linear_images(session, images)  # a bracketed shot's HDR merge where it has one
     inputs += sorted(set(images))

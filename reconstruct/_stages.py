@@ -30,7 +30,6 @@ from capture.layout import (
     SCANS,
     SHOTS,
     SUBDIV,
-    missing_hint,
 )
 from rigs import ImageError, encode_ply
 
@@ -57,17 +56,15 @@ _RESTORE = "restore it from a backup (the shot's sha256 is in capture/shots.json
 Progress = Callable[[int, int, str], None]
 
 
-def _hint(session: Session, rel: str) -> str:
-    return missing_hint(lambda r: session.path(r).exists(), rel)
-
-
 def _code() -> str:
     return _code_version("rigs", "capture", "reconstruct")
 
 
 def _scan_inputs(session: Session) -> list[str]:
     if not session.path(SCANS).exists():
-        raise ReconstructError(f"{session.path(SCANS)}: no range scans ({_hint(session, SCANS)})")
+        raise ReconstructError(
+            f"{session.path(SCANS)}: no range scans ({session.missing_hint(SCANS)})"
+        )
     records = read_records(session, SCANS, ReconstructError)
     return [SCANS] + [r["file"] for r in records]
 
@@ -158,7 +155,8 @@ def run_merge(
     voxel_m, smooth_cells, fill_holes = config.voxel_m, config.smooth_cells, config.fill_holes
     if not session.path(REGISTRATION).exists():
         raise ReconstructError(
-            f"{session.path(REGISTRATION)}: not registered yet ({_hint(session, REGISTRATION)})"
+            f"{session.path(REGISTRATION)}: not registered yet "
+            f"({session.missing_hint(REGISTRATION)})"
         )
     inputs = _scan_inputs(session) + [REGISTRATION]
     _refuse_foreign_merged(session, "merge", force)
@@ -279,7 +277,7 @@ def run_basemesh(
 
     if not session.path(MERGED).exists():
         raise ReconstructError(
-            f"{session.path(MERGED)}: no merged mesh yet ({_hint(session, MERGED)})"
+            f"{session.path(MERGED)}: no merged mesh yet ({session.missing_hint(MERGED)})"
         )
     config = {"base_faces": int(base_faces), "levels": int(levels)}
 

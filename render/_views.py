@@ -156,11 +156,11 @@ def find_slf(session: Session, run: str | None) -> tuple[str, Path]:
 
 def _estimate_hint(session: Session) -> str:
     """Run the estimate, or first the step that makes what the estimate needs."""
-    from capture.layout import CAMERAS, SUBDIV, missing_hint
+    from capture.layout import CAMERAS, SUBDIV
 
     for rel in (SUBDIV, CAMERAS):
         if not session.path(rel).exists():
-            return missing_hint(lambda r: session.path(r).exists(), rel)
+            return session.missing_hint(rel)
     return "run slf-estimate SESSION first"
 
 

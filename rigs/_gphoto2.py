@@ -153,6 +153,7 @@ class GPhoto2Camera:
         self.height = height
         self._gp = gp_module
         self._camera = None
+        self._original: tuple[str, bytes] | None = None  # the last photo's own file
         self._where = f"port {config.port}" if config.port else "first camera found"
         self._widgets: dict[str, str] = {}
         self._locked_shutter: str | None = None
@@ -409,7 +410,7 @@ class GPhoto2Camera:
     def take_original(self) -> tuple[str, bytes] | None:
         """The last photo's file as the camera delivered it, ``(suffix, bytes)``, once
         (then None): the capture stage keeps it in ``capture/originals/``."""
-        original, self._original = getattr(self, "_original", None), None
+        original, self._original = self._original, None
         return original
 
     def _decode(self, data: bytes, where: str) -> tuple[np.ndarray, dict[str, Any]]:
