@@ -11,6 +11,7 @@ from ._mesh import (
     read_subdivision_npz,
     vertex_normals,
 )
+from ._photo_mesh import silhouette
 from ._register import PreparedScan, RegistrationOptions, ScanPose, prepare_scan, register_scans
 from ._scans import (
     DEFAULT_SMOOTH_CELLS,
@@ -50,6 +51,7 @@ __all__ = [
     "build_base_mesh",
     "read_subdivision_npz",
     "run_basemesh",
+    "silhouette",
     "run_cameras",
     "run_photo_mesh",
     "PhotoMeshConfig",

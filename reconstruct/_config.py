@@ -80,9 +80,11 @@ class CamerasConfig:
     error: ClassVar[type] = ReconstructError
 
     mode: str | None = setting(
-        None, "pose model: rig (one rig pose, per-shot axis readings) or free (a pose per "
-        "photo); default rig when every photo has axis readings and the session a rig file",
-        choices=("rig", "free"),
+        None, "pose model: rig (one rig pose, per-shot axis readings), free (a pose per "
+        "photo), or priors (the shots' prior poses as they are, nothing refined: a data "
+        "set's published calibration); default rig when every photo has axis readings and "
+        "the session a rig file",
+        choices=("rig", "free", "priors"),
     )  # fmt: skip
     mesh: str | None = setting(
         None, "mesh to register to, session-relative or absolute (default reconstruct/merged.ply)"
@@ -113,7 +115,8 @@ class CamerasConfig:
     )  # fmt: skip
 
     def __post_init__(self) -> None:
-        check(self, self.mode in (None, "rig", "free"), "mode", "'rig', 'free' or None")
+        check(self, self.mode in (None, "rig", "free", "priors"), "mode",
+              "'rig', 'free', 'priors' or None")  # fmt: skip
         check(self, is_int(self.max_features, 1), "max_features", "an integer >= 1")
         check(self, is_int(self.neighbours, 1), "neighbours", "an integer >= 1")
         check(self, self.contours in CONTOURS, "contours", "one of auto, on, off")
@@ -143,6 +146,23 @@ class PhotoMeshConfig:
         "threshold (8 works for the simulator's black and Middlebury's near-black backdrop)",
     )  # fmt: skip
     photo_voxel_mm: float = setting(0.5, "finest voxel of the hull and of the fusion")
+    hull_tolerance_px: float = setting(
+        0.5, "a voxel projecting this close outside a silhouette is kept (the poses' and "
+        "the outlines' error, pixels)",
+    )  # fmt: skip
+    hull_misses: int = setting(
+        0, "photos that may see a voxel off their silhouette before it is carved: a real "
+        "object's shadows darker than the backdrop level carve it away otherwise (0: the "
+        "strict visual hull, for a backdrop no part of the object matches)",
+    )  # fmt: skip
+    silhouette_holes_pct: float = setting(
+        1.0, "backdrop-dark holes inside a silhouette smaller than this percentage of its "
+        "area are filled (shadows and dark spots on the object; 0: none)",
+    )  # fmt: skip
+    silhouette_median_px: int = setting(
+        5, "median filter over each silhouette, pixels (odd; 0: none): takes the ragged "
+        "edge of a real photo's outline",
+    )  # fmt: skip
     hull_levels: int = setting(5, "coarse-to-fine levels of the carving (the coarsest cells "
                                "span 2^(levels-1) voxels)")  # fmt: skip
     refine: bool = setting(
@@ -168,6 +188,14 @@ class PhotoMeshConfig:
             value = getattr(self, name)
             check(self, is_real(value) and value > 0, name, "a size > 0 in millimetres")
         check(self, is_int(self.hull_levels, 1, 10), "hull_levels", "an integer from 1 to 10")
+        check(self, is_real(self.silhouette_holes_pct) and 0 <= self.silhouette_holes_pct
+              <= 100, "silhouette_holes_pct", "a percentage from 0 to 100")  # fmt: skip
+        check(self, is_int(self.hull_misses, 0), "hull_misses", "an integer >= 0")
+        check(self, is_real(self.hull_tolerance_px) and self.hull_tolerance_px >= 0,
+              "hull_tolerance_px", "a distance >= 0 in pixels")  # fmt: skip
+        median = self.silhouette_median_px
+        check(self, is_int(median, 0, 31) and (median == 0 or median % 2 == 1),
+              "silhouette_median_px", "0 or an odd number of pixels up to 31")  # fmt: skip
         check(self, is_int(self.sweep_neighbours, 1), "sweep_neighbours", "an integer >= 1")
         check(self, is_real(self.min_ncc) and -1 <= self.min_ncc <= 1, "min_ncc",
               "a correlation from -1 to 1")  # fmt: skip

@@ -28,13 +28,16 @@ from rigs import CameraIntrinsics
 
 from ._errors import ReconstructError
 
-__all__ = ["Hull", "carve_visual_hull", "silhouette_distances"]
+__all__ = ["Hull", "carve_visual_hull", "silhouette_distances", "tidy_field"]
 
 # The footprint of a cell in a photo is bounded by a circle of the cell's projected
 # half-diagonal; lens distortion and the bilinear distances' error stretch it by less
 # than this factor and margin (pixels), so a cell is never carved or kept whole wrongly.
 _FOOTPRINT_FACTOR = 1.25
 _FOOTPRINT_MARGIN_PX = 1.0
+# The Gaussian that takes a carved surface's voxel-sized handles (tidy_field): 0.7 and 1
+# voxel left the same few on templeRing.
+_SMOOTH_VOXELS = 0.7
 
 
 @dataclass(frozen=True)
@@ -93,8 +96,15 @@ class Hull:
         out[tuple(self.band_ijk.T)] = np.clip(self.band_sdf, -far, far)
         return out
 
-    def mesh(self) -> tuple[np.ndarray, np.ndarray]:
+    def mesh(self, *, tidy: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """The hull's surface by marching cubes of :meth:`field`, outward facing.
+
+        Parameters
+        ----------
+        tidy : bool
+            Keep the largest piece, without cavities, voxel-thin tunnels or bridges, and
+            smooth the field by a voxel (:func:`tidy_field`) first. Off: the carving's
+            own surface.
 
         Returns
         -------
@@ -110,10 +120,13 @@ class Hull:
 
         if self.num_occupied == 0:
             raise ReconstructError("visual hull: every voxel was carved (no surface)")
+        field, corner = self.field(), np.zeros(3)
+        if tidy:
+            field, corner = tidy_field(self.occupancy, field, self.voxel_m)
         # Padded with empty space so that the surface closes where the hull meets the box.
-        sdf = np.pad(self.field(), 1, constant_values=np.float32(2.0 * self.voxel_m))
+        sdf = np.pad(field, 1, constant_values=np.float32(2.0 * self.voxel_m))
         verts, faces, _, _ = marching_cubes(sdf, level=0.0)
-        vertices = self.origin + (verts.astype(np.float64) - 1.0) * self.voxel_m
+        vertices = self.origin + (verts.astype(np.float64) - 1.0 + corner) * self.voxel_m
         faces = faces.astype(np.int64)
         # skimage winds faces towards the field's increase for this orientation only on
         # some versions: orient by the field's gradient (outwards, where it grows).
@@ -125,6 +138,58 @@ class Hull:
         if np.sum(np.einsum("ij,ij->i", normal, g) > 0) < len(faces) / 2:
             faces = faces[:, ::-1].copy()
         return vertices, faces
+
+
+def tidy_field(
+    occupied: np.ndarray, field: np.ndarray, voxel_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A hull's signed field cut to its largest piece and made a surface of few handles.
+
+    Carving real photos leaves a surface that no base mesh can be decimated from:
+    templeRing's had 1,800 floating pieces and a genus of 2,400 (voxel-sized tunnels
+    where neighbouring views' ragged outlines cross). Here the largest 6-connected piece
+    is kept, its cavities filled, a closing by one voxel fills the narrowest tunnels, and
+    a Gaussian of 0.7 voxel smooths what is left. On templeRing, with the silhouettes'
+    own tidying (``reconstruct._photo_mesh.silhouettes``), the genus falls from 2,400 to
+    13 (its columns' gaps) and the floating pieces to a few tiny ones (dropped with the
+    rest by the mesh's cleaning). An opening as well took no more handles and cut
+    single-voxel bumps; the closing only adds, so the hull stays conservative but for
+    the smoothing, which rounds the carving's ridges (on a 40 mm sphere at 2 mm voxels
+    its median radius falls by 0.1 mm, the ridges' peak by 0.9 mm).
+
+    Parameters
+    ----------
+    occupied : (X, Y, Z) bool
+    field : (X, Y, Z) float32, metres, negative inside (:meth:`Hull.field`)
+    voxel_m : float
+
+    Returns
+    -------
+    field : (X', Y', Z') float32, the tidied field over the piece's box
+    corner : (3,) int64, the box's first voxel in the input grid
+    """
+    from scipy import ndimage
+
+    label, _ = ndimage.label(occupied)
+    sizes = np.bincount(label.ravel())
+    sizes[0] = 0
+    piece = label == np.argmax(sizes)
+    del label
+    box = ndimage.find_objects(piece.astype(np.uint8))[0]
+    corner = np.array([b.start for b in box]) - 3
+    pad = [(3, 3)] * 3  # room for the closing and the smoothing
+    piece = np.pad(piece[box], pad)
+    far = np.float32(2.0 * voxel_m)
+    field = np.pad(field[box], pad, constant_values=far)
+    cross = ndimage.generate_binary_structure(3, 1)
+    piece = ndimage.binary_closing(piece, cross)
+    label, _ = ndimage.label(piece)
+    sizes = np.bincount(label.ravel())
+    sizes[0] = 0
+    piece = ndimage.binary_fill_holes(label == np.argmax(sizes))
+    eps = np.float32(1e-3 * voxel_m)
+    signed = np.where(piece, np.minimum(field, -eps), np.maximum(field, eps))
+    return ndimage.gaussian_filter(signed, _SMOOTH_VOXELS).astype(np.float32), corner
 
 
 def silhouette_distances(mask: np.ndarray) -> np.ndarray:
@@ -291,6 +356,7 @@ def carve_visual_hull(
     levels: int = 3,
     tolerance_px: float = 0.0,
     min_views: int = 0,
+    max_misses: int = 0,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> Hull:
     """Carve the visual hull of silhouettes inside a box, coarse to fine.
@@ -318,6 +384,10 @@ def carve_visual_hull(
         A voxel whose centre projects into fewer photos than this is carved too (what
         no camera frames is otherwise kept; a box larger than the photos' fields of
         view needs it).
+    max_misses : int
+        A voxel is carved only when more than this many views see it off their
+        silhouette: a real photo's shadow darker than the backdrop level carves what it
+        covers out of the strict hull (0), here it takes ``max_misses + 1`` photos.
     progress : callable(done, total, message), optional
 
     Returns
@@ -333,6 +403,12 @@ def carve_visual_hull(
         masks, intrinsics, world_from_cam, bounds_world, voxel_m, levels
     )
     levels = int(levels)
+    if int(max_misses) != max_misses or not 0 <= max_misses < len(masks):
+        raise ReconstructError(
+            f"visual hull: max_misses must be an integer from 0 to {len(masks) - 1} (one "
+            f"less than the views), found {max_misses}"
+        )
+    max_misses = int(max_misses)
     shape = np.maximum(np.ceil((bounds[1] - bounds[0]) / voxel_m).astype(np.int64), 1)
     if float(np.prod(shape.astype(float))) > 2e9:
         raise ReconstructError(
@@ -356,19 +432,25 @@ def carve_visual_hull(
             cells = _dilate_cells(cells, shape)
         centres = origin + (cells * step + 0.5 * (step - 1)) * voxel_m
         radius = 0.0 if finest else 0.5 * np.sqrt(3.0) * step * voxel_m
-        carved = np.zeros(len(cells), bool)
-        whole = np.ones(len(cells), bool)
-        signed = np.full(len(cells), -np.inf)
+        outside_count = np.zeros(len(cells), np.int64)
+        not_inside = np.zeros(len(cells), np.int64)
+        # The views' largest signed distances, descending: the (max_misses + 1)-th is
+        # the one that carves.
+        largest = np.full((max_misses + 1, len(cells)), -np.inf)
         count_all = np.zeros(len(cells), np.int64)
         count_any = np.zeros(len(cells), np.int64)
         for view in views:
             outside, inside, seen_all, seen_any, s = view.look(centres, radius, tolerance_px)
-            carved |= outside
-            whole &= inside
+            outside_count += outside
+            not_inside += ~inside
             count_all += seen_all
             count_any += seen_any
             if finest:
-                signed = np.maximum(signed, s)
+                for row in largest:
+                    row[:], s = np.maximum(row, s), np.minimum(row, s)
+        carved = outside_count > max_misses
+        whole = not_inside <= max_misses
+        signed = largest[max_misses]
         if min_views > 0:
             # Seen by too few photos however the cell's parts fall: carved; perhaps too
             # few for some part: not kept whole.

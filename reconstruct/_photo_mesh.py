@@ -32,7 +32,9 @@ from ._errors import ReconstructError
 from ._hull import Hull, carve_visual_hull
 from ._scans import RangeGrid
 
-__all__ = ["PhotoMeshOptions", "PhotoMeshResult", "find_bounds", "photo_mesh", "silhouettes"]
+__all__ = [
+    "PhotoMeshOptions", "PhotoMeshResult", "find_bounds", "photo_mesh", "silhouette", "silhouettes",
+]  # fmt: skip
 
 Progress = Callable[[int, int, str], None]
 
@@ -67,6 +69,14 @@ class PhotoMeshOptions:
     min_ncc : float
         Depths whose correlation (mean over the best half of the neighbours) is lower
         are left out.
+    holes_pct : float
+        Backdrop-dark holes inside a silhouette smaller than this percentage of its area
+        are filled (see :func:`silhouettes`).
+    smooth_px : int
+        Side of the median filter over each silhouette (odd; 0 or 1: none).
+    max_misses : int
+        Views that may see a voxel off their silhouette before it is carved
+        (:func:`carve_visual_hull`).
     """
 
     background_level: int = 0
@@ -80,6 +90,9 @@ class PhotoMeshOptions:
     depth_step_m: float = 0.0002
     max_depth_m: float = 0.03
     min_ncc: float = 0.6
+    holes_pct: float = 1.0
+    smooth_px: int = 5
+    max_misses: int = 0
 
 
 @dataclass(frozen=True)
@@ -107,8 +120,23 @@ class PhotoMeshResult:
     timings: dict
 
 
-def silhouettes(grey: np.ndarray, level: int, names: Sequence[str]) -> np.ndarray:
+def silhouettes(
+    grey: np.ndarray,
+    level: int,
+    names: Sequence[str],
+    *,
+    holes_pct: float = 0.0,
+    smooth_px: int = 0,
+) -> np.ndarray:
     """The photos' foreground (n, h, w) bool by half coverage over the backdrop level.
+
+    A real object's photo has pixels as dark as the backdrop inside its outline (shadows,
+    dark paint): 50 to 150 holes per templeRing photo, most under 10 pixels. Each would
+    carve a tunnel through the hull along its ray, and a surface with thousands of
+    handles cannot be decimated to a base mesh. Holes smaller than ``holes_pct`` of the
+    silhouette's area are filled (the temple's see-through gaps between columns are
+    over 5 %, kept); a ``smooth_px`` median then takes the outline's single-pixel
+    ragged edge, which leaves voxel-sized tunnels between neighbouring views' grooves.
 
     Raises
     ------
@@ -116,7 +144,7 @@ def silhouettes(grey: np.ndarray, level: int, names: Sequence[str]) -> np.ndarra
         Naming the photos whose silhouette is empty or the whole frame: the backdrop
         level does not fit them.
     """
-    masks = np.array([half_coverage_mask(g, level) for g in grey])
+    masks = np.array([silhouette(g, level, holes_pct=holes_pct, smooth_px=smooth_px) for g in grey])
     fraction = masks.reshape(len(masks), -1).mean(axis=1)
     empty = [n for n, f in zip(names, fraction, strict=True) if f == 0.0]
     full = [n for n, f in zip(names, fraction, strict=True) if f >= 0.995]
@@ -128,10 +156,41 @@ def silhouettes(grey: np.ndarray, level: int, names: Sequence[str]) -> np.ndarra
             what.append(f"nearly every pixel above it in {', '.join(full[:5])}")
         raise ReconstructError(
             f"background level {level}: expected the object against a darker backdrop, "
-            f"found {' and '.join(what)} (set --background-level to a grey level between "
+            f"found {' and '.join(what)} (set --backdrop-level to a grey level between "
             "the backdrop's and the object's)"
         )
     return masks
+
+
+def silhouette(grey: np.ndarray, level: int, *, holes_pct: float = 0.0, smooth_px: int = 0):
+    """One photo's foreground (h, w) bool, as :func:`silhouettes` finds it.
+
+    Parameters
+    ----------
+    grey : (h, w) uint8, sRGB grey levels
+    level : int
+        Grey level at or below which a pixel is backdrop.
+    holes_pct : float
+        Holes inside the silhouette smaller than this percentage of its area are filled.
+    smooth_px : int
+        Side of a median filter over the mask (odd; 0 or 1: none).
+    """
+    import cv2
+
+    mask = half_coverage_mask(grey, level)
+    if holes_pct > 0:
+        n, label, stats, _ = cv2.connectedComponentsWithStats(
+            (~mask).astype(np.uint8), connectivity=4
+        )
+        x, y, w, h, area = stats.T
+        height, width = mask.shape
+        small = (x > 0) & (y > 0) & (x + w < width) & (y + h < height)  # not the backdrop
+        small &= area < holes_pct / 100 * np.count_nonzero(mask)
+        small[0] = False  # the label of the foreground itself
+        mask = mask | small[label]
+    if smooth_px > 1:
+        mask = cv2.medianBlur(mask.astype(np.uint8) * 255, smooth_px) > 127
+    return mask
 
 
 def _cone_centre(world_from_cam: np.ndarray) -> np.ndarray:
@@ -152,7 +211,7 @@ def _min_views(n: int) -> int:
     return max(1, n // 2)
 
 
-def find_bounds(masks, intrinsics, world_from_cam, *, floor_z=None) -> np.ndarray:
+def find_bounds(masks, intrinsics, world_from_cam, *, floor_z=None, max_misses=0) -> np.ndarray:
     """A box (2, 3) holding the visual hull: a coarse carving of a cube about the point
     the cameras look at, half the median camera distance wide each way, shrunk to what
     survives plus two coarse cells."""
@@ -164,7 +223,7 @@ def find_bounds(masks, intrinsics, world_from_cam, *, floor_z=None) -> np.ndarra
     cell = float(np.max(box[1] - box[0])) / 64
     coarse = carve_visual_hull(
         masks, intrinsics, world_from_cam, box, voxel_m=cell, levels=3, tolerance_px=1.0,
-        min_views=_min_views(len(masks)),
+        min_views=_min_views(len(masks)), max_misses=max_misses,
     )  # fmt: skip
     kept = np.argwhere(coarse.occupancy)
     if len(kept) == 0:
@@ -209,13 +268,15 @@ def photo_mesh(
 
     timings = {}
     t0 = time.perf_counter()
-    masks = silhouettes(grey, options.background_level, names)
+    masks = silhouettes(grey, options.background_level, names, holes_pct=options.holes_pct,
+                        smooth_px=options.smooth_px)  # fmt: skip
     cams = [intrinsics] * len(masks)
-    bounds = find_bounds(masks, cams, world_from_cam, floor_z=options.floor_z)
+    bounds = find_bounds(masks, cams, world_from_cam, floor_z=options.floor_z,
+                         max_misses=options.max_misses)  # fmt: skip
     hull = carve_visual_hull(
         masks, cams, world_from_cam, bounds, voxel_m=options.voxel_m,
         levels=options.hull_levels, tolerance_px=options.tolerance_px,
-        min_views=_min_views(len(masks)), progress=progress,
+        min_views=_min_views(len(masks)), max_misses=options.max_misses, progress=progress,
     )  # fmt: skip
     hull_vertices, hull_faces = hull.mesh()
     timings["hull_s"] = round(time.perf_counter() - t0, 1)

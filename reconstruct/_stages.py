@@ -512,6 +512,41 @@ def _photos_only_output(session, records, intrinsics, solved, timings, started) 
     return StageOutput(outputs=[CAMERAS], summary=summary)
 
 
+def _run_priors(session, records, inputs, intrinsics, force) -> StageResult:
+    """``cameras.json`` of the shots' prior poses, unchanged (``--mode priors``): for a
+    data set whose published calibration is to be used as it stands, or a sparse ring
+    whose photos do not pin every pose. Refuses a shot without a prior pose."""
+    missing = [r["image"] for r in records if r.get("rig_from_cam_prior") is None]
+    if missing:
+        raise ReconstructError(
+            f"--mode priors: {len(missing)} shot(s) have no prior pose in shots.jsonl "
+            f"(first: {missing[0]}); expected rig_from_cam_prior on every shot"
+        )
+
+    def body() -> StageOutput:
+        document = {
+            "schema": 1,
+            "mode": "priors",
+            "intrinsics": intrinsics.to_json(),
+            "world_from_rig": None,
+            "shots": [
+                {
+                    "index": int(r["index"]),
+                    "image": r["image"],
+                    "world_from_cam": np.asarray(r["rig_from_cam_prior"], float).tolist(),
+                    "status": "ok",
+                }
+                for r in records
+            ],
+        }
+        atomic_write_json(session.path(CAMERAS), document)
+        summary = {"photos": len(records), "registered": len(records), "mode": "priors"}
+        return StageOutput(outputs=[CAMERAS], summary=summary)
+
+    settings = {"mode": "priors"}
+    return run_stage(session, "cameras", settings, inputs, body, force=force, code_version=_code())
+
+
 def run_cameras(
     session: Session,
     config: CamerasConfig | None = None,
@@ -569,6 +604,8 @@ def run_cameras(
         raise ReconstructError(str(exc)) from None
     if correspondences is not None:
         return _run_manual(session, records, inputs, intrinsics, correspondences, mode, force)
+    if mode == "priors":
+        return _run_priors(session, records, inputs, intrinsics, force)
     # A session of photos only (no scans, no merged mesh, none named): bundle adjustment
     # against the priors, as --photos-only asks, instead of stopping for want of a mesh.
     auto_photos_only = (
@@ -785,7 +822,9 @@ def run_photo_mesh(
             hull_levels=config.hull_levels, floor_z=0.0 if floor else None,
             refine=config.refine, neighbours=config.sweep_neighbours,
             depth_step_m=config.depth_step_mm / 1000, max_depth_m=config.max_depth_mm / 1000,
-            min_ncc=config.min_ncc,
+            min_ncc=config.min_ncc, holes_pct=config.silhouette_holes_pct,
+            smooth_px=config.silhouette_median_px, max_misses=config.hull_misses,
+            tolerance_px=config.hull_tolerance_px,
         )  # fmt: skip
         result = photo_mesh(np.array(grey), images, intrinsics, rig_from_cam, options, progress)
         from rigs import transform_points
