@@ -106,6 +106,11 @@ class EstimateConfig:
         aliases=("--exclude-within",), metavar="DEG",
     )  # fmt: skip
     max_heldout_views: int = setting(8, "the report renders at most this many held-out photos")
+    backdrop_level: int | None = setting(
+        None, "grey level (0-254) at or below which a held-out photo's pixel is backdrop, "
+        "for the report's coverage and union scores (default: the photo-mesh stage's "
+        "backdrop level in a photos-only session, else 0: the simulated rigs' black)",
+    )  # fmt: skip
     geometry: str = setting(
         "reconstruct", "reconstruct: the session's subdivision mesh and cameras; "
         "ground-truth: a simulated session's true mesh and cameras",
@@ -160,6 +165,8 @@ class EstimateConfig:
         check(self, _is_number(self.exclude_within_deg) and 0 <= self.exclude_within_deg < 180,
               "exclude_within_deg", "an angle in [0, 180) degrees")  # fmt: skip
         check(self, _is_int(self.max_heldout_views, 0), "max_heldout_views", "an integer >= 0")
+        check(self, self.backdrop_level is None or _is_int(self.backdrop_level, 0, 254),
+              "backdrop_level", "a grey level from 0 to 254")  # fmt: skip
         check(self, _is_int(self.base_faces, 4), "base_faces", "an integer >= 4")
         check(self, _is_int(self.levels, 0) and self.levels <= 8, "levels", "0 to 8")
         check(self, _is_int(self.training_size, 1), "training_size", "an integer >= 1")

@@ -60,19 +60,17 @@ def heldout_photos(
     return held, excluded
 
 
-# A photo's pixel at or below this grey level is backdrop (the simulated rigs' is 0;
-# reconstruct._contours.ContourOptions.background_level for the outline fitting).
-BACKGROUND_LEVEL = 0
 MIN_BACKGROUND = 0.05
 
 
-def _photo_object(photo8: np.ndarray, view, footprint=None) -> np.ndarray | None:
-    """The object's pixels in a photo (h, w) bool: brighter than the backdrop, less the
+def _photo_object(photo8: np.ndarray, view, footprint=None, backdrop=None) -> np.ndarray | None:
+    """The object's pixels in a photo (h, w) bool: brighter than the backdrop (the
+    simulated rigs' black; or ``backdrop(photo8)``, a real one's silhouette), less the
     platform where the rendered occluders put it, except where they put it under the
     object's base (``footprint``): a part of the object the mesh lacks shows the platform
     there, which no camera above the platform can see. None when the photo has too
     little backdrop to tell (a lit background)."""
-    lit = photo8.max(axis=2) > BACKGROUND_LEVEL
+    lit = photo8.max(axis=2) > 0 if backdrop is None else backdrop(photo8)
     if np.mean(~lit) < MIN_BACKGROUND:
         return None
     if view.occluder_mask is not None:
@@ -233,6 +231,7 @@ def score_heldout(
     footprint: _Footprint | None = None,
     *,
     truth_linear: Callable[[int, CameraIntrinsics], np.ndarray] | None = None,
+    backdrop: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> HeldoutScore:
     """Score the light field at held-out poses.
 
@@ -252,6 +251,9 @@ def score_heldout(
         render's linear values are scored against it over the same pixels as
         ``psnr_truth_db`` (``psnr_truth_linear_db``, peak 1.0), so that a highlight
         brighter than white counts, which no 8-bit reference can show.
+    backdrop : callable((h, w, 3) uint8) -> (h, w) bool, optional
+        The object's pixels in a held-out photo: the reference of the coverage and union
+        scores (default: every pixel not black, the simulated rigs' backdrop).
     """
     per_view, sq_photo, sq_truth, num_px, num_px_truth = [], 0.0, 0.0, 0, 0
     sq_linear = 0.0
@@ -269,7 +271,13 @@ def score_heldout(
             entry["noise_sigma8"] = round(sigma, 3)
         sq_photo += rms8**2 * mask.sum()
         entry.update(
-            outline.add("photo", view, rendered8, photo, _photo_object(photo, view, footprint))
+            outline.add(
+                "photo",
+                view,
+                rendered8,
+                photo,
+                _photo_object(photo, view, footprint, backdrop),
+            )  # fmt: skip
         )
         if truth is not None:
             truth8, truth_mask = truth(shot, intrinsics)

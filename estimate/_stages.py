@@ -36,7 +36,7 @@ from capture import (
     run_stage,
 )
 from capture import code_version as _code_version
-from capture.layout import CAMERAS, GT_CAMERAS, GT_MESH, GT_PLATFORM, SUBDIV
+from capture.layout import CAMERAS, GT_CAMERAS, GT_MESH, GT_PLATFORM, MERGED, SUBDIV
 from reconstruct import read_cameras
 from rigs import CameraIntrinsics, PlyError, load_rig, read_mesh
 
@@ -677,6 +677,33 @@ def _gather_data(
     return cached, executor, ctx_ref, cache_state, t0
 
 
+def _backdrop(session: Session, config: EstimateConfig):
+    """The held-out photos' object pixels (the coverage and union scores' reference):
+    ``(level, mask function)``. The photo-mesh stage's silhouettes when it made the
+    geometry (a real backdrop is not the simulator's black: a cloth of grey 20 to 33
+    behind templeRing); a ``backdrop_level`` setting overrides the level; None: not
+    black."""
+    from reconstruct import silhouette
+
+    record = session.stage_record("photo-mesh")
+    tidy = {}
+    level = config.backdrop_level
+    if record is not None and session.writer_of(MERGED) == "photo-mesh":
+        settings = record.get("config", {})
+        level = settings.get("backdrop_level", 0) if level is None else level
+        tidy = {"holes_pct": settings.get("silhouette_holes_pct", 0.0),
+                "smooth_px": settings.get("silhouette_median_px", 0)}  # fmt: skip
+    if not level:
+        return 0, None
+    import cv2
+
+    def mask(photo8: np.ndarray) -> np.ndarray:
+        grey = cv2.cvtColor(np.ascontiguousarray(photo8), cv2.COLOR_RGB2GRAY)  # photo8 is RGB
+        return silhouette(grey, int(level), **tidy)
+
+    return int(level), mask
+
+
 def recorded_settings(config: EstimateConfig) -> dict:
     """The settings a run records (manifest, ``report.json``, the field's file) and is
     named by (:func:`run_name`): the method's resolved defaults, and the optional ones
@@ -698,6 +725,8 @@ def recorded_settings(config: EstimateConfig) -> dict:
     }
     if config.heldout_shots:
         settings["heldout_shots"] = list(config.heldout_shots)
+    if config.backdrop_level is not None:
+        settings["backdrop_level"] = int(config.backdrop_level)
     if config.exclude_within_deg:
         settings["exclude_within_deg"] = float(config.exclude_within_deg)
     if not config.fill_holes:
@@ -836,6 +865,7 @@ def _estimate_run(
     if session.path("ground_truth/world.json").exists() and session.path("rig.toml").exists():
         world, world_linear = _truth_camera(session)
     footprint = _Footprint(finest[0], finest[1], occluders[0]) if occluders else None
+    backdrop_level, backdrop = _backdrop(session, config)
     score = score_heldout(
         lambda intrinsics, pose: renderer.render(field, basis, intrinsics, pose),
         [(shot_indices[k], images[k], *cameras[k]) for k in held_idx],
@@ -843,6 +873,7 @@ def _estimate_run(
         world,
         footprint,
         truth_linear=world_linear,
+        backdrop=backdrop,
     )
     per_view = score.views
     timings["report_s"] = round(time.perf_counter() - t0, 1)
@@ -861,6 +892,7 @@ def _estimate_run(
         "num_photos_heldout": int(held.sum()),
         "num_photos_excluded": int(excluded.sum()),
         "num_heldout_rendered": len(per_view),
+        "backdrop_level": backdrop_level,
         **score.pooled,
         **_size_figures(field, geometry_arrays, photograph, basis, photo_bytes),
         "points": _point_figures(fitted, diffuse, counts, filled, median_only),
