@@ -91,6 +91,10 @@ class BundleOptions:
     max_rotation_sigma_deg : float
         A photo whose rotation the observations pin less well than this (one standard
         deviation, the other photos held) fails.
+    min_tangents : int
+        With outlines: a photo with fewer inlier observations than ``min_inliers`` is
+        still solved when it keeps at least this many tangency residuals (and they pin
+        its rotation).
     """
 
     prior_rotation_deg: float = 1.0
@@ -107,6 +111,7 @@ class BundleOptions:
     max_rms_ratio: float = 2.0
     max_outlier_fraction: float = 0.2
     max_rotation_sigma_deg: float = 0.2
+    min_tangents: int = 8
 
 
 @dataclass
@@ -164,6 +169,13 @@ def _right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) + 0.5 * K + coeff * (K @ K)
 
 
+def _poses(R: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """world_from_cam (n, 4, 4) from rotations (n, 3, 3) and centres (n, 3)."""
+    out = np.tile(np.eye(4), (len(R), 1, 1))
+    out[:, :3, :3], out[:, :3, 3] = R, C
+    return out
+
+
 def _inv3(V: np.ndarray) -> np.ndarray:
     """Inverses of (t, 3, 3) symmetric positive (semi-)definite blocks, with a tiny
     ridge so that a point seen along one line only does not break the solve."""
@@ -208,8 +220,11 @@ def _make_problem(photo, track, ideal) -> _Problem:
 class _Solver:
     """Levenberg-Marquardt with the points eliminated, for one set of observations."""
 
-    def __init__(self, problem, K, num_photos, prior_R, prior_C, options, scale, tolerance, cap):
+    def __init__(self, problem, K, num_photos, prior_R, prior_C, options, scale, tolerance, cap,
+                 tangency=None):  # fmt: skip
         self.p = problem
+        self.tangency = tangency
+        self._pair_blocks = None
         self.fx, self.fy, self.cx, self.cy = K
         self.n = num_photos
         self.prior_R = prior_R
@@ -246,7 +261,36 @@ class _Solver:
         _, c, _ = self._robust(r, xc)
         phi = _log(np.einsum("nji,njk->nik", self.prior_R, R)) / self.sr
         dc = (C - self.prior_C) / self.st
-        return float(c.sum() + 0.5 * np.sum(phi**2) + 0.5 * np.sum(dc**2))
+        return float(c.sum() + self._tangency_cost(R, C) + 0.5 * np.sum(phi**2)
+                     + 0.5 * np.sum(dc**2))  # fmt: skip
+
+    def _tangency_cost(self, R, C) -> float:
+        if self.tangency is None:
+            return 0.0
+        r, valid, _ = self.tangency.residuals(_poses(R, C))
+        _, cost = _huber_weights(np.where(valid, np.abs(r), self.cap), self.scale)
+        return float(cost.sum())
+
+    def _add_tangency(self, R, C, U, g_c):
+        """The tangency residuals' normal equations: their diagonal blocks into ``U`` and
+        gradient into ``g_c`` (in place); the blocks between photos kept for
+        :meth:`reduced` (dense, 6n x 6n)."""
+        n = self.n
+        self._pair_blocks = np.zeros((6 * n, 6 * n))
+        if self.tangency is None or len(self.tangency.keys) == 0:
+            return
+        r, J, valid, t = self.tangency.linearise(_poses(R, C))
+        weight, _ = _huber_weights(np.abs(r), self.scale)
+        weight = np.where(valid, weight, 0.0)
+        Ji, Jj = J[:, :6], J[:, 6:]
+        wi, wj = Ji * weight[:, None], Jj * weight[:, None]
+        U += _sum_by(t.i, wi[:, :, None] * Ji[:, None, :], n)
+        U += _sum_by(t.j, wj[:, :, None] * Jj[:, None, :], n)
+        g_c += _sum_by(t.i, wi * r[:, None], n) + _sum_by(t.j, wj * r[:, None], n)
+        cross = np.zeros((n, n, 6, 6))
+        np.add.at(cross, (t.i, t.j), wi[:, :, None] * Jj[:, None, :])
+        cross = cross + np.swapaxes(np.swapaxes(cross, 0, 1), 2, 3)
+        self._pair_blocks = cross.transpose(0, 2, 1, 3).reshape(6 * n, 6 * n)
 
     def linearise(self, R, C, X):
         """Normal-equation blocks: U (n, 6, 6), V (t, 3, 3), W (k, 6, 3), g_c, g_p."""
@@ -280,6 +324,7 @@ class _Solver:
         g_c[:, :3] += np.einsum("nri,nr->ni", Jr, phi / self.sr)
         U[:, 3:, 3:] += np.eye(3) / self.st**2
         g_c[:, 3:] += (C - self.prior_C) / self.st**2
+        self._add_tangency(R, C, U, g_c)
         return U, V, W, g_c, g_p
 
     def _structure(self):
@@ -310,6 +355,8 @@ class _Solver:
         BV = csr_matrix((WV.ravel()[order], indices, indptr), shape=shape)
         Bt = csr_matrix((W.ravel()[order_t], indices_t, indptr_t), shape=shape[::-1])
         S = -(BV @ Bt).toarray()
+        if self._pair_blocks is not None:
+            S += self._pair_blocks
         for i in range(self.n):
             S[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] += U[i]
         return S, Vinv, WV
@@ -394,6 +441,7 @@ def bundle_adjust(
     *,
     options: BundleOptions = BundleOptions(),
     progress: Progress | None = None,
+    tangency=None,
 ) -> BundleResult:
     """Refine every pose and track point against the photos and the pose priors.
 
@@ -406,6 +454,9 @@ def bundle_adjust(
         Start poses (usually the priors).
     priors : (n, 4, 4)
         Prior ``world_from_cam`` of each photo.
+    tangency : TangencyTerm, optional
+        The outlines' epipolar tangencies (:mod:`reconstruct._tangency`), residuals beside
+        the reprojection errors, with the same robust rounds.
     """
     from ._tracks import _inv, triangulate
 
@@ -445,7 +496,10 @@ def bundle_adjust(
         final = threshold <= options.outlier_px
         scale = np.inf if final else options.loss_scale_px * threshold / options.outlier_px
         tolerance = options.tolerance if final else 1e-4
-        solver = _Solver(problem, K, n, prior_R, prior_C, options, scale, tolerance, 2 * threshold)
+        if tangency is not None:
+            tangency.refresh(_poses(R, C))
+        solver = _Solver(problem, K, n, prior_R, prior_C, options, scale, tolerance,
+                         2 * threshold, tangency)  # fmt: skip
         R, C, X, cost, iterations = solver.solve(R, C, X_all[used])
         X_all[used] = X
         r, xc = solver.residuals(R, C, X)
@@ -462,6 +516,12 @@ def bundle_adjust(
                 "dropped": int(bad.sum()),
             }
         )
+        if tangency is not None:
+            history[-1]["tangents"] = len(tangency.keys)
+            history[-1]["tangents_dropped"] = tangency.drop(_poses(R, C), threshold)
+            r_t, _, _ = tangency.residuals(_poses(R, C))
+            history[-1]["tangents_rms_px"] = float(
+                tangency.options.sigma_px * np.sqrt(np.mean(r_t**2))) if len(r_t) else np.nan
         if progress is not None:
             progress(
                 round_ + 1,
@@ -470,7 +530,7 @@ def bundle_adjust(
                 f"{int(bad.sum())} dropped",
             )
         active[obs[bad]] = False
-        if final and not np.any(bad):
+        if final and not np.any(bad) and not (tangency and history[-1]["tangents_dropped"]):
             break
     # Final statistics over the observations kept (the last round's inliers).
     counts = np.bincount(tracks.track[active], minlength=tracks.num_tracks)
@@ -478,7 +538,8 @@ def bundle_adjust(
     obs = np.flatnonzero(active)
     problem, used = _make_problem(tracks.photo[obs], tracks.track[obs], ideal[obs])
     solver = _Solver(
-        problem, K, n, prior_R, prior_C, options, np.inf, options.tolerance, options.outlier_px
+        problem, K, n, prior_R, prior_C, options, np.inf, options.tolerance, options.outlier_px,
+        tangency,
     )
     world_from_cams = np.tile(np.eye(4), (n, 1, 1))
     world_from_cams[:, :3, :3] = R
@@ -497,9 +558,12 @@ def bundle_adjust(
     sigma = solver.rotation_sigma_deg(R, C, X_all[used]) if len(obs) else np.full(n, np.inf)
     typical = float(np.nanmedian(rms)) if np.any(np.isfinite(rms)) else np.nan
     dropped = 1.0 - inliers / np.maximum(candidates, 1)
+    tangents = tangency.counts(n) if tangency is not None else np.zeros(n, np.int64)
+    by_outline = (inliers < options.min_inliers) & (tangents >= options.min_tangents)
+    dropped[by_outline] = 0.0  # too few features to judge the pose by what it kept
     status = []
     for i in range(n):
-        if inliers[i] < options.min_inliers:
+        if inliers[i] < options.min_inliers and not by_outline[i]:
             status.append(f"failed: {inliers[i]} inlier observations (need {options.min_inliers})")
         elif rms[i] > options.max_rms_px:
             status.append(f"failed: reprojection RMS {rms[i]:.2f} px (limit {options.max_rms_px})")

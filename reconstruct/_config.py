@@ -107,6 +107,10 @@ class CamerasConfig:
         0, "grey level (0-254) at or below which a pixel is background (0: the simulated "
         "rigs'; a real black backdrop needs a few levels)",
     )  # fmt: skip
+    outline_level: int = setting(
+        48, "photos only: grey level (1-254) of the outlines whose epipolar tangencies pin the "
+        "poses (48: Middlebury's recipe, 0.19 of full scale)",
+    )  # fmt: skip
     correspondences: str | None = setting(
         None, "manual mode: a JSON file of hand-picked 2D-3D pairs per photo, solved by PnP",
         metavar="FILE.json",
@@ -119,6 +123,8 @@ class CamerasConfig:
         check(self, self.contours in CONTOURS, "contours", "one of auto, on, off")
         check(self, is_int(self.background_level, 0, 254), "background_level",
               "a grey level from 0 to 254")  # fmt: skip
+        check(self, is_int(self.outline_level, 1, 254), "outline_level",
+              "a grey level from 1 to 254")  # fmt: skip
         check(self, not (self.mode == "rig" and self.photos_only), "photos_only",
               "free mode (no rig pose without a mesh)", "with mode 'rig'")  # fmt: skip
 

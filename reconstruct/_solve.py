@@ -152,9 +152,16 @@ def solve_cameras(
     if surface is None:
         from ._bundle import bundle_adjust
 
-        result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
+        tangency, summary_contours = _photos_only_outlines(grey, intrinsics, config, timings)
+        t0 = time.perf_counter()
+        result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress,
+                               tangency=tangency)  # fmt: skip
         timings["refine_s"] = round(time.perf_counter() - t0, 1)
-        return CamerasSolution("photos-only", None, result, tracks, None, {}, None, timings)
+        if tangency is not None:
+            summary_contours["tangents"] = int(len(tangency.keys))
+        return CamerasSolution(
+            "photos-only", None, result, tracks, None, summary_contours, None, timings
+        )
     if mode == "rig":
         model = PoseModel("rig", kinematics, axes)
         params0 = model.initial(world_from_rig, None)
@@ -231,6 +238,26 @@ def solve_cameras(
     return CamerasSolution(
         mode, model, result, tracks, placement_fitness, summary_contours, remeasured, timings
     )
+
+
+def _photos_only_outlines(grey, intrinsics, config, timings):
+    """Photos-only: the outlines' epipolar tangencies (``reconstruct._tangency``), when
+    ``contours`` is on, or auto and at least 5 % of the pixels are backdrop; (the term or
+    None, the summary's ``contours``)."""
+    from ._tangency import TangencyOptions, TangencyTerm, outlines_from_photos
+
+    if config.contours_choice is False:
+        return None, {"used": False}
+    fraction = background_fraction(grey, config.background_level)
+    summary = {"used": False, "background_fraction": round(fraction, 4)}
+    if config.contours_choice is None and fraction < ContourOptions().min_background:
+        return None, summary
+    t0 = time.perf_counter()
+    options = TangencyOptions(level=float(config.outline_level))
+    outlines = outlines_from_photos(grey, intrinsics, options)
+    timings["outlines_s"] = round(time.perf_counter() - t0, 1)
+    summary.update(used=True, kind="epipolar tangency", outlines=sum(o is not None for o in outlines))
+    return TangencyTerm(outlines, intrinsics, options), summary
 
 
 def weak_turns(u) -> list[str]:

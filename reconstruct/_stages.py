@@ -505,6 +505,7 @@ def _photos_only_output(session, records, intrinsics, solved, timings, started) 
         "mode": "photos-only",
         "tracks": int(tracks.num_tracks),
         "tracks_used": int(np.isfinite(result.points).all(axis=1).sum()),
+        "contours": solved.contours,
         "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
         **timings,
         "seconds": round(time.perf_counter() - started, 1),
@@ -609,6 +610,8 @@ def run_cameras(
         "contours": contours,
         "background_level": background_level,
     }
+    if no_mesh:  # the photos-only tangencies' level (no change for sessions with a mesh)
+        settings["outline_level"] = config.outline_level
 
     def body() -> StageOutput:
         started = time.perf_counter()
