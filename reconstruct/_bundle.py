@@ -520,8 +520,9 @@ def bundle_adjust(
             history[-1]["tangents"] = len(tangency.keys)
             history[-1]["tangents_dropped"] = tangency.drop(_poses(R, C), threshold)
             r_t, _, _ = tangency.residuals(_poses(R, C))
-            history[-1]["tangents_rms_px"] = float(
-                tangency.options.sigma_px * np.sqrt(np.mean(r_t**2))) if len(r_t) else np.nan
+            history[-1]["tangents_rms_px"] = (
+                float(tangency.options.sigma_px * np.sqrt(np.mean(r_t**2))) if len(r_t) else np.nan
+            )
         if progress is not None:
             progress(
                 round_ + 1,
@@ -530,7 +531,8 @@ def bundle_adjust(
                 f"{int(bad.sum())} dropped",
             )
         active[obs[bad]] = False
-        if final and not np.any(bad) and not (tangency and history[-1]["tangents_dropped"]):
+        tangents_dropped = tangency is not None and history[-1]["tangents_dropped"] > 0
+        if final and not np.any(bad) and not tangents_dropped:
             break
     # Final statistics over the observations kept (the last round's inliers).
     counts = np.bincount(tracks.track[active], minlength=tracks.num_tracks)
@@ -538,7 +540,15 @@ def bundle_adjust(
     obs = np.flatnonzero(active)
     problem, used = _make_problem(tracks.photo[obs], tracks.track[obs], ideal[obs])
     solver = _Solver(
-        problem, K, n, prior_R, prior_C, options, np.inf, options.tolerance, options.outlier_px,
+        problem,
+        K,
+        n,
+        prior_R,
+        prior_C,
+        options,
+        np.inf,
+        options.tolerance,
+        options.outlier_px,
         tangency,
     )
     world_from_cams = np.tile(np.eye(4), (n, 1, 1))
@@ -559,8 +569,12 @@ def bundle_adjust(
     typical = float(np.nanmedian(rms)) if np.any(np.isfinite(rms)) else np.nan
     dropped = 1.0 - inliers / np.maximum(candidates, 1)
     tangents = tangency.counts(n) if tangency is not None else np.zeros(n, np.int64)
-    by_outline = (inliers < options.min_inliers) & (tangents >= options.min_tangents)
-    dropped[by_outline] = 0.0  # too few features to judge the pose by what it kept
+    pinned_by_outline = tangents >= options.min_tangents
+    by_outline = (inliers < options.min_inliers) & pinned_by_outline
+    # A wrong pose that kept only the observations it explains is what the outlier
+    # fraction detects; where the outlines pin the photo they detect it instead (and
+    # matches searched along epipolar lines are mostly candidates, not verified).
+    dropped[pinned_by_outline] = 0.0
     status = []
     for i in range(n):
         if inliers[i] < options.min_inliers and not by_outline[i]:

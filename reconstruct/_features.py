@@ -162,6 +162,59 @@ def match_pair(
     return pairs if len(pairs) >= min_inliers else empty
 
 
+def match_pair_guided(
+    a: Features,
+    b: Features,
+    intrinsics: CameraIntrinsics,
+    fundamental_ab: np.ndarray,
+    *,
+    band_px: float = 3.0,
+    ratio: float = 0.8,
+    min_inliers: int = 8,
+) -> np.ndarray:
+    """Matches between two photos whose poses are known, (m, 2) indices into ``a`` and
+    ``b``: each keypoint's nearest descriptor among the keypoints of ``b`` within
+    ``band_px`` of its epipolar line (ideal pixels), with the ratio test among those
+    and mutual.
+
+    Where texture is poor, the unguided ratio test over the whole photo rejects nearly
+    every match (dinoSparseRing's side views: none verified); within a band around the
+    epipolar line the competitors are few. The bundle adjustment's outlier rounds judge
+    what this lets through.
+
+    Parameters
+    ----------
+    fundamental_ab : (3, 3)
+        ``x_b^T F x_a = 0`` in ideal pixels.
+    """
+    empty = np.zeros((0, 2), np.int64)
+    if len(a.pixels) < 2 or len(b.pixels) < 2:
+        return empty
+    pa = np.c_[_undistorted_pixels(intrinsics, a.pixels).reshape(-1, 2), np.ones(len(a.pixels))]
+    pb = np.c_[_undistorted_pixels(intrinsics, b.pixels).reshape(-1, 2), np.ones(len(b.pixels))]
+    lines = pa @ np.asarray(fundamental_ab).T
+    distance = (
+        np.abs(lines @ pb.T) / np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-300)[:, None]
+    )
+    mask = (distance <= band_px).astype(np.uint8)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    forward = matcher.knnMatch(a.descriptors, b.descriptors, k=2, mask=mask)
+    backward = matcher.match(b.descriptors, a.descriptors, mask=np.ascontiguousarray(mask.T))
+    best_back = np.full(len(b.pixels), -1)
+    for m in backward:
+        best_back[m.queryIdx] = m.trainIdx
+    pairs = [
+        (m[0].queryIdx, m[0].trainIdx)
+        for m in forward
+        if len(m) >= 1
+        and (len(m) == 1 or m[0].distance < ratio * m[1].distance)
+        and best_back[m[0].trainIdx] == m[0].queryIdx
+    ]
+    if len(pairs) < min_inliers:
+        return empty
+    return np.array(pairs, dtype=np.int64)
+
+
 def _undistorted_pixels(intrinsics: CameraIntrinsics, pixels: np.ndarray) -> np.ndarray:
     """Where the pixels would be without lens distortion, (n, 2)."""
     rays = intrinsics.pixel_rays(pixels)

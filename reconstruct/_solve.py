@@ -127,7 +127,7 @@ def solve_cameras(
     matches = match_photos(features, pairs, intrinsics, progress=progress)
     tracks = build_tracks(features, matches)
     timings["matching_s"] = round(time.perf_counter() - t0, 1)
-    if tracks.num_tracks == 0:
+    if tracks.num_tracks == 0 and (surface is not None or config.contours_choice is False):
         raise ReconstructError(f"{where}: no feature matched between photos")
     world_from_rig = np.eye(4)
     placement_fitness = None
@@ -150,18 +150,8 @@ def solve_cameras(
     timings["placement_s"] = round(time.perf_counter() - t0, 1)
     t0 = time.perf_counter()
     if surface is None:
-        from ._bundle import bundle_adjust
-
-        tangency, summary_contours = _photos_only_outlines(grey, intrinsics, config, timings)
-        t0 = time.perf_counter()
-        result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress,
-                               tangency=tangency)  # fmt: skip
-        timings["refine_s"] = round(time.perf_counter() - t0, 1)
-        if tangency is not None:
-            summary_contours["tangents"] = int(len(tangency.keys))
-        return CamerasSolution(
-            "photos-only", None, result, tracks, None, summary_contours, None, timings
-        )
+        return _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, config,
+                                  timings, progress, where)  # fmt: skip
     if mode == "rig":
         model = PoseModel("rig", kinematics, axes)
         params0 = model.initial(world_from_rig, None)
@@ -240,24 +230,89 @@ def solve_cameras(
     )
 
 
-def _photos_only_outlines(grey, intrinsics, config, timings):
-    """Photos-only: the outlines' epipolar tangencies (``reconstruct._tangency``), when
-    ``contours`` is on, or auto and at least 5 % of the pixels are backdrop; (the term or
-    None, the summary's ``contours``)."""
+def _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, config, timings,
+                       progress, where):  # fmt: skip
+    """Bundle adjustment against the priors, with the outlines' epipolar tangencies
+    (``reconstruct._tangency``) when ``contours`` is on; by default (auto) only when the
+    features alone leave a photo unsolved (too few inliers, or its rotation not pinned)
+    and at least 5 % of the pixels are backdrop. On the textured templeRing, whose
+    backdrop's lit folds join some outlines, the features alone measure better
+    (docs/reconstruct.md)."""
+    from ._bundle import bundle_adjust
+
+    choice = config.contours_choice
+    summary: dict = {"used": False}
+    result = None
+    t0 = time.perf_counter()
+    if choice is not True and tracks.num_tracks:
+        result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
+        unsolved = [k for k, s in enumerate(result.status) if s != "ok"]
+        summary["unsolved_with_features_only"] = len(unsolved)
+        if choice is False or not unsolved:
+            timings["refine_s"] = round(time.perf_counter() - t0, 1)
+            return CamerasSolution("photos-only", None, result, tracks, None, summary, None,
+                                   timings)  # fmt: skip
+    fraction = background_fraction(grey, config.background_level)
+    summary["background_fraction"] = round(fraction, 4)
+    if choice is None and fraction < ContourOptions().min_background:
+        if result is None:
+            raise ReconstructError(f"{where}: no feature matched between photos, and too little "
+                                   "dark backdrop for outlines")  # fmt: skip
+        timings["refine_s"] = round(time.perf_counter() - t0, 1)
+        return CamerasSolution("photos-only", None, result, tracks, None, summary, None, timings)
+    tangency = _tangency_term(grey, intrinsics, config, timings, summary)
+    result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress,
+                           tangency=tangency)  # fmt: skip
+    unsolved = [k for k, s in enumerate(result.status) if s != "ok"]
+    summary["unsolved_with_outlines"] = len(unsolved)
+    if unsolved:
+        # The outlines put the photos the features could not solve within a few pixels
+        # of their epipolar lines: matches searched along those lines, then again.
+        guided = _guided_matches(features, intrinsics, result.world_from_cams, unsolved)
+        summary["guided_matches"] = int(sum(len(m.pairs) for m in guided))
+        if guided:
+            tracks = build_tracks(features, list(matches) + guided)
+            tangency = _tangency_term(grey, intrinsics, config, timings, summary)
+            result = bundle_adjust(tracks, intrinsics, result.world_from_cams, priors,
+                                   progress=progress, tangency=tangency)  # fmt: skip
+    summary["tangents"] = int(len(tangency.keys))
+    timings["refine_s"] = round(time.perf_counter() - t0, 1)
+    return CamerasSolution("photos-only", None, result, tracks, None, summary, None, timings)
+
+
+def _guided_matches(features, intrinsics, world_from_cams, photos) -> list:
+    """Matches of each of ``photos`` with every other photo along the epipolar lines of
+    the poses ``world_from_cams`` (n, 4, 4): a list of Matches."""
+    from ._features import Matches, match_pair_guided
+    from ._tangency import fundamental
+
+    K = intrinsics.matrix
+    R, C = world_from_cams[:, :3, :3], world_from_cams[:, :3, 3]
+    out, done = [], set()
+    for v in photos:
+        for j in range(len(features)):
+            if j == v or (min(v, j), max(v, j)) in done:
+                continue
+            done.add((min(v, j), max(v, j)))
+            F = fundamental(K, R[v], C[v], R[j], C[j])
+            found = match_pair_guided(features[v], features[j], intrinsics, F)
+            if len(found):
+                out.append(Matches(int(v), int(j), found))
+    return out
+
+
+def _tangency_term(grey, intrinsics, config, timings, summary):
+    """The outlines' tangency term of the bundle adjustment (``summary`` updated)."""
     from ._tangency import TangencyOptions, TangencyTerm, outlines_from_photos
 
-    if config.contours_choice is False:
-        return None, {"used": False}
-    fraction = background_fraction(grey, config.background_level)
-    summary = {"used": False, "background_fraction": round(fraction, 4)}
-    if config.contours_choice is None and fraction < ContourOptions().min_background:
-        return None, summary
     t0 = time.perf_counter()
     options = TangencyOptions(level=float(config.outline_level))
     outlines = outlines_from_photos(grey, intrinsics, options)
     timings["outlines_s"] = round(time.perf_counter() - t0, 1)
-    summary.update(used=True, kind="epipolar tangency", outlines=sum(o is not None for o in outlines))
-    return TangencyTerm(outlines, intrinsics, options), summary
+    summary.update(
+        used=True, kind="epipolar tangency", outlines=sum(o is not None for o in outlines)
+    )
+    return TangencyTerm(outlines, intrinsics, options)
 
 
 def weak_turns(u) -> list[str]:

@@ -128,7 +128,9 @@ def outline_of_photo(
     uv[:, 1] = np.clip(uv[:, 1], 0, h - 1)
     hull = uv[ConvexHull(uv).vertices]
     b = options.border_px
-    clipped = (hull[:, 0] < b) | (hull[:, 0] > w - 1 - b) | (hull[:, 1] < b) | (hull[:, 1] > h - 1 - b)
+    clipped = (
+        (hull[:, 0] < b) | (hull[:, 0] > w - 1 - b) | (hull[:, 1] < b) | (hull[:, 1] > h - 1 - b)
+    )
     # Ideal pixels (vertices on the frame stay where they are: they are not used).
     rays = intrinsics.pixel_rays(hull)
     ideal = np.stack(
@@ -409,7 +411,12 @@ class TangencyTerm:
 
     def _tangents(self, world_from_cams):
         return find_tangents(
-            self.outlines, world_from_cams, self.intrinsics, None, self.options, keys=self.keys,
+            self.outlines,
+            world_from_cams,
+            self.intrinsics,
+            None,
+            self.options,
+            keys=self.keys,
             padded=self.padded,
         )
 
