@@ -185,7 +185,7 @@ def _inv3(V: np.ndarray) -> np.ndarray:
 
 def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
     """``out[i] = sum of values[index == i]``, (size, ...) (np.add.at, but fast)."""
-    flat = values.reshape(len(values), -1)
+    flat = values.reshape(len(values), int(np.prod(values.shape[1:])))
     out = np.empty((size, flat.shape[1]))
     for j in range(flat.shape[1]):
         out[:, j] = np.bincount(index, weights=flat[:, j], minlength=size)
@@ -471,7 +471,10 @@ def bundle_adjust(
         ],
         axis=1,
     )
-    points, angle = triangulate(tracks, _inv(world_from_cams0), intrinsics)
+    if tracks.num_tracks:
+        points, angle = triangulate(tracks, _inv(world_from_cams0), intrinsics)
+    else:  # outlines only
+        points, angle = np.zeros((0, 3)), np.zeros(0)
     keep_track = np.isfinite(points).all(axis=1) & (angle >= options.min_angle_deg)
     active = keep_track[tracks.track]
     candidates = np.bincount(tracks.photo[active], minlength=n)
@@ -565,7 +568,8 @@ def bundle_adjust(
     sums = np.bincount(photo, weights=e**2, minlength=n)
     rms = np.full(n, np.nan)
     rms[inliers > 0] = np.sqrt(sums[inliers > 0] / inliers[inliers > 0])
-    sigma = solver.rotation_sigma_deg(R, C, X_all[used]) if len(obs) else np.full(n, np.inf)
+    pinned = len(obs) or tangency is not None
+    sigma = solver.rotation_sigma_deg(R, C, X_all[used]) if pinned else np.full(n, np.inf)
     typical = float(np.nanmedian(rms)) if np.any(np.isfinite(rms)) else np.nan
     dropped = 1.0 - inliers / np.maximum(candidates, 1)
     tangents = tangency.counts(n) if tangency is not None else np.zeros(n, np.int64)

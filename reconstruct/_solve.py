@@ -230,59 +230,90 @@ def solve_cameras(
     )
 
 
+def _registered(result) -> int:
+    return sum(s == "ok" for s in result.status)
+
+
 def _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, config, timings,
                        progress, where):  # fmt: skip
     """Bundle adjustment against the priors, with the outlines' epipolar tangencies
     (``reconstruct._tangency``) when ``contours`` is on; by default (auto) only when the
     features alone leave a photo unsolved (too few inliers, or its rotation not pinned)
-    and at least 5 % of the pixels are backdrop. On the textured templeRing, whose
-    backdrop's lit folds join some outlines, the features alone measure better
-    (docs/reconstruct.md)."""
+    and at least 5 % of the pixels are backdrop. Photos still unsolved are then matched
+    again along the epipolar lines the outlines pinned, and adjusted again.
+
+    In auto mode each step is kept only when it solves more photos than the one before
+    (the simulated turntable's platform, clipped by every frame, leaves its outlines
+    few usable tangents, and its checkered top matched along epipolar lines gives tracks
+    that join wrongly); on the textured templeRing, where the backdrop's lit folds join
+    some outlines, the features alone solve every photo and nothing changes."""
     from ._bundle import bundle_adjust
 
     choice = config.contours_choice
     summary: dict = {"used": False}
     result = None
     t0 = time.perf_counter()
+
+    def done(best):
+        timings["refine_s"] = round(time.perf_counter() - t0, 1)
+        return CamerasSolution("photos-only", None, best, tracks, None, summary, None, timings)
+
     if choice is not True and tracks.num_tracks:
         result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
-        unsolved = [k for k, s in enumerate(result.status) if s != "ok"]
-        summary["unsolved_with_features_only"] = len(unsolved)
+        unsolved = len(result.status) - _registered(result)
+        summary["unsolved_with_features_only"] = unsolved
         if choice is False or not unsolved:
-            timings["refine_s"] = round(time.perf_counter() - t0, 1)
-            return CamerasSolution("photos-only", None, result, tracks, None, summary, None,
-                                   timings)  # fmt: skip
+            return done(result)
     fraction = background_fraction(grey, config.background_level)
     summary["background_fraction"] = round(fraction, 4)
     if choice is None and fraction < ContourOptions().min_background:
         if result is None:
             raise ReconstructError(f"{where}: no feature matched between photos, and too little "
                                    "dark backdrop for outlines")  # fmt: skip
-        timings["refine_s"] = round(time.perf_counter() - t0, 1)
-        return CamerasSolution("photos-only", None, result, tracks, None, summary, None, timings)
+        return done(result)
     tangency = _tangency_term(grey, intrinsics, config, timings, summary)
-    result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress,
-                           tangency=tangency)  # fmt: skip
-    unsolved = [k for k, s in enumerate(result.status) if s != "ok"]
-    summary["unsolved_with_outlines"] = len(unsolved)
-    if unsolved:
-        # The outlines put the photos the features could not solve within a few pixels
-        # of their epipolar lines: matches searched along those lines, then again.
-        guided = _guided_matches(features, intrinsics, result.world_from_cams, unsolved)
-        summary["guided_matches"] = int(sum(len(m.pairs) for m in guided))
-        if guided:
-            tracks = build_tracks(features, list(matches) + guided)
-            tangency = _tangency_term(grey, intrinsics, config, timings, summary)
-            result = bundle_adjust(tracks, intrinsics, result.world_from_cams, priors,
-                                   progress=progress, tangency=tangency)  # fmt: skip
+    clipped = sum(o is None or bool(o.clipped.any()) for o in tangency.outlines)
+    summary["outlines_clipped"] = clipped
+    if result is not None and choice is None and clipped > len(grey) / 2:
+        # Where the frame clips most outlines (the simulated turntable's platform runs
+        # off every photo) few tangents are usable, and those few pinned nothing there.
+        summary["kept"] = "features only (the frame clips most outlines)"
+        return done(result)
+    found = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress,
+                          tangency=tangency)  # fmt: skip
     summary["tangents"] = int(len(tangency.keys))
-    timings["refine_s"] = round(time.perf_counter() - t0, 1)
-    return CamerasSolution("photos-only", None, result, tracks, None, summary, None, timings)
+    summary["unsolved_with_outlines"] = len(found.status) - _registered(found)
+    if result is not None and choice is None and _registered(found) <= _registered(result):
+        summary["kept"] = "features only (the outlines solved no more photos)"
+        return done(result)
+    result = found
+    summary["used"] = True
+    unsolved = [k for k, s in enumerate(result.status) if s != "ok"]
+    if not unsolved:
+        return done(result)
+    # The outlines put the photos the features could not solve within a few pixels of
+    # their epipolar lines: matches searched along those lines, then adjusted again.
+    guided = _guided_matches(features, intrinsics, result.world_from_cams, unsolved)
+    summary["guided_matches"] = int(sum(len(m.pairs) for m in guided))
+    if not guided:
+        return done(result)
+    tracks_guided = build_tracks(features, list(matches) + guided)
+    tangency = type(tangency)(tangency.outlines, intrinsics, tangency.options)  # afresh
+    found = bundle_adjust(tracks_guided, intrinsics, result.world_from_cams, priors,
+                          progress=progress, tangency=tangency)  # fmt: skip
+    if choice is None and _registered(found) <= _registered(result):
+        summary["kept"] = "without the guided matches (they solved no more photos)"
+        return done(result)
+    summary["tangents"] = int(len(tangency.keys))
+    tracks = tracks_guided
+    return done(found)
 
 
 def _guided_matches(features, intrinsics, world_from_cams, photos) -> list:
     """Matches of each of ``photos`` with every other photo along the epipolar lines of
-    the poses ``world_from_cams`` (n, 4, 4): a list of Matches."""
+    the poses ``world_from_cams`` (n, 4, 4): a list of Matches. (Only the nearest by
+    viewing direction, or only pairs without verified matches, were measured worse on
+    dinoSparseRing: 0.169 and 0.140 degrees median against 0.122.)"""
     from ._features import Matches, match_pair_guided
     from ._tangency import fundamental
 
@@ -309,9 +340,7 @@ def _tangency_term(grey, intrinsics, config, timings, summary):
     options = TangencyOptions(level=float(config.outline_level))
     outlines = outlines_from_photos(grey, intrinsics, options)
     timings["outlines_s"] = round(time.perf_counter() - t0, 1)
-    summary.update(
-        used=True, kind="epipolar tangency", outlines=sum(o is not None for o in outlines)
-    )
+    summary.update(kind="epipolar tangency", outlines=sum(o is not None for o in outlines))
     return TangencyTerm(outlines, intrinsics, options)
 
 

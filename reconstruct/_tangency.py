@@ -33,7 +33,16 @@ import numpy as np
 
 from rigs import CameraIntrinsics
 
-__all__ = ["Outline", "TangencyOptions", "outlines_from_photos", "tangency_residuals"]
+__all__ = [
+    "Outline",
+    "TangencyOptions",
+    "TangencyTerm",
+    "Tangents",
+    "find_tangents",
+    "outlines_from_photos",
+    "tangency_jacobian",
+    "tangency_residuals",
+]
 
 
 @dataclass(frozen=True)
@@ -47,7 +56,11 @@ class TangencyOptions:
         (Middlebury's dinosaur: 0.19 of full scale, 48).
     sigma_px : float
         Gap between a mapped tangent line and the outline that costs as much as one
-        pixel of reprojection error.
+        pixel of reprojection error. Half a pixel: on dinoSparseRing the gaps fit to
+        0.12 px RMS at the solution (the features to 0.45 px against their 1 px); at
+        1 px the outline-pinned photos were pinned formally to 0.22-0.63 degrees and two
+        fewer were solved. Each frontier point is measured in both photos (two
+        residuals), which this counts as independent.
     border_px : float
         A tangent point closer than this to the frame is clipped.
     clip_margin_px : float
@@ -82,14 +95,17 @@ class Outline:
 
     @property
     def centre(self) -> np.ndarray:
+        """(2,) the mean of the hull's vertices."""
         return self.hull.mean(axis=0)
 
     @property
     def radius(self) -> float:
+        """The largest distance (pixels) of a vertex from :attr:`centre`."""
         return float(np.max(np.linalg.norm(self.hull - self.centre, axis=1)))
 
 
 def _largest_component(mask: np.ndarray) -> np.ndarray:
+    """The largest 8-connected region of ``mask`` (h, w) bool."""
     import cv2
 
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), 8)
@@ -107,7 +123,10 @@ def outline_of_photo(
 
     The object is the largest connected region brighter than ``level`` (specks of the
     backdrop that pass the level are other, small regions); its outline is the
-    sub-pixel iso-line of the photo at ``level`` around it.
+    sub-pixel iso-line of the photo at ``level`` around it (marching squares), so that
+    no shadow inside the object matters, only the outline's outermost points. The hull
+    is taken in the photo's pixels, then undistorted (nearly convex still for the
+    distortion of real lenses).
     """
     import cv2
     from scipy.spatial import ConvexHull
@@ -149,6 +168,7 @@ def outlines_from_photos(grey, intrinsics, options: TangencyOptions = TangencyOp
 
 
 def _K(intrinsics) -> np.ndarray:
+    """The pinhole camera matrix (3, 3) (ideal pixels: no distortion)."""
     return np.array(
         [[intrinsics.fx, 0, intrinsics.cx], [0, intrinsics.fy, intrinsics.cy], [0, 0, 1.0]]
     )
@@ -225,6 +245,7 @@ def _line_distance(lines: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _split(world_from_cams):
+    """Rotations (n, 3, 3) and centres (n, 3) of world_from_cam poses (n, 4, 4)."""
     return world_from_cams[:, :3, :3], world_from_cams[:, :3, 3]
 
 
@@ -306,7 +327,6 @@ def find_tangents(
     cross = towards[:, 0:1] * d[:, :, 1] - towards[:, 1:2] * d[:, :, 0]
     angle = np.arctan2(cross, np.einsum("kma,ka->km", d, towards))
     t = np.where(side == 0, np.argmin(angle, axis=1), np.argmax(angle, axis=1))
-    rows = np.arange(len(keys))
     ti = hull[i, t]
     F = fundamental(K, R[i], C[i], R[j], C[j])
     ti_h = np.c_[ti, np.ones(len(keys))]
