@@ -100,7 +100,10 @@ class CamerasConfig:
     )  # fmt: skip
     contours: str = setting(
         "auto", "rig mode: fit the mesh's outline to the photos' dark background (auto: when "
-        "the features leave a turn weakly pinned and at least 5% of the pixels are background)",
+        "the features leave a turn weakly pinned and at least 5% of the pixels are "
+        "background); photos only: the outlines' epipolar tangencies (auto: when the "
+        "features leave photos unsolved, the session has no scans, and the frame clips "
+        "at most half the outlines)",
         choices=CONTOURS,
     )  # fmt: skip
     background_level: int = setting(

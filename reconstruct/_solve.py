@@ -84,6 +84,7 @@ def solve_cameras(
     axes: np.ndarray | None = None,
     kinematics=None,
     has_axes: bool = False,
+    has_scans: bool = False,
     progress: Callable[[int, int, str], None] | None = None,
     where: str = "photos",
 ) -> CamerasSolution:
@@ -110,6 +111,9 @@ def solve_cameras(
     has_axes : bool
         The photos have axis readings (the platform's top is then z = 0 in the rig
         frame and its points are not the object's).
+    has_scans : bool
+        The session has range scans: without a mesh, the outlines' tangencies only when
+        ``contours`` is on (a session with scans is solved as before).
     where : str
         Names the photos in error messages (their shots file).
     """
@@ -151,7 +155,7 @@ def solve_cameras(
     t0 = time.perf_counter()
     if surface is None:
         return _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, config,
-                                  timings, progress, where)  # fmt: skip
+                                  timings, progress, where, has_scans)  # fmt: skip
     if mode == "rig":
         model = PoseModel("rig", kinematics, axes)
         params0 = model.initial(world_from_rig, None)
@@ -235,7 +239,7 @@ def _registered(result) -> int:
 
 
 def _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, config, timings,
-                       progress, where):  # fmt: skip
+                       progress, where, has_scans=False):  # fmt: skip
     """Bundle adjustment against the priors, with the outlines' epipolar tangencies
     (``reconstruct._tangency``) when ``contours`` is on; by default (auto) only when the
     features alone leave a photo unsolved (too few inliers, or its rotation not pinned)
@@ -250,6 +254,8 @@ def _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, conf
     from ._bundle import bundle_adjust
 
     choice = config.contours_choice
+    if choice is None and has_scans:
+        choice = False  # a session with scans: as before, unless asked
     summary: dict = {"used": False}
     result = None
     t0 = time.perf_counter()

@@ -652,8 +652,8 @@ def run_cameras(
             kinematics = RigKinematics.from_config(rig.rig.kind, rig.kinematics)
         solved = solve_cameras(
             grey, features, priors, intrinsics, config, mode=mode, surface=surface, axes=axes,
-            kinematics=kinematics, has_axes=has_axes, progress=progress,
-            where=str(session.path(SHOTS)),
+            kinematics=kinematics, has_axes=has_axes, has_scans=session.path(SCANS).exists(),
+            progress=progress, where=str(session.path(SHOTS)),
         )  # fmt: skip
         timings.update(solved.timings)
         if solved.mode == "photos-only":

@@ -6,7 +6,9 @@ black). The published calibration is perturbed by 1 degree about a random axis a
 centre errors (mm, the published frame's metres). Writes ``photos_only.csv``, one row
 per data set. Issue 32 asks for 16 of 16 dinosaur views at a median of at most 0.25
 degrees and 47 of 47 temple views at most 0.1 degrees; every registered view more than
-1 degree off is counted (``over_1_deg``)."""
+1 degree off is counted (``over_1_deg``). Each set runs twice: ``--contours off`` (the
+features alone) and the default ``auto`` (the outlines' epipolar tangencies where the
+features leave photos unsolved, ``reconstruct._tangency``)."""
 
 from __future__ import annotations
 
@@ -136,7 +138,7 @@ def run_one(name: str, folder: Path, par_name: str, turned: bool, contours: str 
         "outlines": contours,
         "prior_median_deg": round(float(np.median(prior_errors)), 3),
         "median_rms_px": result.summary.get("median_rms_px"),
-        "weakly_pinned": len(result.summary.get("weakly_pinned") or []),
+        "outlines_used": (result.summary.get("contours") or {}).get("used"),
         "features_s": result.summary.get("features_s"),
         "matching_s": result.summary.get("matching_s"),
         "refine_s": result.summary.get("refine_s"),
@@ -155,7 +157,10 @@ def run(out: Path) -> dict:
         if not (folder / par_name).is_file():
             print(f"bench_photos_only: {name} skipped, {folder} not present")
             continue
-        rows.append(run_one(name, folder, par_name, turned))  # features only
+        # Side by side: the features alone, and the default (the outlines' epipolar
+        # tangencies where the features leave photos unsolved).
+        for contours in ("off", "auto"):
+            rows.append(run_one(name, folder, par_name, turned, contours))
     if not rows:
         return {"benchmark": "photos_only", "skipped": f"{DATA} not present"}
     keys = [k for k in rows[0] if k not in ("failed", "per_view_deg")]

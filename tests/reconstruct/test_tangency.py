@@ -134,8 +134,6 @@ def test_outlines_alone_bring_the_poses_in_and_report_them_weakly_pinned(ring):
     result = bundle_adjust(no_tracks, INTRINSICS, priors, priors, tangency=term)
     before, _ = _similarity_errors(priors, truth)
     after, centre = _similarity_errors(result.world_from_cams, truth)
-    print("prior", np.round(before, 3), "after", np.round(after, 3), "centre mm",
-          np.round(1000 * centre, 2), np.round(result.rotation_sigma_deg, 3))  # fmt: skip
     assert np.median(before) > 0.9
     assert np.median(after) < 0.4  # degrees
     assert np.max(after[:12]) < 0.8
