@@ -264,8 +264,23 @@ def _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, conf
         timings["refine_s"] = round(time.perf_counter() - t0, 1)
         return CamerasSolution("photos-only", None, best, tracks, None, summary, None, timings)
 
+    def by_outlines(final, tangencies=None):
+        """Record the photos solved only with the outlines (``summary["by_outlines"]``:
+        [index, what the features alone gave, how it was solved]); ``tangencies``: the
+        result before the guided matches (photos solved only after them say so)."""
+        tangencies = final if tangencies is None else tangencies
+        summary["by_outlines"] = [
+            [k, "no features" if first is None else first.status[k],
+             "the outlines' tangencies" if tangencies.status[k] == "ok" else
+             "the outlines' tangencies and matches along the epipolar lines they pinned"]
+            for k, st in enumerate(final.status)
+            if st == "ok" and (first is None or first.status[k] != "ok")
+        ]  # fmt: skip
+        return final
+
+    first = None
     if choice is not True and tracks.num_tracks:
-        result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
+        result = first = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
         unsolved = len(result.status) - _registered(result)
         summary["unsolved_with_features_only"] = unsolved
         if choice is False or not unsolved:
@@ -296,23 +311,23 @@ def _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, conf
     summary["used"] = True
     unsolved = [k for k, s in enumerate(result.status) if s != "ok"]
     if not unsolved:
-        return done(result)
+        return done(by_outlines(result))
     # The outlines put the photos the features could not solve within a few pixels of
     # their epipolar lines: matches searched along those lines, then adjusted again.
     guided = _guided_matches(features, intrinsics, result.world_from_cams, unsolved)
     summary["guided_matches"] = int(sum(len(m.pairs) for m in guided))
     if not guided:
-        return done(result)
+        return done(by_outlines(result))
     tracks_guided = build_tracks(features, list(matches) + guided)
     tangency = type(tangency)(tangency.outlines, intrinsics, tangency.options)  # afresh
     found = bundle_adjust(tracks_guided, intrinsics, result.world_from_cams, priors,
                           progress=progress, tangency=tangency)  # fmt: skip
     if choice is None and _registered(found) <= _registered(result):
         summary["kept"] = "without the guided matches (they solved no more photos)"
-        return done(result)
+        return done(by_outlines(result))
     summary["tangents"] = int(len(tangency.keys))
     tracks = tracks_guided
-    return done(found)
+    return done(by_outlines(found, result))
 
 
 def _guided_matches(features, intrinsics, world_from_cams, photos) -> list:

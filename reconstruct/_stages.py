@@ -496,16 +496,25 @@ def _photos_only_output(session, records, intrinsics, solved, timings, started) 
         ],
         "rounds": result.history,
     }
+    # Photos the features alone left unsolved and the outlines solved: the weakest.
+    contours = dict(solved.contours)
+    weak = [
+        f"{records[k]['image']}: solved through {via} (rotation sigma "
+        f"{result.rotation_sigma_deg[k]:.3f} degrees); the features alone: {alone}"
+        for k, alone, via in contours.pop("by_outlines", [])
+    ]
+    document["weakly_pinned"] = weak
     atomic_write_json(session.path(CAMERAS), document)
     ok = [k for k in range(n) if result.status[k] == "ok"]
     summary = {
         "photos": n,
         "registered": len(ok),
         "failed": [f"{records[k]['image']}: {result.status[k]}" for k in range(n) if k not in ok],
+        "weakly_pinned": weak,
         "mode": "photos-only",
         "tracks": int(tracks.num_tracks),
         "tracks_used": int(np.isfinite(result.points).all(axis=1).sum()),
-        "contours": solved.contours,
+        "contours": contours,
         "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
         **timings,
         "seconds": round(time.perf_counter() - started, 1),

@@ -139,6 +139,7 @@ def run_one(name: str, folder: Path, par_name: str, turned: bool, contours: str 
         "prior_median_deg": round(float(np.median(prior_errors)), 3),
         "median_rms_px": result.summary.get("median_rms_px"),
         "outlines_used": (result.summary.get("contours") or {}).get("used"),
+        "weakly_pinned": len(result.summary.get("weakly_pinned") or []),
         "features_s": result.summary.get("features_s"),
         "matching_s": result.summary.get("matching_s"),
         "refine_s": result.summary.get("refine_s"),

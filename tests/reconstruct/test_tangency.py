@@ -144,3 +144,37 @@ def test_outlines_alone_bring_the_poses_in_and_report_them_weakly_pinned(ring):
     # the 0.2 degrees a photo needs, and the bundle adjustment says so.
     assert all(s.startswith("failed: rotation not pinned") for s in result.status)
     assert np.all(result.rotation_sigma_deg > 0.2)
+
+
+def test_matches_along_epipolar_lines_where_the_ratio_test_over_the_photo_fails():
+    """Each feature has a twin elsewhere in the other photo (a repeated, texture-poor
+    pattern): the ratio test over the whole photo rejects nearly every match, the search
+    along the epipolar line of known poses keeps the true ones."""
+    from reconstruct._features import Features, match_pair, match_pair_guided
+    from reconstruct._tangency import fundamental
+
+    rng = np.random.default_rng(5)
+    a_pose = _look_at(np.array([0.42, 0.0, 0.17]), np.zeros(3))
+    b_pose = _look_at(np.array([0.36, 0.22, 0.17]), np.zeros(3))
+    points = rng.uniform(-0.03, 0.03, (40, 3))
+
+    def pixels(pose, x):
+        cam = (x - pose[:3, 3]) @ pose[:3, :3]
+        return INTRINSICS.project(cam)
+
+    descriptors = rng.normal(size=(40, 128)).astype(np.float32)
+    seen = descriptors + 0.2 * rng.normal(size=(40, 128)).astype(np.float32)
+    twins = descriptors + 0.2 * rng.normal(size=(40, 128)).astype(np.float32)
+    unit = lambda d: d / np.linalg.norm(d, axis=1, keepdims=True)  # noqa: E731
+    a = Features(pixels(a_pose, points), unit(descriptors))
+    # The twins sit 25 px off the true points, across the epipolar lines (which run
+    # nearly along the rows here).
+    twin_pixels = pixels(b_pose, points) + [0.0, 25.0]
+    b = Features(np.concatenate([pixels(b_pose, points), twin_pixels]),
+                 unit(np.concatenate([seen, twins])))  # fmt: skip
+    K = INTRINSICS.matrix
+    F = fundamental(K, a_pose[:3, :3], a_pose[:3, 3], b_pose[:3, :3], b_pose[:3, 3])
+    assert len(match_pair(a, b, INTRINSICS)) == 0
+    found = match_pair_guided(a, b, INTRINSICS, F)
+    assert len(found) >= 36
+    assert np.all(found[:, 1] == found[:, 0])  # each with its true point, not its twin
