@@ -23,6 +23,13 @@ An earlier photos-only solver alternated resection and intersection (points from
 poses, then poses against the points): alternation creeps along the problem's shallow
 valleys, and on the templeRing it stopped by its priors.
 
+Where the photos' outlines are given (``tangency``, :mod:`reconstruct._tangency`), their
+epipolar tangencies join the cost: residuals between pairs of poses only (no points), in
+units of their own sigma, through the same Huber scale and outlier rounds as the
+reprojection errors; their normal equations add to the Schur complement's diagonal
+blocks and, between the two photos of each pair, off them. A photo they pin may then be
+solved with fewer feature inliers than ``min_inliers`` (a textureless view).
+
 Observations are compared in the ideal (undistorted) pinhole image: each keypoint is
 undistorted once, so that the Jacobians are the pinhole's; without lens distortion the
 residuals are the pixel errors themselves.

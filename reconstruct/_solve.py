@@ -279,6 +279,8 @@ def _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, conf
         return final
 
     first = None
+    if choice is False and not tracks.num_tracks:
+        raise ReconstructError(f"{where}: no feature matched between photos")
     if choice is not True and tracks.num_tracks:
         result = first = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
         unsolved = len(result.status) - _registered(result)
@@ -312,22 +314,34 @@ def _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, conf
     unsolved = [k for k, s in enumerate(result.status) if s != "ok"]
     if not unsolved:
         return done(by_outlines(result))
-    # The outlines put the photos the features could not solve within a few pixels of
-    # their epipolar lines: matches searched along those lines, then adjusted again.
+    guided = _with_guided_matches(result, unsolved, features, matches, intrinsics, priors,
+                                  tangency, progress, summary)  # fmt: skip
+    if guided is None or (choice is None and _registered(guided[0]) <= _registered(result)):
+        if guided is not None:
+            summary["kept"] = "without the guided matches (they solved no more photos)"
+        return done(by_outlines(result))
+    found, tracks = guided
+    return done(by_outlines(found, result))
+
+
+def _with_guided_matches(result, unsolved, features, matches, intrinsics, priors, tangency,
+                         progress, summary):  # fmt: skip
+    """The outlines put the photos the features could not solve within a few pixels of
+    their epipolar lines: matches searched along those lines for the ``unsolved``, and
+    everything adjusted again from ``result``'s poses. (BundleResult, Tracks), or None
+    when nothing matched; ``summary`` gets ``guided_matches`` and ``tangents``."""
+    from ._bundle import bundle_adjust
+
     guided = _guided_matches(features, intrinsics, result.world_from_cams, unsolved)
     summary["guided_matches"] = int(sum(len(m.pairs) for m in guided))
     if not guided:
-        return done(by_outlines(result))
-    tracks_guided = build_tracks(features, list(matches) + guided)
+        return None
+    tracks = build_tracks(features, list(matches) + guided)
     tangency = type(tangency)(tangency.outlines, intrinsics, tangency.options)  # afresh
-    found = bundle_adjust(tracks_guided, intrinsics, result.world_from_cams, priors,
+    found = bundle_adjust(tracks, intrinsics, result.world_from_cams, priors,
                           progress=progress, tangency=tangency)  # fmt: skip
-    if choice is None and _registered(found) <= _registered(result):
-        summary["kept"] = "without the guided matches (they solved no more photos)"
-        return done(by_outlines(result))
-    summary["tangents"] = int(len(tangency.keys))
-    tracks = tracks_guided
-    return done(by_outlines(found, result))
+    summary["tangents_with_guided_matches"] = int(len(tangency.keys))
+    return found, tracks
 
 
 def _guided_matches(features, intrinsics, world_from_cams, photos) -> list:
