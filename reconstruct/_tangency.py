@@ -17,8 +17,18 @@ tens of pixels, which pins nothing.
 
 A tangent is skipped where the outline is clipped by the frame (the tangent point on or
 near the border, or a clipped stretch of the outline near the tangent line: the unseen
-part of the object may cross it), and pairs whose epipole lies near the outline (the
-tangents' direction is then ill-conditioned) give none.
+part of the object may cross it; a clipped photo keeps the tangents on its open side),
+and pairs whose epipole lies near the outline (the tangents' direction is then
+ill-conditioned) give none.
+
+Furukawa et al. make each frontier point a 3D unknown observed in both photos; here the
+residual is the gap itself, a function of the two poses only, which to first order is
+the same constraint without the extra unknowns (the tangent points slide along the
+outlines as the poses move, but the gap is stationary in that slide). The residuals
+join :func:`reconstruct._bundle.bundle_adjust` through :class:`TangencyTerm`. At the
+published dinoSparseRing calibration they are 0.42 px (median) and a quarter-degree
+turn of one camera about an image axis raises its RMS to 5 to 13 px; what one outline
+cannot tell apart is a turn from a sideways shift, which only the object's depth does.
 
 Frames: ``world_from_cam`` (4, 4) as everywhere; rotations updated on the right, in the
 camera's frame (``R exp(dw)``), centres directly, as in :mod:`reconstruct._bundle`.
