@@ -23,6 +23,13 @@ An earlier photos-only solver alternated resection and intersection (points from
 poses, then poses against the points): alternation creeps along the problem's shallow
 valleys, and on the templeRing it stopped by its priors.
 
+Where the photos' outlines are given (``tangency``, :mod:`reconstruct._tangency`), their
+epipolar tangencies join the cost: residuals between pairs of poses only (no points), in
+units of their own sigma, through the same Huber scale and outlier rounds as the
+reprojection errors; their normal equations add to the Schur complement's diagonal
+blocks and, between the two photos of each pair, off them. A photo they pin may then be
+solved with fewer feature inliers than ``min_inliers`` (a textureless view).
+
 Observations are compared in the ideal (undistorted) pinhole image: each keypoint is
 undistorted once, so that the Jacobians are the pinhole's; without lens distortion the
 residuals are the pixel errors themselves.
@@ -91,6 +98,10 @@ class BundleOptions:
     max_rotation_sigma_deg : float
         A photo whose rotation the observations pin less well than this (one standard
         deviation, the other photos held) fails.
+    min_tangents : int
+        With outlines: a photo with fewer inlier observations than ``min_inliers`` is
+        still solved when it keeps at least this many tangency residuals (and they pin
+        its rotation).
     """
 
     prior_rotation_deg: float = 1.0
@@ -107,6 +118,7 @@ class BundleOptions:
     max_rms_ratio: float = 2.0
     max_outlier_fraction: float = 0.2
     max_rotation_sigma_deg: float = 0.2
+    min_tangents: int = 8
 
 
 @dataclass
@@ -164,6 +176,13 @@ def _right_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) + 0.5 * K + coeff * (K @ K)
 
 
+def _poses(R: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """world_from_cam (n, 4, 4) from rotations (n, 3, 3) and centres (n, 3)."""
+    out = np.tile(np.eye(4), (len(R), 1, 1))
+    out[:, :3, :3], out[:, :3, 3] = R, C
+    return out
+
+
 def _inv3(V: np.ndarray) -> np.ndarray:
     """Inverses of (t, 3, 3) symmetric positive (semi-)definite blocks, with a tiny
     ridge so that a point seen along one line only does not break the solve."""
@@ -173,7 +192,7 @@ def _inv3(V: np.ndarray) -> np.ndarray:
 
 def _sum_by(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
     """``out[i] = sum of values[index == i]``, (size, ...) (np.add.at, but fast)."""
-    flat = values.reshape(len(values), -1)
+    flat = values.reshape(len(values), int(np.prod(values.shape[1:])))
     out = np.empty((size, flat.shape[1]))
     for j in range(flat.shape[1]):
         out[:, j] = np.bincount(index, weights=flat[:, j], minlength=size)
@@ -208,8 +227,11 @@ def _make_problem(photo, track, ideal) -> _Problem:
 class _Solver:
     """Levenberg-Marquardt with the points eliminated, for one set of observations."""
 
-    def __init__(self, problem, K, num_photos, prior_R, prior_C, options, scale, tolerance, cap):
+    def __init__(self, problem, K, num_photos, prior_R, prior_C, options, scale, tolerance, cap,
+                 tangency=None):  # fmt: skip
         self.p = problem
+        self.tangency = tangency
+        self._pair_blocks = None
         self.fx, self.fy, self.cx, self.cy = K
         self.n = num_photos
         self.prior_R = prior_R
@@ -246,7 +268,36 @@ class _Solver:
         _, c, _ = self._robust(r, xc)
         phi = _log(np.einsum("nji,njk->nik", self.prior_R, R)) / self.sr
         dc = (C - self.prior_C) / self.st
-        return float(c.sum() + 0.5 * np.sum(phi**2) + 0.5 * np.sum(dc**2))
+        return float(c.sum() + self._tangency_cost(R, C) + 0.5 * np.sum(phi**2)
+                     + 0.5 * np.sum(dc**2))  # fmt: skip
+
+    def _tangency_cost(self, R, C) -> float:
+        if self.tangency is None:
+            return 0.0
+        r, valid, _ = self.tangency.residuals(_poses(R, C))
+        _, cost = _huber_weights(np.where(valid, np.abs(r), self.cap), self.scale)
+        return float(cost.sum())
+
+    def _add_tangency(self, R, C, U, g_c):
+        """The tangency residuals' normal equations: their diagonal blocks into ``U`` and
+        gradient into ``g_c`` (in place); the blocks between photos kept for
+        :meth:`reduced` (dense, 6n x 6n)."""
+        n = self.n
+        self._pair_blocks = np.zeros((6 * n, 6 * n))
+        if self.tangency is None or len(self.tangency.keys) == 0:
+            return
+        r, J, valid, t = self.tangency.linearise(_poses(R, C))
+        weight, _ = _huber_weights(np.abs(r), self.scale)
+        weight = np.where(valid, weight, 0.0)
+        Ji, Jj = J[:, :6], J[:, 6:]
+        wi, wj = Ji * weight[:, None], Jj * weight[:, None]
+        U += _sum_by(t.i, wi[:, :, None] * Ji[:, None, :], n)
+        U += _sum_by(t.j, wj[:, :, None] * Jj[:, None, :], n)
+        g_c += _sum_by(t.i, wi * r[:, None], n) + _sum_by(t.j, wj * r[:, None], n)
+        cross = np.zeros((n, n, 6, 6))
+        np.add.at(cross, (t.i, t.j), wi[:, :, None] * Jj[:, None, :])
+        cross = cross + np.swapaxes(np.swapaxes(cross, 0, 1), 2, 3)
+        self._pair_blocks = cross.transpose(0, 2, 1, 3).reshape(6 * n, 6 * n)
 
     def linearise(self, R, C, X):
         """Normal-equation blocks: U (n, 6, 6), V (t, 3, 3), W (k, 6, 3), g_c, g_p."""
@@ -280,6 +331,7 @@ class _Solver:
         g_c[:, :3] += np.einsum("nri,nr->ni", Jr, phi / self.sr)
         U[:, 3:, 3:] += np.eye(3) / self.st**2
         g_c[:, 3:] += (C - self.prior_C) / self.st**2
+        self._add_tangency(R, C, U, g_c)
         return U, V, W, g_c, g_p
 
     def _structure(self):
@@ -310,6 +362,8 @@ class _Solver:
         BV = csr_matrix((WV.ravel()[order], indices, indptr), shape=shape)
         Bt = csr_matrix((W.ravel()[order_t], indices_t, indptr_t), shape=shape[::-1])
         S = -(BV @ Bt).toarray()
+        if self._pair_blocks is not None:
+            S += self._pair_blocks
         for i in range(self.n):
             S[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] += U[i]
         return S, Vinv, WV
@@ -394,6 +448,7 @@ def bundle_adjust(
     *,
     options: BundleOptions = BundleOptions(),
     progress: Progress | None = None,
+    tangency=None,
 ) -> BundleResult:
     """Refine every pose and track point against the photos and the pose priors.
 
@@ -406,6 +461,9 @@ def bundle_adjust(
         Start poses (usually the priors).
     priors : (n, 4, 4)
         Prior ``world_from_cam`` of each photo.
+    tangency : TangencyTerm, optional
+        The outlines' epipolar tangencies (:mod:`reconstruct._tangency`), residuals beside
+        the reprojection errors, with the same robust rounds.
     """
     from ._tracks import _inv, triangulate
 
@@ -420,7 +478,10 @@ def bundle_adjust(
         ],
         axis=1,
     )
-    points, angle = triangulate(tracks, _inv(world_from_cams0), intrinsics)
+    if tracks.num_tracks:
+        points, angle = triangulate(tracks, _inv(world_from_cams0), intrinsics)
+    else:  # outlines only
+        points, angle = np.zeros((0, 3)), np.zeros(0)
     keep_track = np.isfinite(points).all(axis=1) & (angle >= options.min_angle_deg)
     active = keep_track[tracks.track]
     candidates = np.bincount(tracks.photo[active], minlength=n)
@@ -445,7 +506,10 @@ def bundle_adjust(
         final = threshold <= options.outlier_px
         scale = np.inf if final else options.loss_scale_px * threshold / options.outlier_px
         tolerance = options.tolerance if final else 1e-4
-        solver = _Solver(problem, K, n, prior_R, prior_C, options, scale, tolerance, 2 * threshold)
+        if tangency is not None:
+            tangency.refresh(_poses(R, C))
+        solver = _Solver(problem, K, n, prior_R, prior_C, options, scale, tolerance,
+                         2 * threshold, tangency)  # fmt: skip
         R, C, X, cost, iterations = solver.solve(R, C, X_all[used])
         X_all[used] = X
         r, xc = solver.residuals(R, C, X)
@@ -462,6 +526,13 @@ def bundle_adjust(
                 "dropped": int(bad.sum()),
             }
         )
+        if tangency is not None:
+            history[-1]["tangents"] = len(tangency.keys)
+            history[-1]["tangents_dropped"] = tangency.drop(_poses(R, C), threshold)
+            r_t, _, _ = tangency.residuals(_poses(R, C))
+            history[-1]["tangents_rms_px"] = (
+                float(tangency.options.sigma_px * np.sqrt(np.mean(r_t**2))) if len(r_t) else np.nan
+            )
         if progress is not None:
             progress(
                 round_ + 1,
@@ -470,7 +541,8 @@ def bundle_adjust(
                 f"{int(bad.sum())} dropped",
             )
         active[obs[bad]] = False
-        if final and not np.any(bad):
+        tangents_dropped = tangency is not None and history[-1]["tangents_dropped"] > 0
+        if final and not np.any(bad) and not tangents_dropped:
             break
     # Final statistics over the observations kept (the last round's inliers).
     counts = np.bincount(tracks.track[active], minlength=tracks.num_tracks)
@@ -478,7 +550,16 @@ def bundle_adjust(
     obs = np.flatnonzero(active)
     problem, used = _make_problem(tracks.photo[obs], tracks.track[obs], ideal[obs])
     solver = _Solver(
-        problem, K, n, prior_R, prior_C, options, np.inf, options.tolerance, options.outlier_px
+        problem,
+        K,
+        n,
+        prior_R,
+        prior_C,
+        options,
+        np.inf,
+        options.tolerance,
+        options.outlier_px,
+        tangency,
     )
     world_from_cams = np.tile(np.eye(4), (n, 1, 1))
     world_from_cams[:, :3, :3] = R
@@ -494,12 +575,20 @@ def bundle_adjust(
     sums = np.bincount(photo, weights=e**2, minlength=n)
     rms = np.full(n, np.nan)
     rms[inliers > 0] = np.sqrt(sums[inliers > 0] / inliers[inliers > 0])
-    sigma = solver.rotation_sigma_deg(R, C, X_all[used]) if len(obs) else np.full(n, np.inf)
+    pinned = len(obs) or tangency is not None
+    sigma = solver.rotation_sigma_deg(R, C, X_all[used]) if pinned else np.full(n, np.inf)
     typical = float(np.nanmedian(rms)) if np.any(np.isfinite(rms)) else np.nan
     dropped = 1.0 - inliers / np.maximum(candidates, 1)
+    tangents = tangency.counts(n) if tangency is not None else np.zeros(n, np.int64)
+    pinned_by_outline = tangents >= options.min_tangents
+    by_outline = (inliers < options.min_inliers) & pinned_by_outline
+    # A wrong pose that kept only the observations it explains is what the outlier
+    # fraction detects; where the outlines pin the photo they detect it instead (and
+    # matches searched along epipolar lines are mostly candidates, not verified).
+    dropped[pinned_by_outline] = 0.0
     status = []
     for i in range(n):
-        if inliers[i] < options.min_inliers:
+        if inliers[i] < options.min_inliers and not by_outline[i]:
             status.append(f"failed: {inliers[i]} inlier observations (need {options.min_inliers})")
         elif rms[i] > options.max_rms_px:
             status.append(f"failed: reprojection RMS {rms[i]:.2f} px (limit {options.max_rms_px})")

@@ -84,6 +84,7 @@ def solve_cameras(
     axes: np.ndarray | None = None,
     kinematics=None,
     has_axes: bool = False,
+    has_scans: bool = False,
     progress: Callable[[int, int, str], None] | None = None,
     where: str = "photos",
 ) -> CamerasSolution:
@@ -110,6 +111,9 @@ def solve_cameras(
     has_axes : bool
         The photos have axis readings (the platform's top is then z = 0 in the rig
         frame and its points are not the object's).
+    has_scans : bool
+        The session has range scans: without a mesh, the outlines' tangencies only when
+        ``contours`` is on (a session with scans is solved as before).
     where : str
         Names the photos in error messages (their shots file).
     """
@@ -127,7 +131,7 @@ def solve_cameras(
     matches = match_photos(features, pairs, intrinsics, progress=progress)
     tracks = build_tracks(features, matches)
     timings["matching_s"] = round(time.perf_counter() - t0, 1)
-    if tracks.num_tracks == 0:
+    if tracks.num_tracks == 0 and (surface is not None or config.contours_choice is False):
         raise ReconstructError(f"{where}: no feature matched between photos")
     world_from_rig = np.eye(4)
     placement_fitness = None
@@ -150,11 +154,8 @@ def solve_cameras(
     timings["placement_s"] = round(time.perf_counter() - t0, 1)
     t0 = time.perf_counter()
     if surface is None:
-        from ._bundle import bundle_adjust
-
-        result = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
-        timings["refine_s"] = round(time.perf_counter() - t0, 1)
-        return CamerasSolution("photos-only", None, result, tracks, None, {}, None, timings)
+        return _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, config,
+                                  timings, progress, where, has_scans)  # fmt: skip
     if mode == "rig":
         model = PoseModel("rig", kinematics, axes)
         params0 = model.initial(world_from_rig, None)
@@ -231,6 +232,151 @@ def solve_cameras(
     return CamerasSolution(
         mode, model, result, tracks, placement_fitness, summary_contours, remeasured, timings
     )
+
+
+def _registered(result) -> int:
+    return sum(s == "ok" for s in result.status)
+
+
+def _solve_photos_only(grey, features, matches, tracks, priors, intrinsics, config, timings,
+                       progress, where, has_scans=False):  # fmt: skip
+    """Bundle adjustment against the priors, with the outlines' epipolar tangencies
+    (``reconstruct._tangency``) when ``contours`` is on; by default (auto) only when the
+    features alone leave a photo unsolved (too few inliers, or its rotation not pinned)
+    and at least 5 % of the pixels are backdrop. Photos still unsolved are then matched
+    again along the epipolar lines the outlines pinned, and adjusted again.
+
+    In auto mode each step is kept only when it solves more photos than the one before
+    (the simulated turntable's platform, clipped by every frame, leaves its outlines
+    few usable tangents, and its checkered top matched along epipolar lines gives tracks
+    that join wrongly); on the textured templeRing, where the backdrop's lit folds join
+    some outlines, the features alone solve every photo and nothing changes."""
+    from ._bundle import bundle_adjust
+
+    choice = config.contours_choice
+    if choice is None and has_scans:
+        choice = False  # a session with scans: as before, unless asked
+    summary: dict = {"used": False}
+    result = None
+    t0 = time.perf_counter()
+
+    def done(best):
+        timings["refine_s"] = round(time.perf_counter() - t0, 1)
+        return CamerasSolution("photos-only", None, best, tracks, None, summary, None, timings)
+
+    def by_outlines(final, tangencies=None):
+        """Record the photos solved only with the outlines (``summary["by_outlines"]``:
+        [index, what the features alone gave, how it was solved]); ``tangencies``: the
+        result before the guided matches (photos solved only after them say so)."""
+        tangencies = final if tangencies is None else tangencies
+        summary["by_outlines"] = [
+            [k, "no features" if first is None else first.status[k],
+             "the outlines' tangencies" if tangencies.status[k] == "ok" else
+             "the outlines' tangencies and matches along the epipolar lines they pinned"]
+            for k, st in enumerate(final.status)
+            if st == "ok" and (first is None or first.status[k] != "ok")
+        ]  # fmt: skip
+        return final
+
+    first = None
+    if choice is False and not tracks.num_tracks:
+        raise ReconstructError(f"{where}: no feature matched between photos")
+    if choice is not True and tracks.num_tracks:
+        result = first = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress)
+        unsolved = len(result.status) - _registered(result)
+        summary["unsolved_with_features_only"] = unsolved
+        if choice is False or not unsolved:
+            return done(result)
+    fraction = background_fraction(grey, config.background_level)
+    summary["background_fraction"] = round(fraction, 4)
+    if choice is None and fraction < ContourOptions().min_background:
+        if result is None:
+            raise ReconstructError(f"{where}: no feature matched between photos, and too little "
+                                   "dark backdrop for outlines")  # fmt: skip
+        return done(result)
+    tangency = _tangency_term(grey, intrinsics, config, timings, summary)
+    clipped = sum(o is None or bool(o.clipped.any()) for o in tangency.outlines)
+    summary["outlines_clipped"] = clipped
+    if result is not None and choice is None and clipped > len(grey) / 2:
+        # Where the frame clips most outlines (the simulated turntable's platform runs
+        # off every photo) few tangents are usable, and those few pinned nothing there.
+        summary["kept"] = "features only (the frame clips most outlines)"
+        return done(result)
+    found = bundle_adjust(tracks, intrinsics, priors, priors, progress=progress,
+                          tangency=tangency)  # fmt: skip
+    summary["tangents"] = int(len(tangency.keys))
+    summary["unsolved_with_outlines"] = len(found.status) - _registered(found)
+    if result is not None and choice is None and _registered(found) <= _registered(result):
+        summary["kept"] = "features only (the outlines solved no more photos)"
+        return done(result)
+    result = found
+    summary["used"] = True
+    unsolved = [k for k, s in enumerate(result.status) if s != "ok"]
+    if not unsolved:
+        return done(by_outlines(result))
+    guided = _with_guided_matches(result, unsolved, features, matches, intrinsics, priors,
+                                  tangency, progress, summary)  # fmt: skip
+    if guided is None or (choice is None and _registered(guided[0]) <= _registered(result)):
+        if guided is not None:
+            summary["kept"] = "without the guided matches (they solved no more photos)"
+        return done(by_outlines(result))
+    found, tracks = guided
+    return done(by_outlines(found, result))
+
+
+def _with_guided_matches(result, unsolved, features, matches, intrinsics, priors, tangency,
+                         progress, summary):  # fmt: skip
+    """The outlines put the photos the features could not solve within a few pixels of
+    their epipolar lines: matches searched along those lines for the ``unsolved``, and
+    everything adjusted again from ``result``'s poses. (BundleResult, Tracks), or None
+    when nothing matched; ``summary`` gets ``guided_matches`` and ``tangents``."""
+    from ._bundle import bundle_adjust
+
+    guided = _guided_matches(features, intrinsics, result.world_from_cams, unsolved)
+    summary["guided_matches"] = int(sum(len(m.pairs) for m in guided))
+    if not guided:
+        return None
+    tracks = build_tracks(features, list(matches) + guided)
+    tangency = type(tangency)(tangency.outlines, intrinsics, tangency.options)  # afresh
+    found = bundle_adjust(tracks, intrinsics, result.world_from_cams, priors,
+                          progress=progress, tangency=tangency)  # fmt: skip
+    summary["tangents_with_guided_matches"] = int(len(tangency.keys))
+    return found, tracks
+
+
+def _guided_matches(features, intrinsics, world_from_cams, photos) -> list:
+    """Matches of each of ``photos`` with every other photo along the epipolar lines of
+    the poses ``world_from_cams`` (n, 4, 4): a list of Matches. (Only the nearest by
+    viewing direction, or only pairs without verified matches, were measured worse on
+    dinoSparseRing: 0.169 and 0.140 degrees median against 0.122.)"""
+    from ._features import Matches, match_pair_guided
+    from ._tangency import fundamental
+
+    K = intrinsics.matrix
+    R, C = world_from_cams[:, :3, :3], world_from_cams[:, :3, 3]
+    out, done = [], set()
+    for v in photos:
+        for j in range(len(features)):
+            if j == v or (min(v, j), max(v, j)) in done:
+                continue
+            done.add((min(v, j), max(v, j)))
+            F = fundamental(K, R[v], C[v], R[j], C[j])
+            found = match_pair_guided(features[v], features[j], intrinsics, F)
+            if len(found):
+                out.append(Matches(int(v), int(j), found))
+    return out
+
+
+def _tangency_term(grey, intrinsics, config, timings, summary):
+    """The outlines' tangency term of the bundle adjustment (``summary`` updated)."""
+    from ._tangency import TangencyOptions, TangencyTerm, outlines_from_photos
+
+    t0 = time.perf_counter()
+    options = TangencyOptions(level=float(config.outline_level))
+    outlines = outlines_from_photos(grey, intrinsics, options)
+    timings["outlines_s"] = round(time.perf_counter() - t0, 1)
+    summary.update(kind="epipolar tangency", outlines=sum(o is not None for o in outlines))
+    return TangencyTerm(outlines, intrinsics, options)
 
 
 def weak_turns(u) -> list[str]:

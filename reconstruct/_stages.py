@@ -496,15 +496,25 @@ def _photos_only_output(session, records, intrinsics, solved, timings, started) 
         ],
         "rounds": result.history,
     }
+    # Photos the features alone left unsolved and the outlines solved: the weakest.
+    contours = dict(solved.contours)
+    weak = [
+        f"{records[k]['image']}: solved through {via} (rotation sigma "
+        f"{result.rotation_sigma_deg[k]:.3f} degrees); the features alone: {alone}"
+        for k, alone, via in contours.pop("by_outlines", [])
+    ]
+    document["weakly_pinned"] = weak
     atomic_write_json(session.path(CAMERAS), document)
     ok = [k for k in range(n) if result.status[k] == "ok"]
     summary = {
         "photos": n,
         "registered": len(ok),
         "failed": [f"{records[k]['image']}: {result.status[k]}" for k in range(n) if k not in ok],
+        "weakly_pinned": weak,
         "mode": "photos-only",
         "tracks": int(tracks.num_tracks),
         "tracks_used": int(np.isfinite(result.points).all(axis=1).sum()),
+        "contours": contours,
         "median_rms_px": round(float(np.nanmedian(result.rms_px[ok])), 4) if ok else None,
         **timings,
         "seconds": round(time.perf_counter() - started, 1),
@@ -646,6 +656,8 @@ def run_cameras(
         "contours": contours,
         "background_level": background_level,
     }
+    if no_mesh:  # the photos-only tangencies' level (no change for sessions with a mesh)
+        settings["outline_level"] = config.outline_level
 
     def body() -> StageOutput:
         started = time.perf_counter()
@@ -686,8 +698,8 @@ def run_cameras(
             kinematics = RigKinematics.from_config(rig.rig.kind, rig.kinematics)
         solved = solve_cameras(
             grey, features, priors, intrinsics, config, mode=mode, surface=surface, axes=axes,
-            kinematics=kinematics, has_axes=has_axes, progress=progress,
-            where=str(session.path(SHOTS)),
+            kinematics=kinematics, has_axes=has_axes, has_scans=session.path(SCANS).exists(),
+            progress=progress, where=str(session.path(SHOTS)),
         )  # fmt: skip
         timings.update(solved.timings)
         if solved.mode == "photos-only":
