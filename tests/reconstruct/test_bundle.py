@@ -210,3 +210,36 @@ def test_cameras_no_mesh_on_part_of_the_real_templering(tmp_path, shared_data):
     assert np.median(prior_errors) > 1.0
     assert np.median(errors) < 0.1 and errors.max() < 0.3
     assert all(shots[k]["reprojection_rms_px"] < 1.0 for k in ok)
+
+
+def test_mode_priors_writes_the_published_poses_unrefined(tmp_path, shared_data, capsys):
+    """``cameras --mode priors`` on the real dinoSparseRing: the imported calibration as
+    it stands, every photo ok; a shot without a prior pose is refused, named."""
+    import json
+
+    from capture._cli import main as capture_main
+    from capture._import_middlebury import parse_middlebury_par
+    from reconstruct._cli import main as reconstruct_main
+
+    par = shared_data / "middlebury-dinoSparseRing" / "dinoSR_par.txt"
+    if not par.is_file():
+        pytest.skip(f"{par} not present")
+    session = tmp_path / "dino"
+    assert capture_main([str(session), "import-photos", "--middlebury", str(par)]) == 0
+    assert reconstruct_main([str(session), "cameras", "--mode", "priors"]) == 0
+    document = json.loads((session / "reconstruct/cameras.json").read_text())
+    assert document["mode"] == "priors" and len(document["shots"]) == 16
+    views = parse_middlebury_par(par.read_text(), source="par")  # imported in this order
+    for shot, view in zip(document["shots"], views, strict=True):
+        assert shot["status"] == "ok"
+        pose, truth = np.asarray(shot["world_from_cam"]), np.asarray(view.world_from_cam)
+        # The centre is the published one (a turned file turns the camera frame only).
+        np.testing.assert_allclose(pose[:3, 3], truth[:3, 3], atol=1e-9)
+    shots = session / "capture/shots.jsonl"
+    records = [json.loads(line) for line in shots.read_text().splitlines()]
+    del records[2]["rig_from_cam_prior"]
+    shots.write_text("".join(json.dumps(r) + "\n" for r in records))
+    capsys.readouterr()
+    assert reconstruct_main([str(session), "cameras", "--mode", "priors", "--force"]) == 1
+    err = capsys.readouterr().err
+    assert "no prior pose" in err and records[2]["image"] in err, err

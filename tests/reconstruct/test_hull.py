@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reconstruct._hull import carve_visual_hull
+from reconstruct import ReconstructError
+from reconstruct._hull import carve_visual_hull, tidy_field
 from rigs import CameraIntrinsics
 
 CAMERA = CameraIntrinsics(160, 120, 200.0, 200.0, 79.5, 59.5, (-0.08, 0.02, 0.0, 0.0, 0.0))
@@ -104,3 +105,58 @@ def test_views_that_do_not_see_a_voxel_do_not_carve_it():
     assert both.contains(np.array([[0.0, 0.0, 0.0375]]))[0]
     # Its centre, seen by the close camera outside its square, is carved.
     assert not both.contains(np.array([[0.03, 0.0, 0.0]]))[0]
+
+
+def test_a_shadow_in_one_view_carves_unless_that_view_may_miss():
+    # A dark patch inside one silhouette (a shadow at the backdrop's level) carves a
+    # tunnel along its rays through the strict hull; allowed one miss, the other views
+    # keep it, and the hull stays as tight as the clean one but for where only one view
+    # disagrees.
+    poses = _ring(8, 0.4)
+    masks = _sphere_masks(poses, [(np.zeros(3), 0.04)])
+    clean = carve_visual_hull(masks, [CAMERA] * 24, poses, BOUNDS, voxel_m=0.003, levels=3)
+    shadowed = masks.copy()
+    shadowed[3, 52:68, 72:88] = False  # 16 px, about 12 mm at the sphere's centre
+    centre = np.zeros((1, 3))
+    strict = carve_visual_hull(shadowed, [CAMERA] * 24, poses, BOUNDS, voxel_m=0.003, levels=3)
+    assert not strict.contains(centre)[0]
+    lenient = carve_visual_hull(
+        shadowed, [CAMERA] * 24, poses, BOUNDS, voxel_m=0.003, levels=3, max_misses=1
+    )
+    assert lenient.contains(centre)[0]
+    assert clean.num_occupied <= lenient.num_occupied < 1.25 * clean.num_occupied
+    with pytest.raises(ReconstructError, match="max_misses must be an integer from 0 to 23"):
+        carve_visual_hull(masks, [CAMERA] * 24, poses, BOUNDS, voxel_m=0.003, max_misses=24)
+
+
+def _euler(faces: np.ndarray) -> int:
+    """V - E + F of a triangle mesh: 2 for each closed piece of genus 0."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    return len(np.unique(faces)) - len(np.unique(edges, axis=0)) + len(faces)
+
+
+def test_tidy_keeps_the_largest_piece_without_cavities_or_voxel_tunnels():
+    # A ball of radius 10 voxels with what carving real photos leaves: a floating speck,
+    # an inner cavity, and a one-voxel tunnel straight through it (genus 1).
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    voxel = 0.001
+    grid = np.indices((32, 32, 32)).transpose(1, 2, 3, 0) - 15.5
+    occupied = np.linalg.norm(grid, axis=-1) < 10
+    occupied[2:4, 2:4, 2:4] = True  # the speck
+    occupied[18:22, 10:14, 14:18] = False  # the cavity, off the tunnel
+    occupied[15, 15, :] = False  # the tunnel
+    inside = ndimage.distance_transform_edt(occupied)
+    outside = ndimage.distance_transform_edt(~occupied)
+    field = ((outside - inside) * voxel).astype(np.float32)
+    raw = marching_cubes(np.pad(field, 1, constant_values=voxel), 0.0)[1]
+    assert _euler(raw) == 2 + 2 + 2 - 2  # the ball, the speck, the cavity, the tunnel
+    tidied, corner = tidy_field(occupied, field, voxel)
+    vertices, faces = marching_cubes(np.pad(tidied, 1, constant_values=voxel), 0.0)[:2]
+    assert _euler(faces) == 2  # one closed surface of genus 0
+    centre = np.array(tidied.shape) / 2
+    assert np.all(np.abs(corner + centre - 16) <= 1)  # the ball's box, not the speck's
+    radius = np.linalg.norm(vertices - 1 - (15.5 - corner), axis=1)
+    # The ball's surface stays put: the smoothing moves it by under half a voxel.
+    assert np.median(radius) == pytest.approx(10.0, abs=0.5)

@@ -79,6 +79,8 @@ def test_basemesh_and_the_estimate_run_on_the_photo_geometry(photos_only, capsys
         for path in session.path("estimate").glob("pfa-*/report.json")
     }
     photo, truth = reports[False], reports[True]
+    # The held-out photos' object is the photo-mesh stage's silhouette (its level).
+    assert photo["backdrop_level"] == truth["backdrop_level"] == 8
     # The hull covers the object's outline in the held-out photos (it is carved from them).
     assert photo["coverage_pct"] >= 97.0, photo["coverage_pct"]
     # Held-out union PSNR against the same field on the true geometry. Measured at
@@ -89,3 +91,30 @@ def test_basemesh_and_the_estimate_run_on_the_photo_geometry(photos_only, capsys
     # A merge over the photo mesh is refused: merged.ply is the photo-mesh stage's.
     capsys.readouterr()
     assert reconstruct_main([str(session.root), "merge"]) == 1
+
+
+def test_silhouette_fills_small_dark_holes_and_keeps_large_ones_and_the_backdrop():
+    # A bright disc (area 7,850 px) on a backdrop of grey 25, as templeRing's cloth,
+    # with dark spots inside (shadows at the backdrop's level), a see-through gap of
+    # 4 % of its area (kept: the temple's gaps between columns are over 5 %), and a
+    # one-pixel spur on its edge (taken by the median).
+    from reconstruct import silhouette
+
+    grey = np.full((120, 160), 25, np.uint8)
+    v, u = np.mgrid[0:120, 0:160]
+    disc = (u - 80) ** 2 + (v - 60) ** 2 < 50**2
+    grey[disc] = 200
+    grey[40:43, 60:63] = 10  # 9 px: filled
+    grey[70:75, 90:96] = 25  # 30 px: filled
+    grey[50:68, 40:58] = 25  # 324 px, 4 %: kept
+    grey[60, 130:134] = 200  # the spur, off the disc's edge at u = 130
+    raw = silhouette(grey, 32)
+    assert not raw[41, 61] and not raw[72, 92] and raw[60, 132]
+    tidy = silhouette(grey, 32, holes_pct=1.0, smooth_px=5)
+    assert tidy[41, 61] and tidy[72, 92]
+    assert not tidy[59, 49]  # the large gap stays open
+    assert not tidy[60, 132] and not tidy[5, 5]  # the spur and the backdrop
+    # The disc's outline moves by at most a pixel.
+    kept = disc.copy()
+    kept[50:68, 40:58] = False
+    assert np.count_nonzero(tidy ^ kept) < 0.02 * np.count_nonzero(kept)
