@@ -78,19 +78,29 @@ def _check_storable(method: str, fit: dict, settings: dict) -> None:
     for name in ("values", "codewords", "prototypes", "coefficients"):
         if name not in fit:
             continue
-        given = np.asarray(fit[name], np.float64)
-        if not np.all(np.isfinite(given)):
+        given = np.asarray(fit[name])
+        # In blocks of rows: a faired field of a million points is 12 GB of float32,
+        # and one float64 copy of it would not fit in memory.
+        rows = given.reshape(len(given), -1) if given.ndim else given.reshape(1, 1)
+        bad = beyond = 0
+        largest = 0.0
+        for start in range(0, len(rows), 65536):
+            block = rows[start : start + 65536].astype(np.float64)
+            finite = np.isfinite(block)
+            bad += int(np.count_nonzero(~finite))
+            magnitude = np.abs(np.where(finite, block, 0.0))
+            beyond += int(np.count_nonzero(magnitude > _FLOAT16_MAX))
+            largest = max(largest, float(magnitude.max(initial=0.0)))
+        if bad:
             raise EstimateError(
-                f"{method} {name}: expected finite values, found "
-                f"{int(np.count_nonzero(~np.isfinite(given)))} NaN or infinite"
+                f"{method} {name}: expected finite values, found {bad} NaN or infinite"
             )
-        beyond = np.abs(given) > _FLOAT16_MAX
-        if name in half and np.any(beyond):
+        if name in half and beyond:
             raise EstimateError(
                 f"{method} {name}: expected values that float16 can store (|v| <= 65504), "
-                f"found {int(beyond.sum())} beyond (largest {np.abs(given).max():.3g}): the "
-                f"fit extrapolates far from its samples at lambda "
-                f"{settings.get('lambda', '?')}; rerun with a larger --lambda"
+                f"found {beyond} beyond (largest {largest:.3g}): the fit extrapolates far "
+                f"from its samples at lambda {settings.get('lambda', '?')}; rerun with a "
+                "larger --lambda"
             )
 
 
