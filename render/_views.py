@@ -35,7 +35,7 @@ from ._lod import LodOptions
 from ._scene import RenderError, SlfScene
 
 __all__ = [
-    "look_at", "orbit_poses", "render_session", "resized", "run_render", "sheet",
+    "look_at", "orbit_poses", "photos_up", "render_session", "resized", "run_render", "sheet",
 ]  # fmt: skip
 
 
@@ -72,6 +72,33 @@ def view_pose(centre, up, azimuth_deg: float, elevation_deg: float, distance_m: 
     az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
     direction = np.cos(el) * (np.cos(az) * e1 + np.sin(az) * e2) + np.sin(el) * up
     return look_at(np.asarray(centre) + distance_m * direction, centre, up)
+
+
+def photos_up(poses_world_from_cam: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """The up of a session without a rig file (imported photos): the axis of the photos'
+    ring, the normal of the plane their centres lie nearest, pointing to the side the
+    cameras look down from (and, for a ring level with the object, the photos' image
+    up). World z when the centres span no ring (fewer than 3, in a line, or a sphere
+    around the object, whose nearest plane says nothing).
+
+    Parameters
+    ----------
+    poses_world_from_cam : (n, 4, 4) float64
+    centre : (3,) float64, metres: the object's centre
+    """
+    z = np.array([0.0, 0.0, 1.0])
+    poses = np.asarray(poses_world_from_cam, np.float64).reshape(-1, 4, 4)
+    if len(poses) < 3:
+        return z
+    centres = poses[:, :3, 3]
+    _, spread, axes = np.linalg.svd(centres - centres.mean(axis=0))
+    if spread[1] < 1e-3 * spread[0] or spread[2] > 0.25 * spread[1]:
+        return z
+    normal = axes[2]
+    offset = float(normal @ (centres.mean(axis=0) - np.asarray(centre, np.float64)))
+    image_up = float(normal @ -poses[:, :3, 1].mean(axis=0))  # camera y points down
+    side = offset / max(spread[0] / np.sqrt(len(poses)), 1e-12) + image_up
+    return normal if side >= 0 else -normal
 
 
 def orbit_poses(centre, up, frames: int, elevation_deg: float, distance_m: float) -> list:
@@ -241,7 +268,10 @@ def render_session(
     cameras, images, shots, world_from_rig = read_cameras(session, cameras_rel)
     out = f"render/{name}"
     centre, radius = scene.centre_and_radius()
-    up = world_from_rig[:3, 2] if world_from_rig is not None else np.array([0.0, 0.0, 1.0])
+    if world_from_rig is not None:
+        up = world_from_rig[:3, 2]
+    else:
+        up = photos_up(np.array([w for _, w in cameras]), centre)
     distances = [np.linalg.norm(w[:3, 3] - centre) for _, w in cameras]
     default_distance = float(np.median(distances)) if distances else 4.0 * radius
     base_intrinsics = cameras[0][0] if cameras else None
