@@ -241,6 +241,9 @@ def _bary_restore(r: np.ndarray) -> np.ndarray:
 # -- writing -----------------------------------------------------------------------------
 
 
+_BEST_BELOW = 64 << 20  # bytes of a section deflated at the best level
+
+
 def encode_photograph(field: SurfaceLightField, geometry: dict, *,
                       step_m: float = DEFAULT_STEP_M) -> bytes:  # fmt: skip
     """The container's bytes for ``field`` and its ``slf.npz`` geometry arrays.
@@ -305,7 +308,10 @@ def encode_photograph(field: SurfaceLightField, geometry: dict, *,
     for name, array, predictor in sections:
         array = np.asarray(array)
         little = array.astype(array.dtype.newbyteorder("<"), copy=False)
-        blob = zlib.compress(_planar(little).tobytes() if array.ndim else little.tobytes(), 9)
+        raw = _planar(little).tobytes() if array.ndim else little.tobytes()
+        # Level 9 gains a few per cent on the compact methods' arrays; on a faired
+        # field's (6 GB for a million points) it would take a quarter of an hour.
+        blob = zlib.compress(raw, 9 if len(raw) < _BEST_BELOW else 1)
         header["sections"].append({
             "name": name, "dtype": little.dtype.str, "shape": list(array.shape),
             "predictor": predictor, "codec": "deflate", "offset": offset, "bytes": len(blob),
