@@ -425,6 +425,8 @@ def _fit_chunks(
     if total == 0:  # every point diffuse or unseen: nothing to fit
         lam = DEFAULT_LAMBDA[method] if lam == "auto" else lam
         return _empty_fit(method, nv, dim), lam, None
+    if method == "fair":
+        _check_fair_fits(total, nv)
     t0 = time.perf_counter()
     train = None
     if method != "fair" or lam == "auto":
@@ -484,6 +486,27 @@ def _fit_chunks(
         arrays[name] = np.concatenate([p[name] for p in parts])
     timings["project_s"] = round(time.perf_counter() - t0, 1)
     return arrays, lam, curve
+
+
+def _check_fair_fits(points: int, directions: int) -> None:
+    """Refuse a faired field too large for this machine before hours of fitting: its
+    values (float16) are kept on disk, but writing the 3D photograph copies them twice
+    in memory (the byte planes, then the bytes deflated). On the real templeRing at 1 px
+    spacing, 1,068,294 points x 1,026 directions (6.6 GB stored), and on dinoSparseRing,
+    the stage was killed for memory in 24 GB."""
+    stored = points * directions * 3 * 2
+    try:
+        available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not a POSIX system: no check
+        return
+    if 3 * stored > available:
+        raise EstimateError(
+            f"fair: the faired field of {points:,} points x {directions} directions is "
+            f"{stored / 1e9:.1f} GB stored and needs about {3 * stored / 1e9:.0f} GB of "
+            f"memory to write, {available / 1e9:.0f} GB available: use a larger "
+            "--spacing-px (2 keeps a quarter of the points) or a compressing method "
+            "(--method hybrid, pfa or fq)"
+        )
 
 
 def _empty_fit(method: str, nv: int, dim: int) -> dict:

@@ -613,3 +613,12 @@ def test_select_lambda_with_fairing_avoids_overfitting_noise(basis):
             lumis.offsets, lumis.directions, lumis.colors, np.zeros(lumis.num_samples, np.int32)
         )
         select_lambda(one_photo, predict, [1.0])
+
+
+def test_a_faired_field_too_large_for_memory_is_refused_naming_the_way_out():
+    from estimate._stages import _check_fair_fits
+
+    _check_fair_fits(1000, 1026)  # 6 MB: goes on
+    with pytest.raises(EstimateError, match=r"1,000,000,000 points x 1026 directions is "
+                       r"6156\.0 GB stored.*--spacing-px"):  # fmt: skip
+        _check_fair_fits(10**9, 1026)
