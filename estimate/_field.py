@@ -81,7 +81,8 @@ def _check_storable(method: str, fit: dict, settings: dict) -> None:
         given = np.asarray(fit[name])
         # In blocks of rows: a faired field of a million points is 12 GB of float32,
         # and one float64 copy of it would not fit in memory.
-        rows = given.reshape(len(given), -1) if given.ndim else given.reshape(1, 1)
+        given = given.reshape(1, 1) if given.ndim == 0 else given
+        rows = given.reshape(given.shape[0], int(np.prod(given.shape[1:], dtype=np.int64)))
         bad = beyond = 0
         largest = 0.0
         for start in range(0, len(rows), 65536):

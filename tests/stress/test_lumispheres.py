@@ -199,6 +199,23 @@ def test_a_fit_float16_cannot_hold_is_refused_with_a_hint():
         )
 
 
+def test_a_field_of_medians_only_stores_its_empty_arrays():
+    """Every point diffuse (a median-only field): the per-point arrays have no rows."""
+    for method, fit in [
+        ("fair", {"values": np.zeros((0, BASIS.num_vertices, 3), np.float16)}),
+        (
+            "pfa",
+            {"prototypes": np.zeros((2, BASIS.num_vertices, 3)), "coefficients": np.zeros((0, 2))},
+        ),  # fmt: skip
+    ]:
+        field = SurfaceLightField.from_fit(
+            method, BASIS, normals=np.tile([0.0, 0.0, 1.0], (3, 1)),
+            medians_linear=np.full((3, 3), 0.5), diffuse=np.ones(3, bool), fit=fit,
+            settings={},
+        )  # fmt: skip
+        assert field.num_points == 3 and all(a.shape[0] in (0, 2) for a in field.arrays.values())
+
+
 @pytest.mark.parametrize("value", [0.0, 1.0])
 def test_black_and_saturated_fields_store_and_render_exactly(value):
     """Medians at 0 and 1 are stored as 0 and 255; a zero residual adds nothing."""
