@@ -643,6 +643,12 @@ class SimConfig:
     platform_radius_m: float = _spec(
         0.15, doc="Platform disc radius, centred on the rig axis.", min=0.001, max=100.0
     )
+    platform_cover: str = _spec(
+        "checker",
+        doc="The platform's top: `checker` (grey squares, features for the cameras stage) "
+        "or `black` (covered in matte black, for geometry from silhouettes).",
+        choices=("checker", "black"),
+    )
     noise_sigma: float = _spec(1.0, doc="Image noise std. dev. in 8-bit levels.", min=0.0, max=64.0)
     samples_per_pixel: int = _spec(
         4, doc="Stratified supersamples per pixel (a square number).", min=1, max=256

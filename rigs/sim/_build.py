@@ -202,5 +202,6 @@ def build_world(rig: RigConfig) -> tuple[World, SimTruth]:
         ambient=sim.ambient,
         world_from_rig=truth.world_from_rig,
         platform_radius_m=sim.platform_radius_m if sim.platform else None,
+        platform_black=sim.platform_cover == "black",
     )
     return world, truth

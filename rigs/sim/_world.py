@@ -120,6 +120,8 @@ class World:
         Where the rig (platform) is in the object's frame.
     platform_radius_m : float or None
         Radius of the platform disc (top at rig z = 0); ``None`` for no platform.
+    platform_black : bool
+        The platform covered in matte black (albedo 0), as a lab does for silhouettes.
     """
 
     def __init__(
@@ -133,6 +135,7 @@ class World:
         ambient: float,
         world_from_rig: np.ndarray,
         platform_radius_m: float | None,
+        platform_black: bool = False,
     ):
         self.material = material
         self.lights = tuple(lights)
@@ -144,6 +147,7 @@ class World:
         self.world_from_rig = np.asarray(world_from_rig, dtype=np.float64)
         self.rig_from_world = invert_transform(self.world_from_rig)
         self.platform_radius_m = platform_radius_m
+        self.platform_black = bool(platform_black)
         self._geometries = {
             OBJECT_ID: _Geometry(
                 np.asarray(object_vertices, np.float64),
@@ -241,6 +245,8 @@ class World:
         local = transform_points(self.rig_from_world, points)
         cells = np.floor(local[:, :2] / _PLATFORM_SQUARE_M).astype(np.int64).sum(1) % 2
         albedo = np.where(cells[:, None] == 1, *_PLATFORM_ALBEDO[::-1])
+        if self.platform_black:
+            albedo = np.zeros_like(albedo)
         return albedo, np.zeros(n), np.ones(n), np.ones((n, 3))
 
     def light_visibility(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
