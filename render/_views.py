@@ -35,7 +35,8 @@ from ._lod import LodOptions
 from ._scene import RenderError, SlfScene
 
 __all__ = [
-    "look_at", "orbit_poses", "photos_up", "render_session", "resized", "run_render", "sheet",
+    "look_at", "orbit_distance", "orbit_poses", "photos_up", "render_session", "resized",
+    "run_render", "sheet",
 ]  # fmt: skip
 
 
@@ -99,6 +100,16 @@ def photos_up(poses_world_from_cam: np.ndarray, centre: np.ndarray) -> np.ndarra
     image_up = float(normal @ -poses[:, :3, 1].mean(axis=0))  # camera y points down
     side = offset / max(spread[0] / np.sqrt(len(poses)), 1e-12) + image_up
     return normal if side >= 0 else -normal
+
+
+def orbit_distance(photo_distance_m: float, radius_m: float, intrinsics) -> float:
+    """The orbit's distance: the photos' (``photo_distance_m``), or farther where the
+    object's bounding sphere (``radius_m``) would not fit the frame from there. Photos
+    taken close (templeRing's, the temple lying across the frame) would cut the object
+    off once the orbit stands it upright."""
+    half_fov = np.arctan(0.5 * min(intrinsics.width / intrinsics.fx,
+                                   intrinsics.height / intrinsics.fy))  # fmt: skip
+    return max(float(photo_distance_m), 1.05 * radius_m / np.sin(half_fov))
 
 
 def orbit_poses(centre, up, frames: int, elevation_deg: float, distance_m: float) -> list:
@@ -298,7 +309,8 @@ def render_session(
         dist = view[2] if len(view) > 2 else default_distance
         pose = view_pose(centre, up, az, el, dist)
         jobs.append((f"view-az{az:g}-el{el:g}-d{dist:g}", intrinsics, pose, None))
-    orbit = orbit_poses(centre, up, spec.orbit, spec.elevation_deg, default_distance)
+    distance = orbit_distance(default_distance, radius, intrinsics)
+    orbit = orbit_poses(centre, up, spec.orbit, spec.elevation_deg, distance)
     for k, pose in enumerate(orbit):
         jobs.append((f"orbit-{k:04d}", intrinsics, pose, None))
     if not jobs:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from render._views import look_at, photos_up
+from render._views import look_at, orbit_distance, photos_up
+from rigs import CameraIntrinsics
 
 
 def _ring(up: np.ndarray, elevation_deg: float, n: int = 12, tilt_image_deg: float = 0.0):
@@ -46,3 +47,13 @@ def test_photos_on_no_ring_keep_world_z():
     eyes = rng.normal(size=(40, 3))
     sphere = np.array([look_at(e, np.zeros(3), z) for e in eyes])
     assert np.array_equal(photos_up(sphere, np.zeros(3)), z)
+
+
+def test_the_orbit_steps_back_until_the_object_fits_the_frame():
+    camera = CameraIntrinsics(640, 480, 1000.0, 1000.0, 319.5, 239.5, (0.0,) * 5)
+    # From 0.5 m a 0.05 m sphere spans 200 px of the 480: the photos' distance stands.
+    assert orbit_distance(0.5, 0.05, camera) == 0.5
+    # From 0.2 m a 0.1 m sphere would overflow it: back to where it fills 95 %.
+    distance = orbit_distance(0.2, 0.1, camera)
+    half_height = 1000.0 * np.tan(np.arcsin(0.1 / distance))
+    assert 0.9 * 240 < half_height < 240

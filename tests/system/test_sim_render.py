@@ -55,6 +55,10 @@ def test_orbit_video_and_views(estimated, tmp_path):
     frames = [cv2.imread(str(session.path(e["file"]))) for e in orbit]
     assert frames[0].shape == (96, 128, 3)
     assert np.abs(frames[0].astype(int) - frames[3].astype(int)).mean() > 1.0
+    # The whole object is framed: nothing of it on the frames' edges.
+    for frame in frames:
+        lit = frame.max(axis=2) > 0
+        assert not (lit[0].any() or lit[-1].any() or lit[:, 0].any() or lit[:, -1].any())
     capture = cv2.VideoCapture(str(video))
     count = 0
     while capture.read()[0]:
