@@ -104,6 +104,10 @@ def run_name(method: str, settings: dict) -> str:
         parts.append(f"x{settings['exclude_within_deg']:g}")
     if settings.get("fill_holes") is False:
         parts.append("nofill")
+    if settings.get("backdrop_level") is not None:
+        # Only the report's scores change, but a run scored at another level replaced
+        # the first one's report in place.
+        parts.append(f"bg{settings['backdrop_level']}")
     if settings["geometry"] == "ground-truth":
         # The true mesh's base mesh is a setting too (was unnamed: a run at other
         # levels replaced the default one's folder).

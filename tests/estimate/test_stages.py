@@ -71,3 +71,5 @@ def test_the_cli_and_the_stage_share_one_default_estimate():
                 "lambda": DEFAULT_LAMBDA["hybrid"], "spacing_px": 1.0, "training_size": 10000,
                 "diffuse_rms": DEFAULT_DIFFUSE_RMS, "geometry": "reconstruct"}  # fmt: skip
     assert run_name("hybrid", settings) == "hybrid-k4-q1-l0.3-s4"
+    # A run scored against another backdrop level keeps its own report.
+    assert run_name("hybrid", {**settings, "backdrop_level": 60}) == "hybrid-k4-q1-l0.3-s4-bg60"
