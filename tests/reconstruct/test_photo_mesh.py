@@ -93,6 +93,38 @@ def test_basemesh_and_the_estimate_run_on_the_photo_geometry(photos_only, capsys
     assert reconstruct_main([str(session.root), "merge"]) == 1
 
 
+def test_the_whole_chain_runs_on_the_rigs_own_poses_without_a_scanner(
+    sim_capture, tmp_path, capsys
+):
+    # What a lab without a scanner runs: cameras (the rig's poses: the simulated blob's
+    # smooth marble gives too few features at this size to place photos by them), the
+    # hull, basemesh, estimate, render. The rig's poses are off by its seeded errors
+    # (0.2 degrees on the axis, 2 mm on the arm): the hull takes a pixel's slack.
+    from render._cli import main as render_main
+
+    session = sim_capture(tmp_path / "s", shots=None, rig="sim-turntable.toml",
+                          platform="false", shots_per_ring="16")  # fmt: skip
+    root = str(session.root)
+    assert reconstruct_main([root, "cameras", "--mode", "priors"]) == 0
+    assert reconstruct_main([root, "photo-mesh", "--hull-tolerance-px", "1"]) == 0
+    assert reconstruct_main([root, "basemesh", "--base-faces", "200", "--levels", "2"]) == 0
+    assert estimate_main([root, "--method", "pfa", "--spacing-px", "3", "--holdout", "6"]) == 0
+    (path,) = session.path("estimate").glob("pfa-*/report.json")
+    report = json.loads(path.read_text())
+    # Measured: 20.2 dB over 99.4 % of the object (at the true poses, the test above,
+    # 19.6 dB over 99.5 %).
+    assert report["coverage_pct"] >= 95.0 and report["psnr_union_db"] > 17.0, report
+    capsys.readouterr()
+    assert render_main([root, "--heldout"]) == 0
+    out = capsys.readouterr().out
+    views = {v["shot"]: v["psnr_db"] for v in report["views"]}
+    for shot, psnr in views.items():
+        # The render stage scores its held-out sheets as the estimate did.
+        line = next(x for x in out.splitlines() if x.strip().startswith(f"shot {shot}:"))
+        assert abs(float(line.split()[2]) - psnr) < 0.1, (line, psnr)
+    assert len(list(session.path("render").glob("*/camera-*-sheet.png"))) == len(views)
+
+
 def test_silhouette_fills_small_dark_holes_and_keeps_large_ones_and_the_backdrop():
     # A bright disc (area 7,850 px) on a backdrop of grey 25, as templeRing's cloth,
     # with dark spots inside (shadows at the backdrop's level), a see-through gap of
