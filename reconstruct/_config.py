@@ -175,8 +175,8 @@ class PhotoMeshConfig:
     hull_levels: int = setting(5, "coarse-to-fine levels of the carving (the coarsest cells "
                                "span 2^(levels-1) voxels)")  # fmt: skip
     refine: bool = setting(
-        False, "experimental: depth maps by plane sweep fused into the hull, for "
-        "concavities no outline shows (not yet measured better than the hull alone)",
+        False, "depth maps by plane sweep, fused with the hull where two neighbours agree: "
+        "the concavities no outline shows (minutes more: one plane sweep per photo)",
         aliases=("!--hull-only",),
     )  # fmt: skip
     sweep_neighbours: int = setting(4, "photos each depth map is correlated with (nearest "
@@ -185,6 +185,17 @@ class PhotoMeshConfig:
     max_depth_mm: float = setting(30.0, "longest stretch of a ray searched behind the hull")
     min_ncc: float = setting(0.6, "depths correlating worse (best half of the neighbours) "
                              "are dropped")  # fmt: skip
+    hull_weight: float = setting(
+        0.1, "the hull's vote in the depth maps' fusion where they fall silent (a depth "
+        "sample weighs up to 1; 0: no vote, the gaps closed by diffusion)",
+    )  # fmt: skip
+    depth_agree_mm: float = setting(
+        0.5, "a depth is kept where two neighbouring photos' depth maps agree with it "
+        "this closely",
+    )  # fmt: skip
+    depth_smooth_cells: int = setting(
+        3, "each depth map smoothed over this many cells before the fusion (0: none)"
+    )
     floor: str = setting(
         "auto", "cut the object at the platform's top (auto: for sessions with a turntable or "
         "gantry rig file, the rig frame's z = 0; off: no platform)", choices=FLOORS,
@@ -193,7 +204,7 @@ class PhotoMeshConfig:
     def __post_init__(self) -> None:
         check(self, is_int(self.backdrop_level, 0, 254), "backdrop_level",
               "a grey level from 0 to 254")  # fmt: skip
-        for name in ("photo_voxel_mm", "depth_step_mm", "max_depth_mm"):
+        for name in ("photo_voxel_mm", "depth_step_mm", "max_depth_mm", "depth_agree_mm"):
             value = getattr(self, name)
             check(self, is_real(value) and value > 0, name, "a size > 0 in millimetres")
         check(self, is_int(self.hull_levels, 1, 10), "hull_levels", "an integer from 1 to 10")
@@ -206,6 +217,10 @@ class PhotoMeshConfig:
         check(self, is_int(median, 0, 31) and (median == 0 or median % 2 == 1),
               "silhouette_median_px", "0 or an odd number of pixels up to 31")  # fmt: skip
         check(self, is_int(self.sweep_neighbours, 1), "sweep_neighbours", "an integer >= 1")
+        check(self, is_int(self.depth_smooth_cells, 0, 20), "depth_smooth_cells",
+              "an integer from 0 to 20")  # fmt: skip
+        check(self, is_real(self.hull_weight) and self.hull_weight >= 0, "hull_weight",
+              "a weight >= 0")  # fmt: skip
         check(self, is_real(self.min_ncc) and -1 <= self.min_ncc <= 1, "min_ncc",
               "a correlation from -1 to 1")  # fmt: skip
         check(self, self.floor in FLOORS, "floor", "auto or off")

@@ -30,7 +30,7 @@ from rigs import transform_points
 from ._errors import ReconstructError
 from ._scans import RangeGrid, grid_normals, sample_weights, sight_directions
 
-__all__ = ["MergeResult", "cube_mask", "merge_scans", "range_surface"]
+__all__ = ["MergeResult", "SurfacePrior", "cube_mask", "merge_scans", "range_surface"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,49 @@ class MergeResult:
     voxel_m: float
     num_voxels_observed: int
     filled_fraction: float = 0.0
+
+
+@dataclass(frozen=True)
+class SurfacePrior:
+    """A closed surface the merge falls back on where the range grids say nothing.
+
+    Photo depth maps leave gaps where the texture does not correlate; the photos' visual
+    hull is a surface there, and a better guess than the diffusion's membrane, which
+    spans a gap smoothly whatever the hull says. Near its surface the prior votes its
+    signed distance, with ``weight``, in the voxels no grid voted in: where the grids saw,
+    their surface stands (in a concavity the hull caps), and where none did, the
+    prior's. Farther
+    from it, a voxel no grid saw is inside or outside by ``inside``, unless the lines of
+    sight of ``min_free`` grids pass through it to a sample behind it (within ``free_m``
+    of the sample, beyond the band): that is empty space, and the prior's cap over a
+    concavity the grids see into is carved there, not left as a second surface above the
+    one they see.
+
+    Attributes
+    ----------
+    vertices : (v, 3) float64, metres, world frame
+    faces : (f, 3) int64, a closed, outward-oriented surface
+    weight : float
+        The vote of the prior's signed distance in a voxel, against a range sample's 1.
+    inside : callable((n, 3) float64 world points) -> (n,) bool
+    free_m : float
+        How far in front of a sample its line of sight counts as empty (metres; 0:
+        none).
+    min_free : int
+        Grids whose lines of sight must agree that a voxel is empty.
+    override : bool
+        The prior's distance replaces the grids' near its surface too: the surface is the
+        prior's wherever the grids see it within the band, and theirs only where they
+        see deeper (a concavity the lines of sight carve the prior's cap from).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    weight: float
+    inside: Callable[[np.ndarray], np.ndarray]
+    free_m: float = 0.0
+    min_free: int = 2
+    override: bool = False
 
 
 def cube_mask(observed: np.ndarray) -> np.ndarray:
@@ -284,6 +327,7 @@ def merge_scans(
     truncation_voxels: float = 4.0,
     fill_holes: bool = True,
     clip: Callable[[np.ndarray], np.ndarray] | None = None,
+    prior: SurfacePrior | None = None,
     progress: Callable[[int, int, str], None] | None = None,
 ) -> MergeResult:
     """Merge registered range grids into one mesh (world frame).
@@ -304,6 +348,9 @@ def merge_scans(
         ``clip(points_world (n, 3)) -> (n,)``: a lower bound on the signed distance at
         voxel centres (metres, positive outside), applied after the fill: the surface
         stays inside the region where it is negative (the photo geometry's visual hull).
+    prior : SurfacePrior, optional
+        The surface where no scan saw, instead of the diffusion's fill (``fill_holes``
+        is then moot); the filled fraction is still the part no scan saw.
 
     Raises
     ------
@@ -328,13 +375,15 @@ def merge_scans(
     world_points = [
         transform_points(T, s.points_scan) for s, T in zip(scans, world_from_scans, strict=True)
     ]
-    lo = np.min([p.min(axis=0) for p in world_points], axis=0) - 2 * trunc
-    hi = np.max([p.max(axis=0) for p in world_points], axis=0) + 2 * trunc
+    extent = world_points + ([prior.vertices] if prior is not None else [])
+    lo = np.min([p.min(axis=0) for p in extent], axis=0) - 2 * trunc
+    hi = np.max([p.max(axis=0) for p in extent], axis=0) + 2 * trunc
     shape = tuple(np.ceil((hi - lo) / voxel).astype(int) + 1)
     if float(np.prod(np.asarray(shape, float))) > MAX_VOXELS:
         raise ReconstructError(_too_big(scans, world_points, shape, voxel))
     sum_wd = np.zeros(shape, np.float32)
     sum_w = np.zeros(shape, np.float32)
+    free = np.zeros(shape, np.uint8) if prior is not None and prior.free_m > trunc else None
     steps = np.arange(-truncation_voxels, truncation_voxels + 0.5, 0.5) * voxel
     for k, (scan, world_from_scan, points) in enumerate(
         zip(scans, world_from_scans, world_points, strict=True)
@@ -382,13 +431,33 @@ def merge_scans(
         index = tuple(ijk[ok].T)
         np.add.at(sum_wd, index, w * d)
         np.add.at(sum_w, index, w)
+        if free is not None:
+            _count_free(free, points[used], sight, lo, voxel, trunc, prior.free_m)
         if progress is not None:
             progress(k + 1, len(scans), f"merged {scan.name}")
-    observed = sum_w >= MIN_WEIGHT
-    if not np.any(observed):
+    if prior is not None:
+        _close_band_holes(sum_wd, sum_w)
+    seen = sum_w >= MIN_WEIGHT
+    if not np.any(seen):
         raise ReconstructError("merge: no voxel was observed by any scan")
+    if prior is not None:
+        _vote_prior(sum_wd, sum_w, lo, voxel, steps, prior)
+    observed = sum_w >= MIN_WEIGHT
     sdf = np.where(observed, sum_wd / np.maximum(sum_w, 1e-12), trunc).astype(np.float32)
-    if fill_holes:
+    if prior is not None:
+        _fill_from_prior(sdf, observed, lo, voxel, trunc, prior.inside)
+        if free is not None:
+            sdf[(free >= prior.min_free) & ~seen] = trunc
+            del free
+        # Closed pockets of empty space inside the solid are the work of a few wrong
+        # depths' lines of sight (a photo sees no inside): filled, as the hull's are.
+        from scipy.ndimage import binary_fill_holes
+
+        pocket = binary_fill_holes(sdf < 0) & (sdf >= 0)
+        sdf[pocket] = -trunc
+        del pocket
+        mask = None
+    elif fill_holes:
         sdf = fill_unobserved(sdf, observed, outside=trunc)
         mask = None
     else:
@@ -398,6 +467,8 @@ def merge_scans(
         mask = cube_mask(observed)
     if clip is not None:
         _apply_clip(sdf, lo, voxel, clip)
+    if prior is not None:
+        _tidy_solid(sdf)
     try:
         verts, faces, _, _ = marching_cubes(sdf, level=0.0, mask=mask)
     except (ValueError, RuntimeError) as exc:
@@ -418,13 +489,139 @@ def merge_scans(
     # were.
     lo_ijk = np.clip(np.floor(verts).astype(int), 0, np.array(shape) - 1)
     hi_ijk = np.clip(np.ceil(verts).astype(int), 0, np.array(shape) - 1)
-    seen = observed[tuple(lo_ijk.T)] & observed[tuple(hi_ijk.T)]
+    by_scans = seen[tuple(lo_ijk.T)] & seen[tuple(hi_ijk.T)]
     area = np.linalg.norm(normal, axis=1)
-    unseen = ~np.all(seen[faces], axis=1)
+    unseen = ~np.all(by_scans[faces], axis=1)
     filled = float(area[unseen].sum() / max(area.sum(), 1e-300))
-    if fill_holes:
-        vertices = _smooth_unseen(vertices, faces, ~seen)
+    if fill_holes or prior is not None:
+        # Only the diffusion's fill is a membrane to smooth; the prior's is a surface.
+        free = ~(observed[tuple(lo_ijk.T)] & observed[tuple(hi_ijk.T)])
+        vertices = _smooth_unseen(vertices, faces, free)
     return MergeResult(vertices, faces, voxel, int(observed.sum()), filled)
+
+
+def _vote_prior(sum_wd, sum_w, lo, voxel: float, steps: np.ndarray, prior: SurfacePrior) -> None:
+    """The prior's signed distance voted, with its weight, into the voxels within the
+    band (``steps`` along its vertex normals) of its surface (in place)."""
+    from scipy.ndimage import binary_dilation, generate_binary_structure
+
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(prior.vertices), o3d.utility.Vector3iVector(prior.faces)
+    )
+    # The band is marked along the vertex normals: edges longer than two voxels would
+    # leave gaps the one-voxel dilation does not close (a marching-cubes hull has none).
+    for _ in range(8):
+        tri = np.asarray(mesh.vertices)[np.asarray(mesh.triangles)]
+        if np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2)) <= 2 * voxel:
+            break
+        mesh = mesh.subdivide_midpoint(1)
+    mesh.compute_vertex_normals()
+    vertices, normals = np.asarray(mesh.vertices), np.asarray(mesh.vertex_normals)
+    shape = np.array(sum_w.shape)
+    band = np.zeros(sum_w.shape, bool)
+    # In blocks of vertices: a hull of a million vertices has 17 million band points.
+    for start in range(0, len(normals), 200_000):
+        v, n = vertices[start : start + 200_000], normals[start : start + 200_000]
+        along = (v[:, None, :] + steps[None, :, None] * n[:, None, :]).reshape(-1, 3)
+        ijk = np.rint((along - lo) / voxel).astype(np.int64)
+        band[tuple(ijk[np.all((ijk >= 0) & (ijk < shape), axis=1)].T)] = True
+    band = binary_dilation(band, structure=generate_binary_structure(3, 1))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    trunc = float(steps[-1])
+    ijk = np.argwhere(band)
+    for start in range(0, len(ijk), 2_000_000):
+        block = ijk[start : start + 2_000_000]
+        d = scene.compute_signed_distance(
+            o3d.core.Tensor((lo + block * voxel).astype(np.float32))
+        ).numpy()
+        ok = np.abs(d) <= trunc
+        if not prior.override:
+            # Only where the grids fell silent: beside a grid's weak edge a blend of two
+            # surfaces a few voxels apart crosses zero between them (a bubble).
+            ok &= sum_w[tuple(block.T)] < MIN_WEIGHT
+        index = tuple(block[ok].T)
+        sum_wd[index] = prior.weight * d[ok]
+        sum_w[index] = prior.weight
+
+
+def _tidy_solid(sdf) -> None:
+    """The solid (``sdf`` < 0) cut to its largest piece, closed by a voxel, its cavities
+    filled and its field smoothed by a Gaussian of 0.7 voxel, in place: as the hull's
+    (:func:`reconstruct._hull.tidy_field`), for the handles that a few lines of sight
+    through a cap leave."""
+    from scipy import ndimage
+
+    cross = ndimage.generate_binary_structure(3, 1)
+    label, _ = ndimage.label(sdf < 0)
+    sizes = np.bincount(label.ravel())
+    sizes[0] = 0
+    piece = ndimage.binary_closing(label == np.argmax(sizes), cross)
+    del label
+    piece = ndimage.binary_fill_holes(piece)
+    eps = np.float32(1e-6)
+    sdf[...] = np.where(piece, np.minimum(sdf, -eps), np.maximum(sdf, eps))
+    del piece
+    sdf[...] = ndimage.gaussian_filter(sdf, 0.7)
+
+
+def _close_band_holes(sum_wd, sum_w) -> None:
+    """The voxels no line of sight voted in but beside ones that were, given the mean of
+    their 3 x 3 x 3 neighbourhood (in place): a depth map's lines of sight pass more than
+    a voxel apart, and the prior would vote in the holes between them (without a prior
+    the diffusion fills them)."""
+    from scipy.ndimage import uniform_filter
+
+    hole = sum_w < MIN_WEIGHT
+    w = uniform_filter(sum_w, size=3)
+    hole &= w >= MIN_WEIGHT
+    sum_w[hole] = w[hole]
+    del w
+    wd = uniform_filter(sum_wd, size=3)
+    sum_wd[hole] = wd[hole]
+
+
+def _count_free(free, points, sight, lo, voxel: float, trunc: float, free_m: float) -> None:
+    """One more count (in place, saturating) in the voxels that the lines of sight of one
+    grid's samples (``points`` (n, 3) world, ``sight`` (n, 3) towards the sensor) cross
+    from the band's edge to ``free_m`` in front of them, and their neighbours:
+    neighbouring lines of sight pass more than a voxel apart."""
+    from scipy.ndimage import binary_dilation, generate_binary_structure
+
+    marks = [
+        np.rint((points + t * sight - lo) / voxel).astype(np.int64)
+        for t in np.arange(trunc, free_m + 0.5 * voxel, 0.5 * voxel)
+    ]
+    if not marks:
+        return
+    ijk = np.concatenate(marks)
+    ijk = ijk[np.all((ijk >= 0) & (ijk < np.array(free.shape)), axis=1)]
+    if len(ijk) == 0:
+        return
+    # Dilated over all 26 neighbours: a voxel diagonal to the marks is as empty.
+    start = np.maximum(ijk.min(axis=0) - 1, 0)
+    stop = np.minimum(ijk.max(axis=0) + 2, np.array(free.shape))
+    mask = np.zeros(tuple(stop - start), bool)
+    mask[tuple((ijk - start).T)] = True
+    mask = binary_dilation(mask, structure=generate_binary_structure(3, 3))
+    flat = np.ravel_multi_index((np.argwhere(mask) + start).T, free.shape)
+    view = free.reshape(-1)
+    view[flat] = np.minimum(view[flat], 254) + 1
+
+
+def _fill_from_prior(sdf, observed, lo, voxel: float, trunc: float, inside) -> None:
+    """The voxels nothing voted in (far from every surface) set to -trunc inside the
+    prior and +trunc outside it, a slab of x at a time (in place)."""
+    _, ny, nz = sdf.shape
+    j, k = np.meshgrid(np.arange(ny), np.arange(nz), indexing="ij")
+    for i in range(sdf.shape[0]):
+        free = ~observed[i].ravel()
+        if not free.any():
+            continue
+        centres = lo + np.stack([np.full(j.size, i), j.ravel(), k.ravel()], 1)[free] * voxel
+        row = sdf[i].ravel()
+        row[free] = np.where(inside(centres), -trunc, trunc)
+        sdf[i] = row.reshape(ny, nz)
 
 
 def _apply_clip(sdf: np.ndarray, lo: np.ndarray, voxel: float, clip) -> None:

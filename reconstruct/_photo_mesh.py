@@ -8,11 +8,17 @@ cannot see a concavity (a torus's saddle, the space between a dinosaur's legs se
 above) nor where the object stands on a platform as bright as itself. The texture can:
 each photo's depth along its pixels' rays is found by a plane sweep (normalised cross
 correlation of a small window against the nearest photos, warped through each depth
-hypothesis), searched only between the hull's near and far sides on that ray. The depth
-maps are range grids with the camera as sensor, so the volumetric merge that fuses the
-scans (:func:`reconstruct._merge.merge_scans`, Curless and Levoy 1996, holes closed by
-diffusion) fuses them too; its field is clipped by the hull's, so nothing fused lies
-outside what every outline allows.
+hypothesis), searched only between the hull's near and far sides on that ray. A sweep's
+false peaks are many (on a simulated blob, 10 % of the depths lay over 2 mm off), and
+rarely found twice: a depth is kept where two neighbouring photos' depth maps agree
+with it (:func:`consistent_depths`), then smoothed as the scans are. The depth maps are
+range grids with the camera as sensor, so the volumetric merge that fuses the scans
+(:func:`reconstruct._merge.merge_scans`, Curless and Levoy 1996) fuses them too, with
+the hull as its prior (:class:`reconstruct._merge.SurfacePrior`): where no depth was
+kept the surface is the hull's, and where the depths lie deeper than the hull their
+lines of sight carve its cap away. The field is clipped by the hull's, so nothing fused
+lies outside what every outline allows. On the simulated blob the dimple the hull caps
+came out, and the held-out light field on the surface rose from 24.4 to 26.7 dB.
 
 Frames: ``world`` is the cameras' frame (``reconstruct/cameras.json``); pixel centres
 at integers. Metres.
@@ -30,10 +36,11 @@ from rigs import CameraIntrinsics
 from ._contours import half_coverage_mask
 from ._errors import ReconstructError
 from ._hull import Hull, carve_visual_hull
-from ._scans import RangeGrid
+from ._scans import RangeGrid, smooth_ranges
 
 __all__ = [
-    "PhotoMeshOptions", "PhotoMeshResult", "find_bounds", "photo_mesh", "silhouette", "silhouettes",
+    "PhotoMeshOptions", "PhotoMeshResult", "consistent_depths", "find_bounds", "photo_mesh",
+    "silhouette", "silhouettes",
 ]  # fmt: skip
 
 Progress = Callable[[int, int, str], None]
@@ -77,6 +84,16 @@ class PhotoMeshOptions:
     max_misses : int
         Views that may see a voxel off their silhouette before it is carved
         (:func:`carve_visual_hull`).
+    hull_weight : float
+        The hull's vote in the fusion of the depth maps, where they fall silent
+        (:class:`reconstruct._merge.SurfacePrior`; a depth sample weighs up to 1). 0:
+        no vote, the gaps closed by diffusion.
+    agree_m : float
+        A depth is kept where two neighbours' depth maps agree with it this closely
+        (:func:`consistent_depths`).
+    smooth_cells : int
+        Each depth map's depths moved onto a quadric over this many cells around them
+        before the fusion (:func:`reconstruct._scans.smooth_ranges`; 0: none).
     """
 
     background_level: int = 0
@@ -93,6 +110,9 @@ class PhotoMeshOptions:
     holes_pct: float = 1.0
     smooth_px: int = 5
     max_misses: int = 0
+    hull_weight: float = 0.1
+    agree_m: float = 0.0005
+    smooth_cells: int = 3
 
 
 @dataclass(frozen=True)
@@ -263,7 +283,7 @@ def photo_mesh(
     """
     import time
 
-    from ._merge import merge_scans
+    from ._merge import SurfacePrior, merge_scans
     from ._mesh import clean_mesh
 
     timings = {}
@@ -287,13 +307,31 @@ def photo_mesh(
     t0 = time.perf_counter()
     grids = depth_maps(grey, masks, intrinsics, world_from_cam, hull_vertices, hull_faces,
                        names, options, progress)  # fmt: skip
+    grids = consistent_depths(grids, intrinsics, world_from_cam,
+                              _neighbours(world_from_cam, options.neighbours + 2),
+                              tolerance_m=options.agree_m)  # fmt: skip
+    if options.smooth_cells > 0:
+        grids = [None if g is None else smooth_ranges(g, options.smooth_cells)[0] for g in grids]
     timings["depth_maps_s"] = round(time.perf_counter() - t0, 1)
-    grids, poses = zip(*[(g, world_from_cam[k]) for k, g in enumerate(grids) if g is not None],
-                       strict=True)  # fmt: skip
+    kept = [(g, world_from_cam[k]) for k, g in enumerate(grids) if g is not None]
+    if not kept:
+        raise ReconstructError(
+            f"photo-mesh: no depth map of the {len(grids)} photos kept 16 depths that a "
+            "neighbour agrees with (too little texture, or the poses are off): run without "
+            "--refine for the visual hull alone"
+        )
+    grids, poses = zip(*kept, strict=True)
     t0 = time.perf_counter()
+    prior = None
+    if options.hull_weight > 0:
+        # A depth lies at most the sweep's span behind the hull's near side: its line of
+        # sight is empty that far in front of it, through any cap of the hull.
+        span = options.max_depth_m + 4 * options.depth_step_m
+        prior = SurfacePrior(hull_vertices, hull_faces, options.hull_weight, hull.contains,
+                             free_m=span)  # fmt: skip
     merged = merge_scans(
         list(grids), list(poses), voxel_m=options.voxel_m, fill_holes=True,
-        clip=_hull_clip(hull, options.floor_z), progress=progress,
+        clip=_hull_clip(hull, options.floor_z), prior=prior, progress=progress,
     )  # fmt: skip
     vertices, faces, _ = clean_mesh(merged.vertices, merged.faces)
     timings["fusion_s"] = round(time.perf_counter() - t0, 1)
@@ -356,6 +394,63 @@ def depth_maps(grey, masks, intrinsics, world_from_cam, hull_vertices, hull_face
         if progress is not None:
             kept = 0 if grid is None else len(grid.points_scan)
             progress(r + 1, len(images), f"depth map {names[r]}: {kept} depths")
+    return out
+
+
+def consistent_depths(grids, intrinsics, world_from_cam, neighbours, *, tolerance_m: float,
+                      min_agree: int = 2):  # fmt: skip
+    """The depths that the depth maps of at least ``min_agree`` of the ``neighbours``
+    photos agree with: projected into a neighbour, the point lies within
+    ``tolerance_m`` of that photo's own depth at its pixel (the geometric check of
+    multi-view stereo fusion). A plane sweep's wrong peaks are rarely found twice.
+
+    Measured on the simulated blob (48 photos, 0.3 mm voxels): of 607,000 depths, 10 %
+    lay over 2 mm from the true surface and 7 % over 5 mm; of the 323,000 kept (6
+    neighbours, 0.5 mm, 2 agreeing), 0.3 % and 0.3 %, median 0.12 mm.
+
+    Parameters
+    ----------
+    grids : list of RangeGrid or None, camera frames (:func:`depth_maps`)
+    intrinsics : CameraIntrinsics
+    world_from_cam : (n, 4, 4) float64
+    neighbours : list of (k,) int arrays
+
+    Returns
+    -------
+    list of RangeGrid or None (None where fewer than 16 depths stay)
+    """
+    h, w = intrinsics.height, intrinsics.width
+    depth = []
+    for g in grids:
+        z = np.full(h * w, np.nan)
+        if g is not None:
+            cells = g.grid_index >= 0
+            z[cells] = g.points_scan[g.grid_index[cells], 2]
+        depth.append(z)
+    out = []
+    for r, g in enumerate(grids):
+        if g is None:
+            out.append(None)
+            continue
+        world = g.points_scan @ world_from_cam[r][:3, :3].T + world_from_cam[r][:3, 3]
+        agree = np.zeros(len(world), np.int64)
+        for j in neighbours[r]:
+            cam_from_world = np.linalg.inv(world_from_cam[j])
+            p = world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+            front = p[:, 2] > 0
+            uv = np.rint(intrinsics.project(np.where(front[:, None], p, 1.0))).astype(np.int64)
+            inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+            theirs = np.full(len(world), np.nan)
+            theirs[inside] = depth[j][uv[inside, 1] * w + uv[inside, 0]]
+            agree += np.abs(theirs - p[:, 2]) < tolerance_m
+        keep = agree >= min_agree
+        if keep.sum() < 16:
+            out.append(None)
+            continue
+        renumber = np.full(len(world), -1, np.int64)
+        renumber[keep] = np.arange(int(keep.sum()))
+        index = np.where(g.grid_index >= 0, renumber[np.maximum(g.grid_index, 0)], -1)
+        out.append(RangeGrid(g.name, g.points_scan[keep], index, g.grid_shape, None))
     return out
 
 

@@ -836,7 +836,8 @@ def run_photo_mesh(
             depth_step_m=config.depth_step_mm / 1000, max_depth_m=config.max_depth_mm / 1000,
             min_ncc=config.min_ncc, holes_pct=config.silhouette_holes_pct,
             smooth_px=config.silhouette_median_px, max_misses=config.hull_misses,
-            tolerance_px=config.hull_tolerance_px,
+            tolerance_px=config.hull_tolerance_px, hull_weight=config.hull_weight,
+            agree_m=config.depth_agree_mm / 1000, smooth_cells=config.depth_smooth_cells,
         )  # fmt: skip
         result = photo_mesh(np.array(grey), images, intrinsics, rig_from_cam, options, progress)
         from rigs import transform_points
@@ -860,7 +861,11 @@ def run_photo_mesh(
             "hull_voxels": result.hull.num_occupied,
             "hull_faces": int(len(result.hull_faces)),
             "depth_samples": result.depth_samples,
-            "filled_area_pct": round(100 * result.filled_fraction, 2),
+            # With the hull as the fusion's prior, what no depth map saw is the hull's
+            # surface, not a guess.
+            (
+                "hull_area_pct" if config.refine and config.hull_weight > 0 else "filled_area_pct"
+            ): round(100 * result.filled_fraction, 2),
             "vertices": int(len(vertices)),
             "faces": int(len(faces)),
             "pieces_dropped": cleaned.get("components_removed"),

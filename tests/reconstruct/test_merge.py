@@ -158,3 +158,53 @@ def test_a_scan_placed_far_off_is_named_instead_of_filling_the_memory():
     far[:3, 3] = [10.0, 10.0, 10.0]
     with pytest.raises(ReconstructError, match=r"capture/scans/002.ply lies 17.3 m from"):
         merge_scans(scans, [np.eye(4), np.eye(4), far])
+
+
+def _merge_with_prior(free_m: float):
+    """The sphere grid (radius 50 mm, its front seen) merged over a prior sphere 3 mm
+    larger (a visual hull's cap over it, beyond the 2 mm band), 0.5 mm voxels. The grid
+    is moved off the voxel lattice's symmetry (a ray cast exactly along a lattice line
+    through the sensor can miss the range surface's edges)."""
+    import open3d as o3d
+
+    from reconstruct import merge_scans
+    from reconstruct._merge import SurfacePrior
+
+    grid, centre, radius = _sphere_grid(0.0)
+    world_from_scan = np.eye(4)
+    world_from_scan[:3, 3] = [0.00037, -0.00021, 0.00013]
+    centre = centre + world_from_scan[:3, 3]
+    hull = o3d.geometry.TriangleMesh.create_sphere(radius=radius + 0.003, resolution=80)
+    hull.translate(centre)
+    prior = SurfacePrior(
+        np.asarray(hull.vertices), np.asarray(hull.triangles), 0.1,
+        lambda p: np.linalg.norm(p - centre, axis=1) < radius + 0.003,
+        free_m=free_m, min_free=1,
+    )  # fmt: skip
+    merged = merge_scans(
+        [grid], [world_from_scan], voxel_m=0.0005, truncation_voxels=4, prior=prior
+    )
+    v = merged.vertices - world_from_scan[:3, 3]  # the grid's frame
+    r = np.linalg.norm(v - (centre - world_from_scan[:3, 3]), axis=1) * 1000
+    # Facing the sensor (within 60 degrees) and inside the grid's frame (160 x 120
+    # pixels, f = 600): seen well. Behind the sphere's centre: not seen.
+    normal = (v - (centre - world_from_scan[:3, 3])) / (r[:, None] / 1000)
+    facing = -np.einsum("ij,ij->i", normal, v / np.linalg.norm(v, axis=1, keepdims=True))
+    u, w = 600 * v[:, 0] / v[:, 2] + 79.5, 600 * v[:, 1] / v[:, 2] + 59.5
+    seen = (facing > 0.5) & (np.abs(u - 79.5) < 70) & (np.abs(w - 59.5) < 50)
+    return merged, r, seen, v[:, 2] > 0.4 + 0.02
+
+
+def test_a_surface_prior_stands_where_no_grid_saw_and_is_carved_where_they_see_behind_it():
+    merged, r, front, back = _merge_with_prior(free_m=0.02)
+    assert front.sum() > 1000 and back.sum() > 1000
+    # Where the grid saw, its surface (the prior's cap in front of it is empty space on
+    # its lines of sight); where it did not, the prior's, not a diffusion membrane.
+    assert np.all(np.abs(r[front] - 50.0) < 0.5), (r[front].min(), r[front].max())
+    assert np.all(np.abs(r[back] - 53.0) < 0.5), (r[back].min(), r[back].max())
+    assert _boundary_edges(merged.faces) == 0
+    # The part of the surface no grid saw is reported: about the back half.
+    assert 0.3 < merged.filled_fraction < 0.8, merged.filled_fraction
+    # Without the lines of sight, the cap stays: a second surface over the seen one.
+    _, r_cap, front_cap, _ = _merge_with_prior(free_m=0.0)
+    assert np.mean(np.abs(r_cap[front_cap] - 53.0) < 0.5) > 0.3

@@ -150,3 +150,32 @@ def test_silhouette_fills_small_dark_holes_and_keeps_large_ones_and_the_backdrop
     kept = disc.copy()
     kept[50:68, 40:58] = False
     assert np.count_nonzero(tidy ^ kept) < 0.02 * np.count_nonzero(kept)
+
+
+def test_depths_no_neighbour_agrees_with_are_dropped():
+    # Three photos of a plane 0.5 m ahead, 10 mm apart; one photo's depths 5 % wrong by
+    # 3 to 30 mm (a plane sweep's false peaks): only those go.
+    from reconstruct import RangeGrid
+    from reconstruct._photo_mesh import consistent_depths
+    from rigs import CameraIntrinsics
+
+    intrinsics = CameraIntrinsics(80, 60, 100.0, 100.0, 39.5, 29.5)
+    v, u = np.mgrid[0:60, 0:80]
+    rays = intrinsics.pixel_rays(np.stack([u.ravel(), v.ravel()], 1).astype(np.float64))
+    poses = np.array([np.eye(4) for _ in range(3)])
+    grids = []
+    for k in range(3):
+        poses[k][0, 3] = 0.01 * k
+        points = rays * (0.5 / rays[:, 2])[:, None]
+        grids.append(RangeGrid(f"{k}.png", points, np.arange(len(points)), (60, 80), None))
+    rng = np.random.default_rng(0)
+    wrong = rng.choice(4800, 240, replace=False)
+    grids[0].points_scan[wrong] *= (1 + rng.uniform(0.006, 0.06, 240))[:, None]
+    kept = consistent_depths(grids, intrinsics, poses, [[1, 2], [0, 2], [0, 1]],
+                             tolerance_m=0.0005)  # fmt: skip
+    z = kept[0].points_scan[:, 2]
+    assert np.all(np.abs(z - 0.5) < 0.0005)
+    # The right ones stay, but for the edge the neighbours do not frame (10 mm at
+    # 0.5 m is 2 pixels).
+    assert len(z) > 0.9 * (4800 - 240), len(z)
+    assert kept[0].grid_index[wrong].max() == -1
