@@ -139,16 +139,7 @@ def match_pair(
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     forward = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
     backward = matcher.match(b.descriptors, a.descriptors)
-    best_back = np.full(len(b.pixels), -1)
-    for m in backward:
-        best_back[m.queryIdx] = m.trainIdx
-    pairs = [
-        (m[0].queryIdx, m[0].trainIdx)
-        for m in forward
-        if len(m) == 2
-        and m[0].distance < ratio * m[1].distance
-        and best_back[m[0].trainIdx] == m[0].queryIdx
-    ]
+    pairs = _mutual_ratio_pairs(forward, backward, len(b.pixels), ratio, lone=False)
     if len(pairs) < max(min_inliers, 8):
         return empty
     pairs = np.array(pairs, dtype=np.int64)
@@ -200,19 +191,26 @@ def match_pair_guided(
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     forward = matcher.knnMatch(a.descriptors, b.descriptors, k=2, mask=mask)
     backward = matcher.match(b.descriptors, a.descriptors, mask=np.ascontiguousarray(mask.T))
-    best_back = np.full(len(b.pixels), -1)
-    for m in backward:
-        best_back[m.queryIdx] = m.trainIdx
-    pairs = [
-        (m[0].queryIdx, m[0].trainIdx)
-        for m in forward
-        if len(m) >= 1
-        and (len(m) == 1 or m[0].distance < ratio * m[1].distance)
-        and best_back[m[0].trainIdx] == m[0].queryIdx
-    ]
+    # A keypoint alone in its band has no competitor: it passes the ratio test.
+    pairs = _mutual_ratio_pairs(forward, backward, len(b.pixels), ratio, lone=True)
     if len(pairs) < min_inliers:
         return empty
     return np.array(pairs, dtype=np.int64)
+
+
+def _mutual_ratio_pairs(forward, backward, num_b: int, ratio: float, *, lone: bool) -> list:
+    """The (a, b) index pairs of ``forward`` (k = 2 matches of a's descriptors in b) that
+    pass Lowe's ratio test and are each other's nearest (``backward``, b to a); with
+    ``lone``, a keypoint with a single candidate passes the ratio test."""
+    best_back = np.full(num_b, -1)
+    for m in backward:
+        best_back[m.queryIdx] = m.trainIdx
+    return [
+        (m[0].queryIdx, m[0].trainIdx)
+        for m in forward
+        if (len(m) == 2 and m[0].distance < ratio * m[1].distance or lone and len(m) == 1)
+        and best_back[m[0].trainIdx] == m[0].queryIdx
+    ]
 
 
 def _undistorted_pixels(intrinsics: CameraIntrinsics, pixels: np.ndarray) -> np.ndarray:

@@ -170,11 +170,7 @@ def tidy_field(
     """
     from scipy import ndimage
 
-    label, _ = ndimage.label(occupied)
-    sizes = np.bincount(label.ravel())
-    sizes[0] = 0
-    piece = label == np.argmax(sizes)
-    del label
+    piece = largest_piece(occupied)
     box = ndimage.find_objects(piece.astype(np.uint8))[0]
     corner = np.array([b.start for b in box]) - 3
     pad = [(3, 3)] * 3  # room for the closing and the smoothing
@@ -182,14 +178,28 @@ def tidy_field(
     far = np.float32(2.0 * voxel_m)
     field = np.pad(field[box], pad, constant_values=far)
     cross = ndimage.generate_binary_structure(3, 1)
-    piece = ndimage.binary_closing(piece, cross)
-    label, _ = ndimage.label(piece)
+    piece = ndimage.binary_fill_holes(largest_piece(ndimage.binary_closing(piece, cross)))
+    return smoothed_solid(piece, field, 1e-3 * voxel_m), corner
+
+
+def largest_piece(mask: np.ndarray) -> np.ndarray:
+    """The largest 6-connected piece of ``mask`` (X, Y, Z) bool, as a bool grid."""
+    from scipy import ndimage
+
+    label, _ = ndimage.label(mask)
     sizes = np.bincount(label.ravel())
     sizes[0] = 0
-    piece = ndimage.binary_fill_holes(label == np.argmax(sizes))
-    eps = np.float32(1e-3 * voxel_m)
+    return label == np.argmax(sizes)
+
+
+def smoothed_solid(piece: np.ndarray, field: np.ndarray, eps: float) -> np.ndarray:
+    """``field`` (metres, negative inside) made negative on ``piece`` and positive off
+    it (by at least ``eps``), then smoothed by a Gaussian of 0.7 voxel, float32."""
+    from scipy import ndimage
+
+    eps = np.float32(eps)
     signed = np.where(piece, np.minimum(field, -eps), np.maximum(field, eps))
-    return ndimage.gaussian_filter(signed, _SMOOTH_VOXELS).astype(np.float32), corner
+    return ndimage.gaussian_filter(signed, _SMOOTH_VOXELS).astype(np.float32)
 
 
 def silhouette_distances(mask: np.ndarray) -> np.ndarray:

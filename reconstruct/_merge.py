@@ -170,9 +170,9 @@ def _sight_world(scan: RangeGrid, world_from_scan: np.ndarray, points_world: np.
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def _band_voxels(ijk: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
-    """The voxels ``ijk`` (n, 3) and their six face neighbours inside the grid ``shape``,
-    each once, in lexicographic order, (m, 3) int64.
+def _band_voxels(ijk: np.ndarray, shape: tuple[int, int, int], connectivity: int = 1) -> np.ndarray:
+    """The voxels ``ijk`` (n, 3) and their six face neighbours (``connectivity`` 3: all
+    26) inside the grid ``shape``, each once, in lexicographic order, (m, 3) int64.
 
     Neighbouring lines of sight pass up to a voxel apart: the neighbours close the gaps
     between them, so that no voxel of the band goes unobserved (a hole in the surface).
@@ -189,7 +189,7 @@ def _band_voxels(ijk: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     stop = np.minimum(ijk.max(axis=0) + 2, np.array(shape))
     mask = np.zeros(tuple(stop - start), bool)
     mask[tuple((ijk - start).T)] = True
-    mask = binary_dilation(mask, structure=generate_binary_structure(3, 1))
+    mask = binary_dilation(mask, structure=generate_binary_structure(3, connectivity))
     return np.argwhere(mask).astype(np.int64) + start
 
 
@@ -552,17 +552,11 @@ def _tidy_solid(sdf) -> None:
     through a cap leave."""
     from scipy import ndimage
 
+    from ._hull import largest_piece, smoothed_solid
+
     cross = ndimage.generate_binary_structure(3, 1)
-    label, _ = ndimage.label(sdf < 0)
-    sizes = np.bincount(label.ravel())
-    sizes[0] = 0
-    piece = ndimage.binary_closing(label == np.argmax(sizes), cross)
-    del label
-    piece = ndimage.binary_fill_holes(piece)
-    eps = np.float32(1e-6)
-    sdf[...] = np.where(piece, np.minimum(sdf, -eps), np.maximum(sdf, eps))
-    del piece
-    sdf[...] = ndimage.gaussian_filter(sdf, 0.7)
+    piece = ndimage.binary_fill_holes(ndimage.binary_closing(largest_piece(sdf < 0), cross))
+    sdf[...] = smoothed_solid(piece, sdf, 1e-6)
 
 
 def _close_band_holes(sum_wd, sum_w) -> None:
@@ -586,52 +580,45 @@ def _count_free(free, points, sight, lo, voxel: float, trunc: float, free_m: flo
     grid's samples (``points`` (n, 3) world, ``sight`` (n, 3) towards the sensor) cross
     from the band's edge to ``free_m`` in front of them, and their neighbours:
     neighbouring lines of sight pass more than a voxel apart."""
-    from scipy.ndimage import binary_dilation, generate_binary_structure
-
     marks = [
         np.rint((points + t * sight - lo) / voxel).astype(np.int64)
         for t in np.arange(trunc, free_m + 0.5 * voxel, 0.5 * voxel)
     ]
     if not marks:
         return
-    ijk = np.concatenate(marks)
-    ijk = ijk[np.all((ijk >= 0) & (ijk < np.array(free.shape)), axis=1)]
-    if len(ijk) == 0:
-        return
     # Dilated over all 26 neighbours: a voxel diagonal to the marks is as empty.
-    start = np.maximum(ijk.min(axis=0) - 1, 0)
-    stop = np.minimum(ijk.max(axis=0) + 2, np.array(free.shape))
-    mask = np.zeros(tuple(stop - start), bool)
-    mask[tuple((ijk - start).T)] = True
-    mask = binary_dilation(mask, structure=generate_binary_structure(3, 3))
-    flat = np.ravel_multi_index((np.argwhere(mask) + start).T, free.shape)
+    ijk = _band_voxels(np.concatenate(marks), free.shape, connectivity=3)
+    flat = np.ravel_multi_index(ijk.T, free.shape)
     view = free.reshape(-1)
     view[flat] = np.minimum(view[flat], 254) + 1
+
+
+def _slab_centres(shape: tuple[int, int, int], lo: np.ndarray, voxel: float):
+    """For each x index ``i`` of a grid, ``(i, centres)``: the world centres (ny * nz, 3)
+    of its slab of voxels, row-major (the centres of a whole grid would take 24 bytes a
+    voxel)."""
+    _, ny, nz = shape
+    j, k = np.meshgrid(np.arange(ny), np.arange(nz), indexing="ij")
+    for i in range(shape[0]):
+        yield i, lo + np.stack([np.full(j.size, i), j.ravel(), k.ravel()], 1) * voxel
 
 
 def _fill_from_prior(sdf, observed, lo, voxel: float, trunc: float, inside) -> None:
     """The voxels nothing voted in (far from every surface) set to -trunc inside the
     prior and +trunc outside it, a slab of x at a time (in place)."""
-    _, ny, nz = sdf.shape
-    j, k = np.meshgrid(np.arange(ny), np.arange(nz), indexing="ij")
-    for i in range(sdf.shape[0]):
+    for i, centres in _slab_centres(sdf.shape, lo, voxel):
         free = ~observed[i].ravel()
-        if not free.any():
-            continue
-        centres = lo + np.stack([np.full(j.size, i), j.ravel(), k.ravel()], 1)[free] * voxel
-        row = sdf[i].ravel()
-        row[free] = np.where(inside(centres), -trunc, trunc)
-        sdf[i] = row.reshape(ny, nz)
+        if free.any():
+            row = sdf[i].ravel()
+            row[free] = np.where(inside(centres[free]), -trunc, trunc)
+            sdf[i] = row.reshape(sdf.shape[1:])
 
 
 def _apply_clip(sdf: np.ndarray, lo: np.ndarray, voxel: float, clip) -> None:
     """``sdf`` (X, Y, Z) raised in place to ``clip`` at its voxel centres, a slab of x at a
-    time (the centres of a whole grid would take 24 bytes a voxel)."""
-    _, ny, nz = sdf.shape
-    j, k = np.meshgrid(np.arange(ny), np.arange(nz), indexing="ij")
-    for i in range(sdf.shape[0]):
-        centres = lo + np.stack([np.full(j.size, i), j.ravel(), k.ravel()], 1) * voxel
-        bound = np.asarray(clip(centres), np.float64).reshape(ny, nz)
+    time."""
+    for i, centres in _slab_centres(sdf.shape, lo, voxel):
+        bound = np.asarray(clip(centres), np.float64).reshape(sdf.shape[1:])
         sdf[i] = np.maximum(sdf[i], np.minimum(bound, np.float32(3e38)))
 
 
