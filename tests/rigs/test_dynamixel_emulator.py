@@ -294,9 +294,26 @@ def test_motion_follows_the_profile_with_moving_status_bits():
     for *_, position, moving, status in after:
         assert moving == 0 and status & 0x01 and not status & 0x02
         assert position == distance
-    # Halfway in time, a symmetric profile is halfway in distance.
-    mid = min(samples, key=lambda s: abs((s[0] + s[1]) / 2 - expected / 2))
-    assert abs(mid[2] - distance / 2) < 0.1 * distance
+    # Every sample lies on the trapezoid between its bracket's times (a sample taken
+    # under load has a wide bracket, not a wrong position).
+    for since_ack, since_send, position, *_ in samples:
+        low = _trapezoid_ticks(since_ack, distance, vmax, amax)
+        high = _trapezoid_ticks(since_send, distance, vmax, amax)
+        assert low - 2 <= position <= high + 2
+
+
+def _trapezoid_ticks(t: float, distance: float, vmax: float, amax: float) -> float:
+    """Position (ticks) t seconds into a rest-to-rest trapezoidal move of ``distance``."""
+    total = move_duration_s(distance, vmax, amax)
+    t = min(max(t, 0.0), total)
+    ramp = min(vmax / amax, total / 2)
+    peak = amax * ramp
+    if t <= ramp:
+        return 0.5 * amax * t * t
+    if t >= total - ramp:
+        left = total - t
+        return distance - 0.5 * amax * left * left
+    return 0.5 * amax * ramp * ramp + peak * (t - ramp)
 
 
 def test_return_delay_is_honoured():
