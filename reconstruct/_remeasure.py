@@ -234,7 +234,7 @@ def remeasure_on_mesh(
         "remeasured": int(good.sum()),
         "dropped": int((~good).sum()),
         "references": int(is_ref.sum()),
-        "median_change_px": float(np.median(moved[good])) if np.any(good) else float("nan"),
+        "median_change_px": float(np.median(moved[good])) if np.any(good) else None,
     }
     refined = Tracks(tracks.photo, pixel, tracks.track, tracks.num_tracks)
     return _subset(refined, keep), stats

@@ -509,3 +509,23 @@ def test_a_session_of_photos_only_is_bundle_adjusted_without_being_asked(tmp_pat
     # accuracy of photos-only poses is bench_photos_only's). The floor catches a bundle
     # adjustment that places none.
     assert result.summary["registered"] >= 10
+
+
+def test_remeasure_with_nothing_to_align_reports_no_median_change(two_views):
+    """Photos with no texture: no patch aligns, every observation but the references'
+    is dropped, and the stats stay JSON (the stage's summary refuses a NaN: on the
+    textureless dinoSparseRing with a hull for a mesh the cameras stage failed)."""
+    import json
+
+    from reconstruct._remeasure import remeasure_on_mesh
+
+    intrinsics, surface, poses, grey, pixels0, points, truth1 = two_views
+    k = len(points)
+    tracks = Tracks(np.tile([0, 1], k), np.stack([pixels0, truth1], 1).reshape(-1, 2),
+                    np.repeat(np.arange(k), 2), k)  # fmt: skip
+    flat = np.full_like(grey, 0.5)
+    _, stats = remeasure_on_mesh(tracks, flat, _inv(poses), intrinsics, surface, points,
+                                 np.ones(k, bool))  # fmt: skip
+    assert stats["remeasured"] == 0 and stats["dropped"] == k
+    assert stats["median_change_px"] is None
+    json.dumps(stats, allow_nan=False)
