@@ -39,8 +39,8 @@ from ._hull import Hull, carve_visual_hull
 from ._scans import RangeGrid, smooth_ranges
 
 __all__ = [
-    "PhotoMeshOptions", "PhotoMeshResult", "consistent_depths", "find_bounds", "photo_mesh",
-    "silhouette", "silhouettes",
+    "PhotoMeshOptions", "PhotoMeshResult", "consistent_depths", "find_bounds",
+    "outside_distance", "photo_mesh", "silhouette", "silhouettes",
 ]  # fmt: skip
 
 Progress = Callable[[int, int, str], None]
@@ -343,24 +343,54 @@ def photo_mesh(
 
 def _hull_clip(hull: Hull, floor_z: float | None):
     """The merge's clip: at world points (n, 3), a lower bound on the signed distance,
-    the hull's (outside it, positive), and the height below the floor."""
-    from scipy.ndimage import distance_transform_edt
-
-    occupancy = hull.occupancy
-    # Distance (metres) to the hull from outside; inside, no bound.
-    outside = distance_transform_edt(~occupancy).astype(np.float32) * hull.voxel_m
-    field = np.where(occupancy, -np.inf, outside - 0.5 * hull.voxel_m).astype(np.float32)
+    the hull's (outside it, positive; at most ``_CLIP_VOXELS`` voxels), and the height
+    below the floor."""
+    field = outside_distance(hull.occupancy, _CLIP_VOXELS)
+    voxel = hull.voxel_m
 
     def clip(points_world: np.ndarray) -> np.ndarray:
-        ijk = np.rint((points_world - hull.origin) / hull.voxel_m).astype(np.int64)
+        ijk = np.rint((points_world - hull.origin) / voxel).astype(np.int64)
         on = np.all((ijk >= 0) & (ijk < hull.shape), axis=1)
         out = np.full(len(points_world), np.inf)
-        out[on] = field[tuple(ijk[on].T)]
+        out[on] = (field[tuple(ijk[on].T)].astype(np.float64) - 0.5) * voxel
         if floor_z is not None:
             out = np.maximum(out, floor_z - points_world[:, 2])
         return out
 
     return clip
+
+
+# The clip's distances are exact up to this many voxels and capped there: the merge's
+# field lies within its truncation (4 voxels), so a bound beyond it raises a voxel to
+# the same sign, and a voxel next to a negative one lies within two voxels of the hull.
+_CLIP_VOXELS = 8
+
+
+def outside_distance(occupancy: np.ndarray, cap: int, *, slab: int = 32) -> np.ndarray:
+    """Euclidean distance (voxels) from each free voxel to the nearest occupied one,
+    exact below ``cap`` and ``cap`` beyond; -inf at occupied voxels. (X, Y, Z) float16.
+
+    Computed a slab of x at a time with ``cap`` voxels of overlap on each side: a
+    distance below ``cap`` has its nearest occupied voxel within the overlap, and a
+    longer one, found from less of the grid, comes out no shorter. The exact transform
+    of the whole grid at once took 12 GB (float64 distances and int32 indices, 20 bytes a
+    voxel) on templeRing's 450 million voxels; this keeps 2 bytes a voxel.
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    nx = occupancy.shape[0]
+    out = np.empty(occupancy.shape, np.float16)
+    for i0 in range(0, nx, slab):
+        i1 = min(i0 + slab, nx)
+        a, b = max(i0 - cap, 0), min(i1 + cap, nx)
+        block = occupancy[a:b]
+        if not block.any():
+            out[i0:i1] = cap
+            continue
+        d = distance_transform_edt(~block)[i0 - a : i1 - a]
+        inside = block[i0 - a : i1 - a]
+        out[i0:i1] = np.where(inside, -np.inf, np.minimum(d, cap))
+    return out
 
 
 def _neighbours(world_from_cam: np.ndarray, k: int) -> list[np.ndarray]:

@@ -179,3 +179,24 @@ def test_depths_no_neighbour_agrees_with_are_dropped():
     # 0.5 m is 2 pixels).
     assert len(z) > 0.9 * (4800 - 240), len(z)
     assert kept[0].grid_index[wrong].max() == -1
+
+
+def test_the_hull_clips_distance_is_exact_up_to_its_cap_slab_by_slab():
+    from scipy.ndimage import distance_transform_edt
+
+    from reconstruct._photo_mesh import outside_distance
+
+    x, y, z = np.mgrid[:90, :70, :60]
+    occupied = (x - 40) ** 2 + (y - 30) ** 2 + (z - 30) ** 2 < 15**2
+    occupied[np.random.default_rng(0).random(occupied.shape) < 0.0005] = True  # specks
+    occupied[:20] = False
+    exact = np.minimum(distance_transform_edt(~occupied), 8.0)
+    # Slabs of 7 voxels, narrower than the cap: each distance under 8 must still find
+    # its nearest occupied voxel in a neighbouring slab.
+    got = outside_distance(occupied, 8, slab=7)
+    free = ~occupied
+    assert got.dtype == np.float16
+    assert np.abs(got[free].astype(np.float64) - exact[free]).max() < 0.005  # voxels
+    assert np.all(np.isneginf(got[occupied]))
+    # Slabs with no occupied voxel within the cap are the cap.
+    assert np.all(got[:10] == 8.0)
