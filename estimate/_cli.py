@@ -66,6 +66,11 @@ def warnings(summary: dict) -> list[str]:
     if coverage is not None and coverage < 98:
         out.append(f"the render covers only {coverage} % of the object in the held-out photos: "
                    "the mesh lacks part of the object")  # fmt: skip
+    seen = summary.get("heldout_seen_by_geometry")
+    if seen:
+        out.append(f"the surface was made from {len(seen)} of the held-out photos (shots "
+                   f"{', '.join(map(str, seen))}): their scores are not of views the model "
+                   "never saw (run photo-mesh with the same --heldout-every)")  # fmt: skip
     unseen, points = summary.get("unseen_points"), summary.get("grid_points")
     if unseen and points and unseen / points > 0.25:
         out.append(f"{100 * unseen / points:.0f} % of the surface no photo saw (filled from "

@@ -763,6 +763,16 @@ def recorded_settings(config: EstimateConfig) -> dict:
     return settings
 
 
+def _seen_by_geometry(session: Session, heldout_shots: list) -> list:
+    """The held-out shots the surface was made from: a ``merged.ply`` from photos
+    (``photo-mesh``) records the shots it left out; a scanner's saw no photo."""
+    if session.writer_of(MERGED) != "photo-mesh":
+        return []
+    summary = (session.stage_record("photo-mesh") or {}).get("summary") or {}
+    left_out = set(summary.get("heldout_shots") or [])
+    return [int(s) for s in heldout_shots if int(s) not in left_out]
+
+
 def _scene_and_photos(session, config, cameras, images, shot_indices, cameras_path):
     """The run's geometry (the subdivision mesh, or the true mesh subdivided here), the
     occluders, and which photos are held out or left out of the fit.
@@ -919,6 +929,9 @@ def _estimate_run(
         "num_photos_heldout": int(held.sum()),
         "num_photos_excluded": int(excluded.sum()),
         "num_heldout_rendered": len(per_view),
+        "heldout_seen_by_geometry": []
+        if config.geometry == "ground-truth"
+        else _seen_by_geometry(session, [shot_indices[k] for k in np.flatnonzero(held)]),
         "backdrop_level": backdrop_level,
         **score.pooled,
         **_size_figures(field, geometry_arrays, photograph, basis, photo_bytes),
@@ -948,6 +961,7 @@ def _estimate_run(
         "grid_points": report["num_grid_points"],
         "photos_used": report["num_photos_used"],
         "heldout": report["num_photos_heldout"],
+        "heldout_seen_by_geometry": report["heldout_seen_by_geometry"],
         "psnr_heldout_db": report["psnr_heldout_db"],
         "psnr_truth_db": report["psnr_truth_db"],
         "coverage_pct": report.get("coverage_pct"),

@@ -179,6 +179,12 @@ class PhotoMeshConfig:
         "the concavities no outline shows (minutes more: one plane sweep per photo)",
         aliases=("!--hull-only",),
     )  # fmt: skip
+    heldout_every: int = setting(
+        8, "every K-th placed photo (positions 0, K, 2K, ...: the photos the estimate holds "
+        "out by default) is left out of the geometry, so the estimate's held-out scores are "
+        "of photos nothing was fitted to (0: use every photo)", aliases=("--holdout",),
+        metavar="K",
+    )  # fmt: skip
     sweep_neighbours: int = setting(4, "photos each depth map is correlated with (nearest "
                                     "viewing directions)")  # fmt: skip
     depth_step_mm: float = setting(0.2, "step of the depth hypotheses along each ray")
@@ -217,6 +223,8 @@ class PhotoMeshConfig:
         check(self, is_int(median, 0, 31) and (median == 0 or median % 2 == 1),
               "silhouette_median_px", "0 or an odd number of pixels up to 31")  # fmt: skip
         check(self, is_int(self.sweep_neighbours, 1), "sweep_neighbours", "an integer >= 1")
+        check(self, is_int(self.heldout_every, 0) and self.heldout_every != 1,
+              "heldout_every", "0 or an integer >= 2")  # fmt: skip
         check(self, is_int(self.depth_smooth_cells, 0, 20), "depth_smooth_cells",
               "an integer from 0 to 20")  # fmt: skip
         check(self, is_real(self.hull_weight) and self.hull_weight >= 0, "hull_weight",

@@ -791,8 +791,10 @@ def run_photo_mesh(
     (``hull_levels``, ``photo_voxel_mm``), then unless ``refine`` is off plane-sweep
     depth maps (``sweep_neighbours``, ``depth_step_mm``, ``max_depth_mm``, ``min_ncc``)
     fused by the scans' volumetric merge inside the hull. ``floor``: cut at the
-    platform's top. Refuses to replace a ``merged.ply`` the ``merge`` stage wrote
-    unless ``force``.
+    platform's top. ``heldout_every``: the photos the estimate holds out are left out
+    (their shots are in the summary, and the estimate's report names any held-out
+    photo the surface was made from). Refuses to replace a ``merged.ply`` the
+    ``merge`` stage wrote unless ``force``.
     """
     import cv2
 
@@ -806,11 +808,20 @@ def run_photo_mesh(
             "first: photo-mesh needs the photos placed)"
         )
     _refuse_foreign_merged(session, "photo-mesh", force)
-    cameras, images, _, world_from_rig = read_cameras(session)
+    cameras, images, shots, world_from_rig = read_cameras(session)
+    # The estimate's held-out photos (the same positions among the placed photos) are
+    # left out: a surface carved and swept from a photo would be scored against it.
+    every = config.heldout_every
+    held = [k for k in range(len(cameras)) if every and k % every == 0]
+    heldout_shots = [shots[k] for k in held]
+    cameras = [c for k, c in enumerate(cameras) if k not in held]
+    images = [m for k, m in enumerate(images) if k not in held]
     if len(cameras) < 3:
         raise ReconstructError(
-            f"{session.path(CAMERAS)}: {len(cameras)} placed photos, photo-mesh needs at "
-            "least 3 (see the cameras stage's failures there)"
+            f"{session.path(CAMERAS)}: {len(cameras)} placed photos"
+            + (f" besides the {len(held)} held out (--heldout-every {every})" if held else "")
+            + ", photo-mesh needs at least 3 (see the cameras stage's failures there"
+            + (", or --heldout-every 0 to use every photo)" if held else ")")
         )
     floor = _photo_mesh_floor(session, config.floor)
     settings = {**config.__dict__, "floor_used": floor}
@@ -857,6 +868,9 @@ def run_photo_mesh(
         summary = {
             "geometry_source": "photos" if config.refine else "photos (visual hull only)",
             "photos": len(images),
+            # The shots the geometry never saw: the estimate's report checks its own
+            # held-out photos against these.
+            "heldout_shots": heldout_shots,
             "floor": floor,
             "hull_voxels": result.hull.num_occupied,
             "hull_faces": int(len(result.hull_faces)),

@@ -208,6 +208,13 @@ def _estimate(name: str, r: dict) -> Verdict:
             )
     else:
         lines.append("no held-out photo scored (heldout_every 0)")
+    seen = r.get("heldout_seen_by_geometry") or []
+    if seen:
+        level = "warn"
+        lines.append(
+            f"the surface was made from {len(seen)} of these photos (photo-mesh used shots "
+            f"{', '.join(map(str, seen))}): their scores flatter the model"
+        )
     lines += _noise_floor(r)
     if unseen:
         pct = 100.0 * unseen / n

@@ -73,3 +73,13 @@ def test_the_cli_and_the_stage_share_one_default_estimate():
     assert run_name("hybrid", settings) == "hybrid-k4-q1-l0.3-s4"
     # A run scored against another backdrop level keeps its own report.
     assert run_name("hybrid", {**settings, "backdrop_level": 60}) == "hybrid-k4-q1-l0.3-s4-bg60"
+
+
+def test_the_cli_warns_when_the_surface_was_made_from_held_out_photos():
+    from estimate._cli import warnings
+
+    summary = {"coverage_pct": 99.5, "grid_points": 100, "unseen_points": 0}
+    assert warnings({**summary, "heldout_seen_by_geometry": []}) == []
+    (line,) = warnings({**summary, "heldout_seen_by_geometry": [6, 12]})
+    assert "made from 2 of the held-out photos (shots 6, 12)" in line
+    assert "--heldout-every" in line

@@ -88,6 +88,11 @@ def test_basemesh_and_the_estimate_run_on_the_photo_geometry(photos_only, capsys
     # place: 19.6 dB against 28.2, a gap of 8.6 dB (the issue asks 1.5 at full size).
     gap = truth["psnr_union_db"] - photo["psnr_union_db"]
     assert photo["psnr_union_db"] > 18.0 and gap < 10.0, (photo["psnr_union_db"], gap)
+    # photo-mesh left out every 8th photo, the estimate held out every 6th: the report
+    # names the held-out shots the surface was carved from (the cameras are the truth's
+    # 48, so positions are shot numbers).
+    assert photo["heldout_seen_by_geometry"] == [6, 12, 18, 30, 36, 42]
+    assert truth["heldout_seen_by_geometry"] == []  # the true mesh saw no photo
     # A merge over the photo mesh is refused: merged.ply is the photo-mesh stage's.
     capsys.readouterr()
     assert reconstruct_main([str(session.root), "merge"]) == 1
@@ -106,7 +111,10 @@ def test_the_whole_chain_runs_on_the_rigs_own_poses_without_a_scanner(
                           platform="false", shots_per_ring="16")  # fmt: skip
     root = str(session.root)
     assert reconstruct_main([root, "cameras", "--mode", "priors"]) == 0
-    assert reconstruct_main([root, "photo-mesh", "--hull-tolerance-px", "1"]) == 0
+    photo_mesh = ["photo-mesh", "--hull-tolerance-px", "1", "--heldout-every", "6"]
+    assert reconstruct_main([root, *photo_mesh]) == 0
+    left_out = json.loads(session.path("session.json").read_text())["stages"]["photo-mesh"]
+    assert left_out["summary"]["heldout_shots"] == list(range(0, 48, 6))
     assert reconstruct_main([root, "basemesh", "--base-faces", "200", "--levels", "2"]) == 0
     assert estimate_main([root, "--method", "pfa", "--spacing-px", "3", "--holdout", "6"]) == 0
     (path,) = session.path("estimate").glob("pfa-*/report.json")
@@ -114,6 +122,7 @@ def test_the_whole_chain_runs_on_the_rigs_own_poses_without_a_scanner(
     # Measured: 20.2 dB over 99.4 % of the object (at the true poses, the test above,
     # 19.6 dB over 99.5 %).
     assert report["coverage_pct"] >= 95.0 and report["psnr_union_db"] > 17.0, report
+    assert report["heldout_seen_by_geometry"] == []  # photos nothing was fitted to
     capsys.readouterr()
     assert render_main([root, "--heldout"]) == 0
     out = capsys.readouterr().out

@@ -92,3 +92,15 @@ def test_the_page_draws_in_chromium_with_every_image_and_no_console_error(sessio
     assert total >= 4 and loaded == total and failed == 0, found.group(0)
     console = [line for line in done.stderr.splitlines() if ":CONSOLE" in line]
     assert not console, console
+
+
+def test_an_estimate_scored_on_photos_its_surface_was_made_from_is_a_warning():
+    from render._report import _estimate
+
+    run = {"num_grid_points": 100, "psnr_union_db": 30.0, "coverage_pct": 99.5,
+           "num_heldout_rendered": 2, "points": {"unseen": 0}}  # fmt: skip
+    assert _estimate("r", {**run, "heldout_seen_by_geometry": []}).level == "ok"
+    verdict = _estimate("r", {**run, "heldout_seen_by_geometry": [0, 8]})
+    assert verdict.level == "warn"
+    said = "made from 2 of these photos (photo-mesh used shots 0, 8)"
+    assert any(said in line for line in verdict.lines)
