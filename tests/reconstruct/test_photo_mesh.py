@@ -54,7 +54,7 @@ def test_the_visual_hull_lies_on_the_true_surface(photos_only, capsys):
     photo = read_mesh(session.path("reconstruct/merged.ply"))
     truth = read_mesh(session.path("ground_truth/mesh.ply"))
     there, back = _distances_mm(photo, truth), _distances_mm(truth, photo)
-    # Measured at 160 x 120 (a pixel is about 1.1 mm on the torus): 1.5 / 2.9 mm both
+    # Measured at 160 x 120 (a pixel is about 1.1 mm on the torus): 1.3 / 2.8 mm both
     # ways; at 640 x 480, 0.19 / 0.74 (docs/reconstruct.md).
     for d in (there, back):
         assert np.median(d) < 2.0 and np.percentile(d, 90) < 4.0, (
@@ -81,11 +81,11 @@ def test_basemesh_and_the_estimate_run_on_the_photo_geometry(photos_only, capsys
     photo, truth = reports[False], reports[True]
     # The held-out photos' object is the photo-mesh stage's silhouette (its level).
     assert photo["backdrop_level"] == truth["backdrop_level"] == 8
-    # The hull covers the object's outline in the held-out photos (it is carved from them).
+    # The hull covers the object's outline in the held-out photos (carved from 6 of the 8).
     assert photo["coverage_pct"] >= 97.0, photo["coverage_pct"]
     # Held-out union PSNR against the same field on the true geometry. Measured at
-    # 160 x 120, where the hull is 1.5 mm (1.4 px) off and the texture lands beside its
-    # place: 19.6 dB against 28.2, a gap of 8.6 dB (the issue asks 1.5 at full size).
+    # 160 x 120, where the hull is 1.3 mm (1.2 px) off and the texture lands beside its
+    # place: 20.8 dB against 28.2, a gap of 7.4 dB (the issue asks 1.5 at full size).
     gap = truth["psnr_union_db"] - photo["psnr_union_db"]
     assert photo["psnr_union_db"] > 18.0 and gap < 10.0, (photo["psnr_union_db"], gap)
     # photo-mesh left out every 8th photo, the estimate held out every 6th: the report
@@ -119,8 +119,8 @@ def test_the_whole_chain_runs_on_the_rigs_own_poses_without_a_scanner(
     assert estimate_main([root, "--method", "pfa", "--spacing-px", "3", "--holdout", "6"]) == 0
     (path,) = session.path("estimate").glob("pfa-*/report.json")
     report = json.loads(path.read_text())
-    # Measured: 20.2 dB over 99.4 % of the object (at the true poses, the test above,
-    # 19.6 dB over 99.5 %).
+    # Measured: 20.5 dB over 99.5 % of the object (at the true poses, the test above,
+    # 20.8 dB over 99.9 %, its hull carved from 6 of the 8 photos held out there).
     assert report["coverage_pct"] >= 95.0 and report["psnr_union_db"] > 17.0, report
     assert report["heldout_seen_by_geometry"] == []  # photos nothing was fitted to
     capsys.readouterr()
