@@ -217,32 +217,36 @@ def _validate_manifest(path: Path, doc: Any) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 
 
-def _read_pid(fd: int) -> int | None:
+def _read_holder(fd: int) -> tuple[int | None, str]:
+    """The lock file's pid (None if unreadable) and what the holder said it is doing."""
     try:
-        return int(os.pread(fd, 32, 0).decode("ascii").strip())
+        first, _, purpose = os.pread(fd, 256, 0).decode("utf-8").strip().partition("\n")
+        return int(first), purpose.strip()
     except (OSError, ValueError, UnicodeDecodeError):
-        return None  # holder has not written its pid yet, or the file is junk
+        return None, ""  # holder has not written its pid yet, or the file is junk
 
 
-def _acquire_lock(lock_path: Path, root: Path) -> int:
+def _acquire_lock(lock_path: Path, root: Path, purpose: str = "") -> int:
     fd = os.open(lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        pid = _read_pid(fd)
+        pid, doing = _read_holder(fd)
         os.close(fd)
         who = "another Session in this process" if pid == os.getpid() else "another process"
         raise SessionError(
-            f"session {root} is in use by {who} (pid {pid if pid is not None else 'unknown'}); "
-            f"lock file {lock_path}"
+            f"session {root} is in use by {who} (pid {pid if pid is not None else 'unknown'}"
+            + (f", {doing}" if doing else "")
+            + f"); run this again when it has finished; lock file {lock_path}"
         ) from None
     except OSError as exc:
         os.close(fd)
         raise SessionError(f"{lock_path}: cannot lock the session: {exc.strerror}") from exc
-    # The pid is only a hint for the error message above; failing to write it is harmless.
+    # The pid and purpose are only hints for the error message above; failing to write
+    # them is harmless.
     with contextlib.suppress(OSError):
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
+        os.pwrite(fd, f"{os.getpid()}\n{purpose}\n".encode(), 0)
     return fd
 
 
@@ -447,8 +451,9 @@ class Session:
         self._update_manifest(lambda doc: doc.__setitem__("rig", {"name": name, "sha256": sha256}))
 
     @contextlib.contextmanager
-    def lock(self) -> Iterator[None]:
+    def lock(self, purpose: str = "") -> Iterator[None]:
         """Hold an exclusive lock on the session for the duration of the ``with`` block.
+        ``purpose`` (say, ``"stage estimate"``) is what another holder's refusal names.
 
         Re-entrant for this object, so manifest updates can be made from inside a stage body
         that `run_stage` is running. Another `Session` object for the same folder (in this
@@ -462,7 +467,7 @@ class Session:
         if self._lock_fd is not None:
             yield
             return
-        fd = _acquire_lock(self.root / LOCK_NAME, self.root)
+        fd = _acquire_lock(self.root / LOCK_NAME, self.root, purpose)
         self._lock_fd = fd
         try:
             yield
@@ -857,7 +862,7 @@ def run_stage(
         KeyboardInterrupt, ``"interrupted"``) record with an ``"error"`` field.
     """
     t0 = time.perf_counter()
-    with session.lock():
+    with session.lock(f"running its {name} stage since {_utc_now()}"):
         plain, config_sha = _normalise_config(name, config)
         inputs_sha = _hash_inputs(session, name, inputs)
         if force:

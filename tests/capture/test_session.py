@@ -358,6 +358,26 @@ def test_run_stage_refuses_when_locked(tmp_path: Path) -> None:
     assert calls == []
 
 
+def test_a_refusal_names_the_stage_that_holds_the_session(tmp_path: Path) -> None:
+    # slf-render started while slf-estimate runs is refused; the message says what runs.
+    first = Session.open(tmp_path / "s", create=True)
+    second = Session.open(tmp_path / "s")
+    refusals: list[str] = []
+
+    def body() -> StageOutput:
+        with pytest.raises(SessionError) as info, second.lock("stage render"):
+            pass
+        refusals.append(str(info.value))
+        return StageOutput([])
+
+    run_stage(first, "estimate", {}, [], body)
+    (message,) = refusals
+    assert f"pid {os.getpid()}, running its estimate stage since 20" in message, message
+    assert "run this again when it has finished" in message
+    with second.lock("stage render"):  # released with the stage
+        assert (second.root / ".lock").read_text().split("\n")[1] == "stage render"
+
+
 # ---------------------------------------------------------------------------------------------
 # Stages
 # ---------------------------------------------------------------------------------------------
