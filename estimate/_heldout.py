@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from reconstruct import heldout_positions
 from rigs import CameraIntrinsics
 
 from ._lumisphere import EstimateError
@@ -49,7 +50,7 @@ def heldout_photos(
         held = np.zeros(num, bool)
         held[[index[s] for s in heldout_shots]] = True
     else:
-        held = np.zeros(num, bool) if holdout == 0 else (np.arange(num) % holdout == 0)
+        held = heldout_positions(num, holdout)
     excluded = np.zeros(num, bool)
     if exclude_within_deg > 0:
         centre = 0.5 * (surface_points.min(axis=0) + surface_points.max(axis=0))

@@ -1,6 +1,6 @@
 """Geometry: range-scan registration, volumetric merge, base mesh, photo-to-mesh poses."""
 
-from ._camera_file import CameraSet, read_cameras
+from ._camera_file import CameraSet, heldout_positions, read_cameras
 from ._config import BasemeshConfig, CamerasConfig, MergeConfig, PhotoMeshConfig, RegisterConfig
 from ._errors import ReconstructError
 from ._merge import MergeResult, merge_scans, range_surface
@@ -43,6 +43,7 @@ __all__ = [
     "MergeConfig",
     "RegisterConfig",
     "CameraSet",
+    "heldout_positions",
     "read_cameras",
     "vertex_normals",
     "BASE",

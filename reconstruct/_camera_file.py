@@ -21,7 +21,7 @@ from rigs import CameraIntrinsics
 
 from ._errors import ReconstructError
 
-__all__ = ["CameraSet", "read_cameras"]
+__all__ = ["CameraSet", "heldout_positions", "read_cameras"]
 
 
 @dataclass(frozen=True)
@@ -93,3 +93,15 @@ def read_cameras(session: Session | str | Path, rel: str = CAMERAS) -> CameraSet
         raise ReconstructError(f"{path}: expected registered shots, found none")
     wfr = data.get("world_from_rig")
     return CameraSet(cameras, images, indices, None if wfr is None else np.asarray(wfr, np.float64))
+
+
+def heldout_positions(num: int, every: int) -> np.ndarray:
+    """Which of ``num`` placed photos (in :func:`read_cameras`' order) are held out of
+    fitting: positions 0, ``every``, 2 ``every``, ... (none for 0). The estimate scores
+    these, and photo-mesh leaves them out of the geometry, by the same rule.
+
+    Returns
+    -------
+    (num,) bool
+    """
+    return np.zeros(num, bool) if every == 0 else np.arange(num) % every == 0

@@ -798,7 +798,7 @@ def run_photo_mesh(
     """
     import cv2
 
-    from ._camera_file import read_cameras
+    from ._camera_file import heldout_positions, read_cameras
     from ._photo_mesh import PhotoMeshOptions, photo_mesh
 
     config = PhotoMeshConfig() if config is None else config
@@ -812,16 +812,17 @@ def run_photo_mesh(
     # The estimate's held-out photos (the same positions among the placed photos) are
     # left out: a surface carved and swept from a photo would be scored against it.
     every = config.heldout_every
-    held = [k for k in range(len(cameras)) if every and k % every == 0]
-    heldout_shots = [shots[k] for k in held]
-    cameras = [c for k, c in enumerate(cameras) if k not in held]
-    images = [m for k, m in enumerate(images) if k not in held]
+    held = heldout_positions(len(cameras), every)
+    heldout_shots = [shots[k] for k in np.flatnonzero(held)]
+    cameras = [c for c, h in zip(cameras, held, strict=True) if not h]
+    images = [m for m, h in zip(images, held, strict=True) if not h]
     if len(cameras) < 3:
+        n = len(heldout_shots)
         raise ReconstructError(
             f"{session.path(CAMERAS)}: {len(cameras)} placed photos"
-            + (f" besides the {len(held)} held out (--heldout-every {every})" if held else "")
+            + (f" besides the {n} held out (--heldout-every {every})" if n else "")
             + ", photo-mesh needs at least 3 (see the cameras stage's failures there"
-            + (", or --heldout-every 0 to use every photo)" if held else ")")
+            + (", or --heldout-every 0 to use every photo)" if n else ")")
         )
     floor = _photo_mesh_floor(session, config.floor)
     settings = {**config.__dict__, "floor_used": floor}

@@ -1,6 +1,6 @@
 """The simulated world and the simulated twins of the rig's devices."""
 
-from ._axis import SimAxis, VirtualClock, WallClock, move_duration_s
+from ._axis import SimAxis, VirtualClock, WallClock, move_distance, move_duration_s
 from ._board import render_board_photo
 from ._build import SimTruth, build_world, intrinsics_from_config, sample_truth
 from ._camera import RenderResult, SimCamera, camera_rays, encode_photo
@@ -33,6 +33,7 @@ __all__ = [
     "intrinsics_from_config",
     "make_shape",
     "render_board_photo",
+    "move_distance",
     "move_duration_s",
     "normalize_mesh",
     "sample_truth",

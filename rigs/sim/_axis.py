@@ -45,7 +45,6 @@ class _Move:
     target_rad: float
     accel_time: float
     cruise_time: float
-    peak_speed: float
 
     @property
     def duration(self) -> float:
@@ -58,6 +57,34 @@ def move_duration_s(distance_rad: float, speed_rad_s: float, accel_rad_s2: float
     if d * accel_rad_s2 <= speed_rad_s**2:  # never reaches full speed
         return 2 * math.sqrt(d / accel_rad_s2)
     return d / speed_rad_s + speed_rad_s / accel_rad_s2
+
+
+def _phases(distance: float, speed: float, accel: float) -> tuple[float, float]:
+    """Seconds of acceleration (as many of braking) and of cruise of a rest-to-rest move
+    over ``abs(distance)``."""
+    d = abs(distance)
+    if d * accel <= speed**2:
+        return math.sqrt(d / accel), 0.0
+    accel_time = speed / accel
+    return accel_time, (d - speed * accel_time) / speed
+
+
+def move_distance(t: float, distance: float, speed: float, accel: float) -> float:
+    """How far (>= 0, the units of ``distance``) a rest-to-rest trapezoidal move over
+    ``abs(distance)`` has gone ``t`` seconds after it started."""
+    d = abs(distance)
+    accel_time, cruise_time = _phases(d, speed, accel)
+    duration = 2 * accel_time + cruise_time
+    if t >= duration:
+        return d
+    if t <= 0:
+        return 0.0
+    if t < accel_time:
+        return 0.5 * accel * t * t
+    if t < accel_time + cruise_time:
+        return 0.5 * accel * accel_time**2 + accel * accel_time * (t - accel_time)
+    remaining = duration - t
+    return d - 0.5 * accel * remaining * remaining
 
 
 class SimAxis:
@@ -82,7 +109,7 @@ class SimAxis:
         self._speed = math.radians(config.max_speed_deg_s)
         self._accel = math.radians(config.max_accel_deg_s2)
         start = min(max(initial_rad, self._min), self._max)
-        self._move = _Move(clock.now() - 1e9, start, start, 0.0, 0.0, 0.0)
+        self._move = _Move(clock.now() - 1e9, start, start, 0.0, 0.0)
         self.enabled = True
         self.num_moves = 0
 
@@ -95,15 +122,8 @@ class SimAxis:
                 f"limits [{self.config.min_deg}, {self.config.max_deg}] deg"
             )
         start = self.position()
-        d = abs(angle_rad - start)
-        if d * self._accel <= self._speed**2:
-            accel_time, cruise_time = math.sqrt(d / self._accel), 0.0
-        else:
-            accel_time = self._speed / self._accel
-            cruise_time = (d - self._speed * accel_time) / self._speed
-        self._move = _Move(
-            self.clock.now(), start, angle_rad, accel_time, cruise_time, self._accel * accel_time
-        )
+        accel_time, cruise_time = _phases(angle_rad - start, self._speed, self._accel)
+        self._move = _Move(self.clock.now(), start, angle_rad, accel_time, cruise_time)
         self.num_moves += 1
 
     def position(self) -> float:
@@ -112,15 +132,8 @@ class SimAxis:
         sign = 1.0 if m.target_rad >= m.start_rad else -1.0
         if t >= m.duration:
             return m.target_rad
-        if t < m.accel_time:
-            s = 0.5 * self._accel * t * t
-        elif t < m.accel_time + m.cruise_time:
-            s = 0.5 * self._accel * m.accel_time**2 + m.peak_speed * (t - m.accel_time)
-        else:
-            remaining = m.duration - t
-            total = abs(m.target_rad - m.start_rad)
-            s = total - 0.5 * self._accel * remaining * remaining
-        return m.start_rad + sign * s
+        distance = move_distance(t, m.target_rad - m.start_rad, self._speed, self._accel)
+        return m.start_rad + sign * distance
 
     def is_moving(self) -> bool:
         return self.clock.now() - self._move.start_time < self._move.duration
@@ -138,7 +151,7 @@ class SimAxis:
 
     def stop(self) -> None:
         here = self.position()
-        self._move = _Move(self.clock.now() - 1e9, here, here, 0.0, 0.0, 0.0)
+        self._move = _Move(self.clock.now() - 1e9, here, here, 0.0, 0.0)
 
     def disable(self) -> None:
         self.stop()

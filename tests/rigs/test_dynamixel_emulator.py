@@ -39,7 +39,7 @@ from rigs.dynamixel import (
     plan_motion,
 )
 from rigs.dynamixel import control_table as ct
-from rigs.sim import move_duration_s
+from rigs.sim import move_distance, move_duration_s
 
 # Wall-clock assertions (emulated baud rates, move times): `make test` runs these files
 # on their own after the parallel part, so another test's load cannot skew them.
@@ -297,23 +297,9 @@ def test_motion_follows_the_profile_with_moving_status_bits():
     # Every sample lies on the trapezoid between its bracket's times (a sample taken
     # under load has a wide bracket, not a wrong position).
     for since_ack, since_send, position, *_ in samples:
-        low = _trapezoid_ticks(since_ack, distance, vmax, amax)
-        high = _trapezoid_ticks(since_send, distance, vmax, amax)
+        low = move_distance(since_ack, distance, vmax, amax)
+        high = move_distance(since_send, distance, vmax, amax)
         assert low - 2 <= position <= high + 2
-
-
-def _trapezoid_ticks(t: float, distance: float, vmax: float, amax: float) -> float:
-    """Position (ticks) t seconds into a rest-to-rest trapezoidal move of ``distance``."""
-    total = move_duration_s(distance, vmax, amax)
-    t = min(max(t, 0.0), total)
-    ramp = min(vmax / amax, total / 2)
-    peak = amax * ramp
-    if t <= ramp:
-        return 0.5 * amax * t * t
-    if t >= total - ramp:
-        left = total - t
-        return distance - 0.5 * amax * left * left
-    return 0.5 * amax * ramp * ramp + peak * (t - ramp)
 
 
 def test_return_delay_is_honoured():
